@@ -1,0 +1,1 @@
+"""Agent node running the universal shared policy, and the policy model itself."""

@@ -1,0 +1,1 @@
+"""Topic-level BIM attacker node and its attack core."""

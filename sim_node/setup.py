@@ -1,0 +1,24 @@
+"""Build script of the sim_node ament_python package (colcon builds it into ros_ws/install)."""
+
+from setuptools import find_packages, setup
+
+PACKAGE = "sim_node"
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "tests"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
+        ("share/" + PACKAGE, ["package.xml"]),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=True,
+    description="rccmarl: pybullet intersection simulator node and its pure simulation core",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": [
+            "sim = sim_node.sim:main"
+        ],
+    },
+)

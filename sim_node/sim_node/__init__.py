@@ -1,0 +1,1 @@
+"""Pybullet intersection simulator node and its pure simulation core."""

@@ -1,0 +1,1 @@
+"""Bag recorder and player, dataset, in-process collector, trainers and evaluation."""
