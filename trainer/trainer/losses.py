@@ -1,0 +1,359 @@
+"""The loss terms of MAPPO, risk-only, R-CCMARL and ERNIE as pure functions on tensors.
+
+Every function here takes tensors and returns tensors, knows nothing about models, batches or
+episodes, and is small enough to check by hand (tests/trainer/test_losses.py does). Equation
+numbers are the paper's (section 3.5). Sign conventions and their derivation are written out
+in ``docs/training.md``; in short, every ``*_loss`` is a quantity to MINIMISE, constraints are
+"satisfied when >= 0" (as in eq. 26) and multipliers are projected onto ``>= 0``.
+
+Time layout: arrays passed to :func:`gae` / :func:`safety_to_go` are indexed ``[t, ...]``
+(ticks first, any trailing dims such as agents), following ``trainer.schema.EpisodeData``:
+row ``t`` holds the observation at tick ``t``, the action on it and the reward of ``t -> t+1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch.distributions import Beta, Independent, kl_divergence
+
+__all__ = [
+    "GAEResult",
+    "PPOClipResult",
+    "beta_kl",
+    "cbf_constraint",
+    "dual_ascent",
+    "entropy_mean",
+    "explained_variance",
+    "gae",
+    "kl_regulariser",
+    "lagrangian_policy_loss",
+    "masked_mean",
+    "perturbation_constraint",
+    "ppo_clip_loss",
+    "risk_advantage",
+    "safety_loss",
+    "safety_to_go",
+    "state_gradient",
+    "value_loss",
+]
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean of ``x`` over the entries where ``mask`` is True (0 when nothing is selected).
+
+    Rows of done vehicles stay in the rectangular arrays (``alive = False``) and must not count,
+    so every loss averages through here. An empty selection gives 0 (not NaN) so a minibatch
+    without, say, any valid CBF pair contributes nothing instead of poisoning the step.
+    """
+    if mask is None:
+        return x.mean()
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+# --------------------------------------------------------------------------- advantages
+
+
+@dataclass
+class GAEResult:
+    """Output of :func:`gae`: all ``(T, ...)`` like its inputs.
+
+    ``valid`` marks rows that have a usable target. A row is invalid when the vehicle was not
+    alive, or when its transition was cut (truncation) and no bootstrap value exists for the
+    next state: such a row only lends its value to the row before it.
+    """
+
+    advantages: torch.Tensor
+    returns: torch.Tensor
+    valid: torch.Tensor
+
+
+def gae(
+    rewards: torch.Tensor,
+    values: torch.Tensor,
+    terminals: torch.Tensor,
+    alive: torch.Tensor,
+    gamma: float,
+    lam: float,
+    bootstrap_values: torch.Tensor | None = None,
+) -> GAEResult:
+    """Generalised advantage estimation (Schulman et al. 2016) with alive masks and truncation.
+
+    Args:
+        rewards: ``(T, ...)`` reward of the transition ``t -> t+1``.
+        values: ``(T, ...)`` V(s_t) (the behaviour policy's critic, as CleanRL).
+        terminals: ``(T, ...)`` bool, the transition ``t -> t+1`` ended the vehicle's episode
+            for real (collision, off route, goal): the next value is 0. A time-limit end is
+            NOT terminal (pass it as False): it is a truncation and is bootstrapped.
+        alive: ``(T, ...)`` bool, the vehicle acted at tick ``t``.
+        gamma, lam: discount and GAE lambda.
+        bootstrap_values: ``(...)`` V(s_T), the value of the state after the last row, used
+            for rows alive and non-terminal at ``t = T-1``. Without it those rows become
+            bootstrap-only (invalid), as a bag recorded live has no state after its end.
+
+    Per row: ``next = 0`` if terminal, ``values[t+1]`` if the vehicle is alive at ``t+1``,
+    ``bootstrap_values`` at the end if given, else the row is invalid (truncated without a next
+    state). ``delta = r + gamma * next - V``; ``A_t = delta + gamma * lam * A_{t+1}`` where the
+    continuation exists (alive at t+1, not terminal); ``returns = A + V``.
+    """
+    if not (rewards.shape == values.shape == terminals.shape == alive.shape):
+        raise ValueError(
+            "gae: rewards, values, terminals, alive must share one shape, got "
+            f"{tuple(rewards.shape)}, {tuple(values.shape)}, {tuple(terminals.shape)}, "
+            f"{tuple(alive.shape)}"
+        )
+    num_t = rewards.shape[0]
+    alive_b = alive.to(torch.bool)
+    term_b = terminals.to(torch.bool) & alive_b
+    advantages = torch.zeros_like(values)
+    valid = torch.zeros_like(alive_b)
+    last_adv = torch.zeros_like(values[0])
+    for t in reversed(range(num_t)):
+        if t + 1 < num_t:
+            has_next = alive_b[t + 1] & ~term_b[t]
+            next_value = values[t + 1]
+        else:
+            has_next = torch.zeros_like(alive_b[t])
+            next_value = torch.zeros_like(values[t])
+        if t + 1 == num_t and bootstrap_values is not None:
+            boot = alive_b[t] & ~term_b[t]
+            next_value = torch.where(boot, bootstrap_values.to(values.dtype), next_value)
+            row_valid = alive_b[t]
+        else:
+            row_valid = alive_b[t] & (term_b[t] | has_next)
+        next_value = torch.where(term_b[t], torch.zeros_like(next_value), next_value)
+        delta = rewards[t] + gamma * next_value - values[t]
+        cont = has_next.to(values.dtype)
+        adv_t = delta + gamma * lam * cont * last_adv
+        adv_t = torch.where(row_valid, adv_t, torch.zeros_like(adv_t))
+        advantages[t] = adv_t
+        valid[t] = row_valid
+        # An invalid row breaks the chain: the row before it bootstraps from values[t] only.
+        last_adv = adv_t
+    returns = torch.where(valid, advantages + values, torch.zeros_like(values))
+    return GAEResult(advantages=advantages, returns=returns, valid=valid)
+
+
+def safety_to_go(
+    p_tot: torch.Tensor,
+    safety: torch.Tensor,
+    terminals: torch.Tensor,
+    alive: torch.Tensor,
+    gamma: float,
+    lam: float,
+    bootstrap_safety: torch.Tensor | None = None,
+) -> GAEResult:
+    """Safety-to-go S_t of eq. 12: GAE with ``1 - P_tot(s_t)`` as reward, S_theta as values.
+
+    Eq. 12 as printed, ``sum_j (gamma lam)^j ((1 - P_tot) + gamma S_theta(s_{t+1}))``, lacks the
+    ``- S_theta(s_t)`` of a TD residual and would grow like ``1 / (1 - gamma lam)`` times the
+    value scale; its stated intent ("GAE ... similar to the critic network") is the GAE target,
+    which is what this computes: ``returns`` = S_t (the MSE target of eq. 13) and
+    ``advantages`` = ``S_t - S_theta`` (the risk advantage term of eq. 14).
+    """
+    return gae(1.0 - p_tot, safety, terminals, alive, gamma, lam, bootstrap_safety)
+
+
+def risk_advantage(
+    advantages: torch.Tensor,
+    safety_advantages: torch.Tensor,
+    credit: torch.Tensor,
+    credit_sign: float = 1.0,
+    credit_coef: float = 1.0,
+) -> torch.Tensor:
+    """Eq. 14: ``A_f = A + (S_t - S_theta) + credit_sign * credit_coef * Credit``.
+
+    ``credit`` is the recorded eq. 15 value of the agent at tick ``t``. As printed, eq. 15 is
+    ``prod_{j != i}(1 - P_j) - prod_j(1 - P_j) >= 0``, larger the more risk agent ``i`` adds,
+    so adding it (``credit_sign = +1``, the default, as printed) *rewards* risky agents; the
+    text says risky contributions should be penalised, which is ``credit_sign = -1``
+    (TrainConfig.credit_sign = "penalise"). See docs/training.md.
+    """
+    return advantages + safety_advantages + credit_sign * credit_coef * credit
+
+
+# --------------------------------------------------------------------------- PPO terms
+
+
+@dataclass
+class PPOClipResult:
+    """Output of :func:`ppo_clip_loss` (all scalars, masked means)."""
+
+    loss: torch.Tensor  # -E[min(r A, clip(r) A)], to minimise
+    approx_kl: torch.Tensor  # E[(r - 1) - log r], the low-variance estimator (CleanRL)
+    clip_fraction: torch.Tensor  # share of samples whose ratio left [1 - eps, 1 + eps]
+
+
+def ppo_clip_loss(
+    new_logprobs: torch.Tensor,
+    old_logprobs: torch.Tensor,
+    advantages: torch.Tensor,
+    clip_coef: float,
+    mask: torch.Tensor | None = None,
+) -> PPOClipResult:
+    """PPO clipped surrogate, eq. 10 / eq. 27, negated into a loss.
+
+    ``L_clip = E[min(r A, clip(r, 1-eps, 1+eps) A)]`` with ``r = exp(new - old)``; the paper
+    writes ``min(r, clip(r)) A``, which equals this only for ``A >= 0``; the min must act on
+    the products (Schulman et al. 2017) so it is pessimistic for both signs of A.
+    """
+    logratio = new_logprobs - old_logprobs
+    ratio = logratio.exp()
+    surrogate = ratio * advantages
+    clipped = torch.clamp(ratio, 1.0 - clip_coef, 1.0 + clip_coef) * advantages
+    loss = -masked_mean(torch.min(surrogate, clipped), mask)
+    with torch.no_grad():
+        approx_kl = masked_mean((ratio - 1.0) - logratio, mask)
+        clip_fraction = masked_mean(((ratio - 1.0).abs() > clip_coef).to(ratio.dtype), mask)
+    return PPOClipResult(loss=loss, approx_kl=approx_kl, clip_fraction=clip_fraction)
+
+
+def value_loss(
+    new_values: torch.Tensor,
+    returns: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    old_values: torch.Tensor | None = None,
+    clip_coef: float | None = None,
+) -> torch.Tensor:
+    """``0.5 * E[(V - R)^2]``; with ``old_values`` and ``clip_coef``, PPO's clipped variant."""
+    unclipped = (new_values - returns) ** 2
+    if old_values is None or clip_coef is None:
+        return 0.5 * masked_mean(unclipped, mask)
+    v_clipped = old_values + torch.clamp(new_values - old_values, -clip_coef, clip_coef)
+    return 0.5 * masked_mean(torch.max(unclipped, (v_clipped - returns) ** 2), mask)
+
+
+def safety_loss(
+    new_safety: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Eq. 13: ``E[(S_theta(s_t) - S_t)^2]`` over valid rows (the paper's 1/T mean)."""
+    return masked_mean((new_safety - targets) ** 2, mask)
+
+
+def entropy_mean(entropy: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean policy entropy over valid rows (the bonus is ``-ent_coef * this``)."""
+    return masked_mean(entropy, mask)
+
+
+def explained_variance(pred: torch.Tensor, target: torch.Tensor) -> float:
+    """``1 - Var[target - pred] / Var[target]``; NaN when the target has no variance."""
+    var_y = float(torch.var(target, unbiased=False))
+    if var_y == 0.0 or not math.isfinite(var_y):
+        return float("nan")
+    return 1.0 - float(torch.var(target - pred, unbiased=False)) / var_y
+
+
+# --------------------------------------------------------------------------- robustness terms
+
+
+def beta_kl(
+    alpha_p: torch.Tensor, beta_p: torch.Tensor, alpha_q: torch.Tensor, beta_q: torch.Tensor
+) -> torch.Tensor:
+    """Closed-form ``KL(P || Q)`` of two products of Betas over the last dim -> ``(B,)``."""
+    p = Independent(Beta(alpha_p, beta_p), 1)
+    q = Independent(Beta(alpha_q, beta_q), 1)
+    return kl_divergence(p, q)
+
+
+def kl_regulariser(
+    alpha_clean: torch.Tensor,
+    beta_clean: torch.Tensor,
+    alpha_adv: torch.Tensor,
+    beta_adv: torch.Tensor,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Eq. 21 per sample: ``sqrt(0.5 KL(pi(clean) || pi(attacked)) + eps) - sqrt(eps)``.
+
+    ``d sqrt(x) / dx`` is infinite at 0, and KL is 0 wherever the attack changed nothing, so
+    ``eps`` keeps the gradient finite; subtracting ``sqrt(eps)`` keeps the value exactly 0 for
+    identical inputs (the bias is a constant, so gradients are unchanged). KL is clamped at 0
+    against tiny negative round-off.
+    """
+    kl = beta_kl(alpha_clean, beta_clean, alpha_adv, beta_adv).clamp_min(0.0)
+    return torch.sqrt(0.5 * kl + eps) - math.sqrt(eps)
+
+
+def perturbation_constraint(
+    adv_images: torch.Tensor, clean_images: torch.Tensor, mu: float, scale: str = "rms"
+) -> torch.Tensor:
+    """C1 of eq. 26 per sample: ``mu - L2(s_A - s)`` on images in [0, 1] -> ``(B,)``.
+
+    ``scale = "rms"`` (default) divides the L2 norm by ``sqrt(D)`` (D = 3 * 80 * 160 values),
+    i.e. the root-mean-square pixel change, so ``mu`` does not depend on the resolution;
+    ``"l2"`` is the plain Euclidean norm over the flattened image.
+    """
+    diff = (adv_images - clean_images).flatten(1)
+    norm = torch.linalg.vector_norm(diff, ord=2, dim=1)
+    if scale == "rms":
+        norm = norm / math.sqrt(diff.shape[1])
+    elif scale != "l2":
+        raise ValueError(f"perturbation_constraint: scale must be 'rms' or 'l2', got {scale!r}")
+    return mu - norm
+
+
+def state_gradient(
+    h: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph: bool = True
+) -> tuple[torch.Tensor, ...]:
+    """``grad_s h`` per sample for a batch ``h (B,)`` w.r.t. each input ``(B, ...)``.
+
+    Summing ``h`` over the batch gives per-sample gradients as long as sample b's ``h`` depends
+    only on sample b's inputs (the caller detaches neighbour features for this). With
+    ``create_graph`` the gradient stays differentiable w.r.t. the network parameters, so the
+    CBF constraint can be optimised (double backward).
+    """
+    grads = torch.autograd.grad(h.sum(), inputs, create_graph=create_graph, allow_unused=True)
+    return tuple(
+        torch.zeros_like(x) if g is None else g for g, x in zip(grads, inputs, strict=True)
+    )
+
+
+def cbf_constraint(
+    h: torch.Tensor,
+    grads: tuple[torch.Tensor, ...],
+    states_t: tuple[torch.Tensor, ...],
+    states_next: tuple[torch.Tensor, ...],
+    dt_s: float,
+    omega: float,
+    eps_safe: float,
+) -> torch.Tensor:
+    """C2 of eq. 24-25 per sample: ``grad_s h . (s_{t+dt} - s_t) / dt + omega (h - eps)``.
+
+    ``h (B,)`` is the safety network on the clean state ``s_t``; ``grads`` its gradient w.r.t.
+    each part of the state (image, numeric, ...), ``states_t`` / ``states_next`` the same parts
+    at ``t`` and ``t + dt`` for the same vehicle. The dot product sums over all parts. The
+    constraint is satisfied when >= 0: h non-decreasing along the motion, or above eps_safe.
+    """
+    dot = torch.zeros_like(h)
+    for g, s0, s1 in zip(grads, states_t, states_next, strict=True):
+        dot = dot + (g * (s1 - s0)).flatten(1).sum(dim=1) / dt_s
+    return dot + omega * (h - eps_safe)
+
+
+def lagrangian_policy_loss(
+    policy_loss: torch.Tensor,
+    regulariser: torch.Tensor,
+    c1: torch.Tensor,
+    c2: torch.Tensor,
+    alpha: float,
+    beta: float,
+) -> torch.Tensor:
+    """Eq. 34 in minimisation form: ``-L_clip_f + L_reg - alpha C1 - beta C2`` (alpha, beta fixed).
+
+    ``policy_loss`` is already ``-L_clip_f`` (see :func:`ppo_clip_loss`); ``regulariser``, ``c1``,
+    ``c2`` are batch means. Derivation in docs/training.md: the problem is
+    ``min -L_clip_f + L_reg  s.t.  C1 >= 0, C2 >= 0``, whose Lagrangian with ``alpha, beta >= 0``
+    is this expression; it penalises ``C < 0`` (violation) in proportion to the multiplier.
+    """
+    return policy_loss + regulariser - alpha * c1 - beta * c2
+
+
+def dual_ascent(multiplier: float, constraint: float, lr: float) -> float:
+    """Eq. 35, one projected step: ``max(0, m - lr * C)`` (gradient of the Lagrangian is ``-C``).
+
+    A violated constraint (``C < 0``) raises the multiplier, a satisfied one lowers it, and the
+    projection keeps it ``>= 0`` (the paper's ``alpha, beta >= 0``).
+    """
+    return max(0.0, multiplier - lr * constraint)
