@@ -185,7 +185,11 @@ def _read_payload(path: Path, map_location: str | torch.device) -> dict[str, Any
 
 def _config_diff(got: ModelConfig, want: ModelConfig) -> list[str]:
     got_d, want_d = got.to_dict(), want.to_dict()
-    return [f"{k}: file {got_d[k]!r} != expected {want_d[k]!r}" for k in got_d if got_d[k] != want_d[k]]
+    return [
+        f"{k}: file {got_d[k]!r} != expected {want_d[k]!r}"
+        for k in got_d
+        if got_d[k] != want_d[k]
+    ]
 
 
 def load_checkpoint(

@@ -1,4 +1,4 @@
-"""The universal policy model of R-CCMARL: one module used by the agent, the attacker and the trainer.
+"""The universal policy model of R-CCMARL, one module for the agent, the attacker and the trainer.
 
 Paper (Figure 3 and the text after Algorithm 1): every agent runs the same network. A CNN
 encoder turns the 160x80 RGB camera image into visual features, which are concatenated with
@@ -348,19 +348,20 @@ class UniversalPolicy(nn.Module):
 
         def head(out_dim: int) -> nn.Sequential:
             return nn.Sequential(
-                nn.Linear(2 * feat, cfg.head_hidden), nn.Tanh(), nn.Linear(cfg.head_hidden, out_dim)
+                nn.Linear(2 * feat, cfg.head_hidden),
+                nn.Tanh(),
+                nn.Linear(cfg.head_hidden, out_dim),
             )
 
         self.actor = head(4)
         self.critic = head(1)
         self.safety_net = head(1)
 
-        self.register_buffer(
-            "numeric_offset", torch.tensor(cfg.numeric_offset, dtype=torch.float32), persistent=False
-        )
-        self.register_buffer(
-            "numeric_scale", torch.tensor(cfg.numeric_scale, dtype=torch.float32), persistent=False
-        )
+        # Not persistent: the constants come from the config, which the checkpoint stores.
+        offset = torch.tensor(cfg.numeric_offset, dtype=torch.float32)
+        scale = torch.tensor(cfg.numeric_scale, dtype=torch.float32)
+        self.register_buffer("numeric_offset", offset, persistent=False)
+        self.register_buffer("numeric_scale", scale, persistent=False)
         self._init_weights()
 
     def _init_weights(self) -> None:

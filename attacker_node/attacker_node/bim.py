@@ -158,7 +158,9 @@ class AttackConfig:
             and math.isfinite(self.step_size)
             and self.step_size > 0
         ):
-            raise AttackError(f"AttackConfig.step_size must be > 0 or None, got {self.step_size!r}")
+            raise AttackError(
+                f"AttackConfig.step_size must be > 0 or None, got {self.step_size!r}"
+            )
         if self.random_start is not None and not (
             isinstance(self.random_start, (int, float))
             and math.isfinite(self.random_start)
