@@ -1,0 +1,25 @@
+# The two commands a new user needs (see README.md):
+#   make demo   install if needed, then run one full multi-node episode with the default policy
+#   make test   install if needed, then run the whole test suite
+SHELL := /bin/bash
+
+.PHONY: install demo test test-fast bench clean
+
+install:
+	bash ros_ws/setup.sh
+
+demo: install
+	source ros_ws/env.sh && bash scripts/demo.sh
+
+test: install
+	source ros_ws/env.sh && python -m pytest $(PYTEST_ARGS)
+
+# everything except the slow end-to-end and training runs, for quick iterations
+test-fast: install
+	source ros_ws/env.sh && python -m pytest -m "not slow" $(PYTEST_ARGS)
+
+bench: install
+	source ros_ws/env.sh && for b in benchmarks/bench_*.py; do echo "== $$b"; python "$$b" || exit 1; done
+
+clean:
+	rm -rf ros_ws/build ros_ws/install ros_ws/log

@@ -1,0 +1,414 @@
+"""System-test harness: start rccmarl nodes as a user would and always clean up after them.
+
+The ``ros_system`` fixture gives each test
+
+* its own ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (nothing leaves
+  loopback, and concurrent tests never see each other's nodes);
+* :meth:`RosSystem.start`, which runs ``ros2 run PKG EXE --ros-args ...`` as a subprocess in a
+  process group of its own, its stdout and stderr captured in a log file per node;
+* a probe node living in the test process (own rclpy context on the test's domain) to wait for
+  topics, collect messages and publish;
+* at teardown, every process it started is stopped (SIGINT, then SIGTERM, then SIGKILL for the
+  whole process group), also when the test failed. A node that crashed (exited by itself with a
+  non-zero status) or would not stop on SIGINT fails the test, and every node's log is attached
+  to the test report.
+
+Tests run inside an environment made by ``source ros_ws/env.sh`` (``make test`` does that).
+"""
+
+from __future__ import annotations
+
+import itertools
+import os
+import re
+import shutil
+import signal
+import subprocess
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+# The network rule: this process (the probe) and every child stays on loopback.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+
+_domain_counter = itertools.count()
+
+
+def _next_domain_id() -> int:
+    """A domain per test: spread by pid so concurrent pytest runs rarely share one."""
+    return 1 + (os.getpid() * 7 + next(_domain_counter)) % 100
+
+
+def format_param(value: Any) -> str:
+    """Format a Python value as a ``-p name:=value`` argument the way rcl parses YAML."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(format_param(v) for v in value) + "]"
+    if isinstance(value, str):
+        # quote strings that YAML would otherwise read as numbers/bools/empty
+        if value == "" or re.fullmatch(r"[-+]?[0-9.eE]+|true|false|null|~", value):
+            return f"'{value}'"
+        return value
+    return repr(value)
+
+
+class HarnessError(AssertionError):
+    """A harness expectation (topic, message, log line, process state) was not met."""
+
+
+@dataclass
+class NodeProcess:
+    """One process started by the harness."""
+
+    name: str
+    cmd: list[str]
+    proc: subprocess.Popen[bytes]
+    log_path: Path
+    stop_requested: bool = False
+    stopped_cleanly: bool | None = None
+
+    @property
+    def pid(self) -> int:
+        """Process id (the node itself: the ros2 stand-in execs it)."""
+        return self.proc.pid
+
+    @property
+    def returncode(self) -> int | None:
+        """Exit status, or None while running."""
+        return self.proc.poll()
+
+    def is_running(self) -> bool:
+        """True while the process has not exited."""
+        return self.proc.poll() is None
+
+    def log(self) -> str:
+        """Everything the process wrote so far (stdout and stderr)."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+    def wait_for_log(self, pattern: str, timeout_s: float = 20.0) -> re.Match[str]:
+        """Wait until the log matches ``pattern`` (regex); fail with the log if it does not."""
+        deadline = time.monotonic() + timeout_s
+        regex = re.compile(pattern, re.MULTILINE)
+        while True:
+            match = regex.search(self.log())
+            if match:
+                return match
+            if not self.is_running():
+                raise HarnessError(
+                    f"{self.name} exited with {self.returncode} before logging {pattern!r}:\n"
+                    + self.log()[-4000:]
+                )
+            if time.monotonic() > deadline:
+                raise HarnessError(
+                    f"{self.name} did not log {pattern!r} within {timeout_s:.0f} s:\n"
+                    + self.log()[-4000:]
+                )
+            time.sleep(0.05)
+
+    def wait_exit(self, timeout_s: float = 30.0) -> int:
+        """Wait for the process to exit by itself; return its status."""
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired as exc:
+            raise HarnessError(
+                f"{self.name} still running after {timeout_s:.0f} s:\n" + self.log()[-4000:]
+            ) from exc
+
+
+@dataclass
+class Collector:
+    """Messages received by the probe on one topic."""
+
+    topic: str
+    messages: list[Any] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def _cb(self, msg: Any) -> None:
+        with self.lock:
+            self.messages.append(msg)
+
+    def snapshot(self) -> list[Any]:
+        """A copy of the messages received so far."""
+        with self.lock:
+            return list(self.messages)
+
+    def wait_for(
+        self, count: int = 1, timeout_s: float = 20.0, where: Callable[[Any], bool] | None = None
+    ) -> list[Any]:
+        """Wait until ``count`` messages (matching ``where``) arrived; return them."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            msgs = [m for m in self.snapshot() if where is None or where(m)]
+            if len(msgs) >= count:
+                return msgs
+            if time.monotonic() > deadline:
+                raise HarnessError(
+                    f"got {len(msgs)} of {count} messages on {self.topic} in {timeout_s:.0f} s"
+                )
+            time.sleep(0.02)
+
+
+class Probe:
+    """An rclpy node in the test process, on the test's domain, spun in a thread."""
+
+    def __init__(self, domain_id: int) -> None:
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+
+        self._rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id)
+        self.node = rclpy.create_node("harness_probe", context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        while self.context.ok():
+            try:
+                self.executor.spin_once(timeout_sec=0.05)
+            except Exception:  # context shut down under us at teardown
+                if self.context.ok():
+                    raise
+                return
+
+    def close(self) -> None:
+        """Destroy the node and shut the context down."""
+        try:
+            self.executor.shutdown(timeout_sec=1.0)
+            self.node.destroy_node()
+        finally:
+            if self.context.ok():
+                self._rclpy.shutdown(context=self.context)
+        self._thread.join(timeout=2.0)
+
+
+class RosSystem:
+    """The per-test system: processes started with ``ros2 run`` plus a probe node."""
+
+    def __init__(self, workdir: Path, domain_id: int) -> None:
+        if shutil.which("ros2") is None:
+            raise HarnessError(
+                "no `ros2` command on PATH: run the tests in a shell that did "
+                "`source ros_ws/env.sh` (`make test` does)"
+            )
+        self.workdir = workdir
+        self.domain_id = domain_id
+        self.env = dict(os.environ)
+        self.env.update(
+            ROS_DOMAIN_ID=str(domain_id),
+            ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+            PYTHONUNBUFFERED="1",
+            RCUTILS_COLORIZED_OUTPUT="0",
+            RCUTILS_LOGGING_BUFFERED_STREAM="0",
+            RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}]: {message}",
+        )
+        self.processes: list[NodeProcess] = []
+        self._probe: Probe | None = None
+        self._names = itertools.count()
+
+    # --- processes -----------------------------------------------------------------------
+    def start(
+        self,
+        package: str,
+        executable: str,
+        *,
+        name: str | None = None,
+        params: Mapping[str, Any] | None = None,
+        remaps: Mapping[str, str] | None = None,
+        namespace: str | None = None,
+        args: Sequence[str] = (),
+        env: Mapping[str, str] | None = None,
+    ) -> NodeProcess:
+        """Start ``ros2 run package executable [args] --ros-args -p ... -r ...``."""
+        cmd = ["ros2", "run", package, executable, *args]
+        ros_args: list[str] = []
+        for key, value in (params or {}).items():
+            ros_args += ["-p", f"{key}:={format_param(value)}"]
+        for src, dst in (remaps or {}).items():
+            ros_args += ["-r", f"{src}:={dst}"]
+        if namespace:
+            ros_args += ["-r", f"__ns:={namespace}"]
+        if ros_args:
+            cmd += ["--ros-args", *ros_args]
+        return self.start_command(cmd, name=name or f"{package}_{executable}", env=env)
+
+    def start_command(
+        self, cmd: Sequence[str], *, name: str, env: Mapping[str, str] | None = None
+    ) -> NodeProcess:
+        """Start any command under the harness (same environment, log capture, cleanup)."""
+        log_path = self.workdir / f"{next(self._names):02d}_{name}.log"
+        full_env = dict(self.env)
+        full_env.update(env or {})
+        log_file = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed below
+        try:
+            proc = subprocess.Popen(
+                list(cmd),
+                stdout=log_file,
+                stderr=subprocess.STDOUT,
+                stdin=subprocess.DEVNULL,
+                env=full_env,
+                cwd=self.workdir,
+                start_new_session=True,  # own process group: we can signal all of it
+            )
+        finally:
+            log_file.close()
+        node = NodeProcess(name=name, cmd=list(cmd), proc=proc, log_path=log_path)
+        self.processes.append(node)
+        return node
+
+    def stop(self, node: NodeProcess, timeout_s: float = 10.0) -> int:
+        """Stop a process as a user would (Ctrl-C), escalating if it does not exit."""
+        node.stop_requested = True
+        if node.is_running():
+            self._signal_group(node, signal.SIGINT)
+            try:
+                node.proc.wait(timeout=timeout_s)
+                node.stopped_cleanly = True
+            except subprocess.TimeoutExpired:
+                node.stopped_cleanly = False
+                self._signal_group(node, signal.SIGTERM)
+                try:
+                    node.proc.wait(timeout=3.0)
+                except subprocess.TimeoutExpired:
+                    self._signal_group(node, signal.SIGKILL)
+                    node.proc.wait(timeout=5.0)
+        else:
+            node.stopped_cleanly = True
+        # children of the node (if any) go with the group
+        self._signal_group(node, signal.SIGKILL)
+        return int(node.proc.returncode)
+
+    def kill(self, node: NodeProcess) -> None:
+        """SIGKILL a process group now (a crash as far as its peers can tell)."""
+        node.stop_requested = True
+        node.stopped_cleanly = True
+        self._signal_group(node, signal.SIGKILL)
+        node.proc.wait(timeout=5.0)
+
+    @staticmethod
+    def _signal_group(node: NodeProcess, sig: int) -> None:
+        try:
+            os.killpg(node.proc.pid, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+
+    def problems(self) -> list[str]:
+        """Crashed processes and processes that would not stop."""
+        out = []
+        for node in self.processes:
+            if node.stopped_cleanly is False:
+                out.append(f"{node.name} did not stop on SIGINT within the timeout")
+            rc = node.returncode
+            if not node.stop_requested and rc not in (None, 0):
+                out.append(f"{node.name} crashed (exit status {rc})")
+        return out
+
+    def shutdown(self) -> list[str]:
+        """Stop everything still running; return the problems found."""
+        for node in self.processes:
+            if node.is_running() or node.stopped_cleanly is None:
+                if node.is_running():
+                    self.stop(node)
+                else:
+                    self._signal_group(node, signal.SIGKILL)
+        if self._probe is not None:
+            self._probe.close()
+            self._probe = None
+        return self.problems()
+
+    # --- the probe -----------------------------------------------------------------------
+    @property
+    def probe(self) -> Probe:
+        """The in-process probe node (created on first use)."""
+        if self._probe is None:
+            self._probe = Probe(self.domain_id)
+        return self._probe
+
+    def wait_for_topic(
+        self, topic: str, timeout_s: float = 30.0, publishers: int = 1
+    ) -> None:
+        """Wait until ``topic`` has at least ``publishers`` publishers in the graph."""
+        node = self.probe.node
+        deadline = time.monotonic() + timeout_s
+        while node.count_publishers(topic) < publishers:
+            if time.monotonic() > deadline:
+                running = ", ".join(f"{p.name}(rc={p.returncode})" for p in self.processes)
+                raise HarnessError(
+                    f"{topic} has {node.count_publishers(topic)} of {publishers} publishers "
+                    f"after {timeout_s:.0f} s; processes: {running}"
+                )
+            time.sleep(0.05)
+
+    def wait_for_subscribers(
+        self, topic: str, timeout_s: float = 30.0, subscribers: int = 1
+    ) -> None:
+        """Wait until ``topic`` has at least ``subscribers`` subscriptions in the graph."""
+        node = self.probe.node
+        deadline = time.monotonic() + timeout_s
+        while node.count_subscribers(topic) < subscribers:
+            if time.monotonic() > deadline:
+                raise HarnessError(
+                    f"{topic} has {node.count_subscribers(topic)} of {subscribers} "
+                    f"subscribers after {timeout_s:.0f} s"
+                )
+            time.sleep(0.05)
+
+    def collect(self, topic: str, msg_type: Any, depth: int = 1000) -> Collector:
+        """Subscribe the probe to ``topic`` (reliable, deep history) and collect messages."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        collector = Collector(topic)
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        self.probe.node.create_subscription(msg_type, topic, collector._cb, qos)
+        return collector
+
+    def publisher(self, topic: str, msg_type: Any, depth: int = 100, wait_for: int = 0,
+                  timeout_s: float = 30.0) -> Any:
+        """A reliable probe publisher; optionally wait until ``wait_for`` subscribers match."""
+        from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+        pub = self.probe.node.create_publisher(msg_type, topic, qos)
+        deadline = time.monotonic() + timeout_s
+        while pub.get_subscription_count() < wait_for:
+            if time.monotonic() > deadline:
+                raise HarnessError(f"no subscriber matched {topic} within {timeout_s:.0f} s")
+            time.sleep(0.05)
+        return pub
+
+
+@pytest.hookimpl(wrapper=True, tryfirst=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Any:
+    """Remember each phase's report on the item, so the fixture knows if the test failed."""
+    report = yield
+    setattr(item, f"rep_{report.when}", report)
+    return report
+
+
+@pytest.fixture
+def ros_system(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[RosSystem]:
+    """A fresh :class:`RosSystem` for one test; everything it started is stopped after it."""
+    system = RosSystem(tmp_path, _next_domain_id())
+    try:
+        yield system
+    finally:
+        problems = system.shutdown()
+        for node in system.processes:
+            request.node.add_report_section(
+                "teardown", f"log of {node.name}", f"$ {' '.join(node.cmd)}\n{node.log()}"
+            )
+        failed = getattr(request.node, "rep_call", None)
+        if problems and not (failed is not None and failed.failed):
+            pytest.fail("; ".join(problems), pytrace=False)
