@@ -275,7 +275,12 @@ class BagWriter:
         self.store = typestore() if store is None else store
         self._chunk_size_bytes = int(chunk_size_bytes)
         self._fsync = bool(fsync)
-        self._writer = _Rosbag2Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+        try:
+            self._writer = _Rosbag2Writer(self.path, version=9,
+                                          storage_plugin=StoragePlugin.MCAP)
+        except WriterError as exc:
+            raise BagError(f"cannot create bag {self.path}: {exc} (choose a new output path)"
+                           ) from None
         for key, value in (custom_data or {}).items():
             self._writer.set_custom_data(key, value)
         self._connections: dict[str, Any] = {}
