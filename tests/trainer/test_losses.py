@@ -161,7 +161,7 @@ def test_cbf_constraint_sign_hand_case() -> None:
     )
     # dot = grad . ds / dt = +-2; omega (h - eps) = 0.5 * (0 - 0.1) = -0.05
     torch.testing.assert_close(c2.detach(), torch.tensor([2.0 - 0.05, -2.0 - 0.05]))
-    assert float(c2[0]) >= 0.0 > float(c2[1])
+    assert float(c2[0].detach()) >= 0.0 > float(c2[1].detach())
 
 
 def test_dual_ascent_projected_and_directional() -> None:

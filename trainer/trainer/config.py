@@ -1,0 +1,197 @@
+"""The one training configuration: Table 1 hyper-parameters plus our documented choices.
+
+Table 1 of the paper fixes gamma, the learning-rate range, the Lagrange learning rate, the
+initial multipliers, the memory size, the clip ratio and the two constraint thresholds; every
+other field is our choice and says so. All methods share every field (only ``method`` selects
+the loss terms), so comparisons differ in the method alone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field, fields
+from typing import Any
+
+from agent_node.model import ModelConfig
+
+from trainer.errors import ConfigError
+
+__all__ = ["METHODS", "TrainConfig"]
+
+#: Training methods (``--method``). "bc" (behaviour cloning) is in trainer.pretrain.
+METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
+CREDIT_SIGNS: tuple[str, ...] = ("as_printed", "penalise")
+C1_SCALES: tuple[str, ...] = ("rms", "l2")
+ATTACK_VARIANTS: tuple[str, ...] = ("paper", "projected")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyper-parameters of one training run (validated on construction).
+
+    Table 1 (paper): ``gamma`` 0.99; RL learning rate 1e-4 .. 1e-6 (here: linear decay from
+    ``lr_start`` to ``lr_end`` over ``iterations``); Lagrange learning rate ``lagrange_lr``
+    1e-2 (Table 1 gives 1e-2 .. 1e-4; kept constant); ``alpha_init`` = ``beta_init`` = 0.01;
+    memory size ``memory_size`` 5000 (samples per iteration, a sample = one alive agent-tick);
+    clip ratio ``clip_coef`` 0.2; constraint thresholds ``mu`` 0.001 and ``eps_safe`` 0.1.
+
+    Our choices: ``gae_lambda`` 0.95, ``update_epochs`` 4, ``num_minibatches`` 4, ``ent_coef``
+    0.001, ``vf_coef`` 0.5, ``safety_coef`` 0.5, ``max_grad_norm`` 0.5, ``omega`` 1.0 (CBF
+    class-K gain, 1/s), ``reg_coef`` 1.0 (the paper's weight of L_reg), ERNIE budget and steps.
+    """
+
+    method: str = "rccmarl"
+    seed: int = 0
+    scenario: str = "S1"
+    # -- schedule ---------------------------------------------------------------------------
+    iterations: int = 100  # total PPO iterations of the run (resume continues up to this)
+    episodes_per_iter: int = 4  # episodes collected per iteration (fewer if memory is full)
+    memory_size: int = 5000  # Table 1: cap on samples (alive agent-ticks) per iteration
+    max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
+    # -- PPO --------------------------------------------------------------------------------
+    gamma: float = 0.99  # Table 1
+    gae_lambda: float = 0.95
+    lr_start: float = 1e-4  # Table 1 upper end
+    lr_end: float = 1e-6  # Table 1 lower end, reached linearly at the last iteration
+    anneal_lr: bool = True
+    clip_coef: float = 0.2  # Table 1
+    update_epochs: int = 4
+    num_minibatches: int = 4  # minibatches are whole ticks (all agents of a tick together)
+    norm_adv: bool = True
+    clip_vloss: bool = False  # off: returns reach -100 (collisions); 0.2 would stall V
+    ent_coef: float = 0.001
+    vf_coef: float = 0.5
+    safety_coef: float = 0.5  # weight of the eq. 13 MSE (risk_only, rccmarl)
+    max_grad_norm: float = 0.5
+    adam_eps: float = 1e-5
+    target_kl: float | None = None  # stop the epochs early above this approx-KL
+    # -- risk (eq. 12-15) -------------------------------------------------------------------
+    credit_sign: str = "as_printed"  # "as_printed": A + Credit (eq. 14); "penalise": A - Credit
+    credit_coef: float = 1.0
+    # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
+    reg_coef: float = 1.0
+    reg_eps: float = 1e-6  # inside the sqrt of eq. 21, for a finite gradient at KL = 0
+    mu: float = 0.001  # Table 1: perturbation bound of C1
+    c1_scale: str = "rms"  # C1's L2 norm: "rms" (L2 / sqrt(pixels)) or plain "l2"
+    eps_safe: float = 0.1  # Table 1: safe-set threshold of C2
+    omega: float = 1.0  # CBF gain (1/s)
+    dt_s: float = 0.1  # tick length for the state derivative (10 Hz)
+    lagrange_lr: float = 1e-2  # Table 1
+    alpha_init: float = 0.01  # Table 1
+    beta_init: float = 0.01  # Table 1
+    # -- adversarial states for rccmarl (Algorithm 1 line 7, attacker_node.bim) -------------
+    attack_eps: float = 0.1  # paper: eps 0.1, 20 iterations
+    attack_iterations: int = 20
+    attack_variant: str = "paper"
+    adv_every_k_ticks: int = 1  # generate adversarial states every k ticks (1 = all)
+    # -- ERNIE (adversarial regularisation of the policy's smoothness) -----------------------
+    ernie_eps: float = 0.1  # L-inf budget on images in [0, 1] (same as the attack budget)
+    ernie_steps: int = 3  # projected gradient steps to find the worst perturbation
+    ernie_step_size: float | None = None  # None: 2.5 * eps / steps (PGD rule)
+    ernie_coef: float = 1.0  # lambda of the regulariser
+    # -- collection / runtime ---------------------------------------------------------------
+    deterministic_actions: bool = False  # collect with the Beta mean instead of a sample
+    num_threads: int = 2  # torch.set_num_threads
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` naming the first invalid field and what is allowed."""
+        if self.method not in METHODS:
+            raise ConfigError(
+                f"TrainConfig.method {self.method!r} is unknown; valid methods: {list(METHODS)} "
+                "(behaviour cloning is `python -m trainer.pretrain`)"
+            )
+        _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
+        _choice("c1_scale", self.c1_scale, C1_SCALES)
+        _choice("attack_variant", self.attack_variant, ATTACK_VARIANTS)
+        for name in (
+            "iterations", "episodes_per_iter", "memory_size", "update_epochs",
+            "num_minibatches", "adv_every_k_ticks", "num_threads",
+        ):
+            _positive_int(name, getattr(self, name))
+        for name in ("attack_iterations", "ernie_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 0:
+                raise ConfigError(f"TrainConfig.{name} must be an int >= 0, got {value!r}")
+        if self.max_ticks is not None:
+            _positive_int("max_ticks", self.max_ticks)
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ConfigError(f"TrainConfig.seed must be an int >= 0, got {self.seed!r}")
+        for name in ("gamma", "gae_lambda"):
+            value = getattr(self, name)
+            if not (_finite(value) and 0.0 <= value <= 1.0):
+                raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got {value!r}")
+        for name in ("lr_start", "lr_end", "clip_coef", "max_grad_norm", "adam_eps", "dt_s"):
+            value = getattr(self, name)
+            if not (_finite(value) and value > 0.0):
+                raise ConfigError(f"TrainConfig.{name} must be > 0, got {value!r}")
+        if self.lr_end > self.lr_start:
+            raise ConfigError(
+                f"TrainConfig.lr_end ({self.lr_end}) must be <= lr_start ({self.lr_start})"
+            )
+        for name in (
+            "ent_coef", "vf_coef", "safety_coef", "credit_coef", "reg_coef", "reg_eps", "mu",
+            "omega", "lagrange_lr", "alpha_init", "beta_init", "attack_eps", "ernie_eps",
+            "ernie_coef",
+        ):
+            value = getattr(self, name)
+            if not (_finite(value) and value >= 0.0):
+                raise ConfigError(f"TrainConfig.{name} must be >= 0, got {value!r}")
+        if not _finite(self.eps_safe):
+            raise ConfigError(f"TrainConfig.eps_safe must be finite, got {self.eps_safe!r}")
+        for name in ("target_kl", "ernie_step_size"):
+            value = getattr(self, name)
+            if value is not None and not (_finite(value) and value > 0.0):
+                raise ConfigError(f"TrainConfig.{name} must be None or > 0, got {value!r}")
+        if not isinstance(self.model, ModelConfig):
+            raise ConfigError(
+                f"TrainConfig.model must be an agent_node.model.ModelConfig, "
+                f"got {type(self.model).__name__}"
+            )
+
+    @property
+    def credit_sign_value(self) -> float:
+        """+1 for the printed eq. 14, -1 to penalise the agent's risk contribution."""
+        return 1.0 if self.credit_sign == "as_printed" else -1.0
+
+    def learning_rate(self, iteration: int) -> float:
+        """Learning rate of (0-based) ``iteration``: linear from lr_start to lr_end."""
+        if not self.anneal_lr or self.iterations <= 1:
+            return self.lr_start
+        frac = min(max(iteration / (self.iterations - 1), 0.0), 1.0)
+        return self.lr_start + frac * (self.lr_end - self.lr_start)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (for checkpoints, TensorBoard hparams and logs)."""
+        out = asdict(self)
+        out["model"] = self.model.to_dict()
+        return out
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """Inverse of :meth:`to_dict`; unknown fields raise :class:`ConfigError`."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ConfigError(f"TrainConfig dict has unknown fields {unknown}")
+        kwargs = dict(data)
+        if "model" in kwargs and isinstance(kwargs["model"], dict):
+            kwargs["model"] = ModelConfig.from_dict(kwargs["model"])
+        return cls(**kwargs)
+
+
+def _finite(value: object) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _positive_int(name: str, value: object) -> None:
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ConfigError(f"TrainConfig.{name} must be a positive int, got {value!r}")
+
+
+def _choice(name: str, value: object, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f"TrainConfig.{name} must be one of {list(allowed)}, got {value!r}")
