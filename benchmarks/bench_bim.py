@@ -46,7 +46,7 @@ def main() -> int:
     parser.add_argument("--variant", default="paper", choices=("paper", "projected"))
     parser.add_argument("--loss", default="intent")
     parser.add_argument(
-        "--channels-last", action="store_true", help="NHWC weights and images (conv layout)"
+        "--channels-last", action="store_true", help="NHWC images (weights always are)"
     )
     args = parser.parse_args()
 
@@ -56,7 +56,6 @@ def main() -> int:
     loaded = load_checkpoint(args.checkpoint or default_checkpoint_path(), map_location=device)
     model = loaded.model
     layout = torch.channels_last if args.channels_last else torch.contiguous_format
-    model.to(memory_format=layout)
     params = sum(p.numel() for p in model.parameters())
     print(
         f"device={device} torch={torch.__version__} threads={torch.get_num_threads()} "

@@ -173,7 +173,9 @@ class ModelConfig:
                 f"ModelConfig dict does not match this code: unknown fields {unknown}, "
                 f"missing fields {missing}"
             )
-        kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        kwargs: dict[str, Any] = {
+            k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+        }
         return cls(**kwargs)
 
 
@@ -312,6 +314,10 @@ class TokenSelfAttention(nn.Module):
 class UniversalPolicy(nn.Module):
     """The one shared policy: encoder, neighbour FC layers, attention modules 1-2, 3 heads."""
 
+    # Buffers registered in __init__ (declared for type checkers).
+    numeric_offset: torch.Tensor
+    numeric_scale: torch.Tensor
+
     def __init__(self, config: ModelConfig | None = None) -> None:
         super().__init__()
         self.config = cfg = config if config is not None else ModelConfig()
@@ -363,13 +369,17 @@ class UniversalPolicy(nn.Module):
         self.register_buffer("numeric_offset", offset, persistent=False)
         self.register_buffer("numeric_scale", scale, persistent=False)
         self._init_weights()
+        # NHWC conv weights: ~15-30% faster convolutions on CPU (measured, docs/model.md) for
+        # NCHW and NHWC inputs alike. Values, state_dict keys and checkpoint ids are unchanged.
+        self.conv.to(memory_format=torch.channels_last)  # type: ignore[call-overload]
 
     def _init_weights(self) -> None:
         """Orthogonal init as in CleanRL's PPO; small actor output -> near-uniform start."""
         for module in self.modules():
             if isinstance(module, (nn.Linear, nn.Conv2d)):
                 nn.init.orthogonal_(module.weight, gain=math.sqrt(2.0))
-                nn.init.zeros_(module.bias)
+                if module.bias is not None:
+                    nn.init.zeros_(module.bias)
         actor_out = self.actor[-1]
         critic_out = self.critic[-1]
         safety_out = self.safety_net[-1]
