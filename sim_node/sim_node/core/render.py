@@ -1,0 +1,261 @@
+"""Camera renderer: numpy + OpenCV, deterministic, about a millisecond per 160x80 frame.
+
+Why not pybullet's getCameraImage: with ER_TINY_RENDERER it costs several milliseconds per
+frame for this scene (measured in benchmarks/bench_sim.py), three cameras a tick would dominate
+the step. Instead:
+
+- the ground (asphalt, lane markings, stop lines, kerb tops, grass) is drawn once per episode
+  into a top-down texture, and warped into each camera view with the ground-plane homography
+  ``H = K [r1 r2 t]`` (cv2.warpPerspective); rows above the horizon are sky;
+- vehicles, kerbs and buildings are boxes: their corners are projected, faces facing away are
+  culled, faces crossing the near plane are clipped, and visible faces are filled with
+  cv2.fillPoly in painter's order (farthest box first), shaded by face orientation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from sim_node.core.config import SimConfig
+from sim_node.core.layout import KERB_COLOR, KERB_WIDTH_M, Layout
+
+SKY = (135, 180, 230)
+GRASS = (70, 120, 60)
+ASPHALT = (75, 75, 78)
+SHOULDER = (95, 95, 95)
+WHITE = (235, 235, 235)
+YELLOW = (230, 200, 40)
+
+# Corner order: (+-x, +-y, +-z) half extents; faces as corner indices with outward normals.
+_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
+                  dtype=np.float64)
+_FACES = np.array([[4, 5, 7, 6], [0, 2, 3, 1], [2, 6, 7, 3], [0, 1, 5, 4], [1, 3, 7, 5]])
+_FACE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], float)
+_FACE_SHADE = np.array([0.85, 0.7, 0.95, 0.6, 1.0])
+_NEAR_M = 0.15
+_SUBPIX = 4  # fillPoly fixed-point bits: sub-pixel accurate edges
+
+
+@dataclass
+class BoxSet:
+    """Boxes as arrays: centres (M,3), yaws (M,), half extents (M,3), colours (M,3) uint8."""
+
+    centers: np.ndarray
+    yaws: np.ndarray
+    half_extents: np.ndarray
+    colors: np.ndarray
+
+    def corners(self) -> np.ndarray:
+        """World corners (M, 8, 3)."""
+        local = self.half_extents[:, None, :] * _SIGNS[None]
+        c, s = np.cos(self.yaws)[:, None], np.sin(self.yaws)[:, None]
+        out = np.empty_like(local)
+        out[..., 0] = c * local[..., 0] - s * local[..., 1] + self.centers[:, None, 0]
+        out[..., 1] = s * local[..., 0] + c * local[..., 1] + self.centers[:, None, 1]
+        out[..., 2] = local[..., 2] + self.centers[:, None, 2]
+        return out
+
+    def normals(self) -> np.ndarray:
+        """World face normals (M, 5, 3), in _FACES order."""
+        c, s = np.cos(self.yaws)[:, None], np.sin(self.yaws)[:, None]
+        n = np.broadcast_to(_FACE_NORMALS, (len(self.yaws), 5, 3)).copy()
+        nx, ny = n[..., 0].copy(), n[..., 1].copy()
+        n[..., 0] = c * nx - s * ny
+        n[..., 1] = s * nx + c * ny
+        return n
+
+
+def _empty_boxes() -> BoxSet:
+    return BoxSet(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
+
+
+class Renderer:
+    """Renders the per-agent camera images of one episode."""
+
+    def __init__(self, cfg: SimConfig) -> None:
+        self._cfg = cfg
+        w, h = cfg.image_width_px, cfg.image_height_px
+        self._w, self._h = w, h
+        self._f = (w / 2) / math.tan(math.radians(cfg.camera_hfov_deg) / 2)
+        self._k = np.array([[self._f, 0, w / 2], [0, self._f, h / 2], [0, 0, 1.0]])
+        pitch = math.radians(cfg.camera_pitch_deg)
+        # A row is sky when its ray does not point below the horizon (flat ground, no roll).
+        rows = (np.arange(h) + 0.5 - h / 2) / self._f
+        self._sky_rows = int(np.sum(np.sin(pitch) * 1.0 + rows * np.cos(pitch) <= 1e-3))
+        self._sky = np.zeros((h, w, 3), np.uint8)
+        self._sky[:] = SKY
+        self._texture = np.zeros((1, 1, 3), np.uint8)
+        self._world_to_tex = np.eye(3)
+        self._static = _empty_boxes()
+        self._static_corners = np.zeros((0, 8, 3))
+        self._static_normals = np.zeros((0, 5, 3))
+
+    # ----------------------------------------------------------------- episode set-up
+    def build(self, layout: Layout) -> None:
+        """Draw the ground texture and store the static boxes of a new episode."""
+        res = self._cfg.ground_resolution_m_per_px
+        xmin, xmax, ymin, ymax = layout.bounds_m()
+        cols, rows = int(math.ceil((xmax - xmin) / res)), int(math.ceil((ymax - ymin) / res))
+        # world (x, y, 1) -> texture pixel (col, row, 1); rows grow towards -y
+        self._world_to_tex = np.array([[1 / res, 0, -xmin / res], [0, -1 / res, ymax / res],
+                                       [0, 0, 1.0]])
+        tex = np.zeros((rows, cols, 3), np.uint8)
+        tex[:] = GRASS
+        self._draw_ground(tex, layout)
+        self._texture = tex
+        boxes = layout.boxes
+        self._static = BoxSet(
+            np.array([b.center for b in boxes], float).reshape(-1, 3),
+            np.array([b.yaw_rad for b in boxes], float),
+            np.array([b.half_extents for b in boxes], float).reshape(-1, 3),
+            np.array([b.color for b in boxes], np.uint8).reshape(-1, 3))
+        self._static_corners = self._static.corners()
+        self._static_normals = self._static.normals()
+
+    def _px(self, pts: np.ndarray) -> np.ndarray:
+        """World points (K, 2) -> fixed-point texture pixels for cv2 drawing."""
+        h = np.column_stack([pts, np.ones(len(pts))]) @ self._world_to_tex.T
+        return np.round(h[:, :2] * (1 << _SUBPIX)).astype(np.int32)
+
+    def _poly(self, tex: np.ndarray, pts: np.ndarray, color: tuple[int, int, int]) -> None:
+        cv2.fillPoly(tex, [self._px(pts)], color, lineType=cv2.LINE_AA, shift=_SUBPIX)
+
+    def _strip(self, tex: np.ndarray, a: np.ndarray, b: np.ndarray, width: float,
+               color: tuple[int, int, int]) -> None:
+        d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+        n = np.array([-d[1], d[0]]) * width / 2
+        self._poly(tex, np.array([a + n, b + n, b - n, a - n]), color)
+
+    def _draw_ground(self, tex: np.ndarray, layout: Layout) -> None:
+        g = layout.geometry
+        lane = g.lane_width_m
+        half = layout.half_road_m
+        length = g.arm_length_m
+        # Junction box: polygon through the corner kerb ends of all arms, ordered by angle.
+        corner_pts = []
+        for name in g.arm_names:
+            u, n, e = layout.arm(name)
+            corner_pts += [u * e + n * half, u * e - n * half]
+        corner = np.array(corner_pts)
+        ang = np.arctan2(corner[:, 1], corner[:, 0])
+        junction = corner[np.argsort(ang)]
+        for name in g.arm_names:
+            u, n, e = layout.arm(name)
+            a0, a1 = u * (e - 0.5), u * (length + 15)
+            self._strip(tex, a0, a1, 2 * half + 2 * KERB_WIDTH_M, KERB_COLOR)
+            self._strip(tex, a0, a1, 2 * half, SHOULDER)
+            self._strip(tex, a0, a1, 2 * lane, ASPHALT)
+        # The junction box is paved over the arm ends (their kerb and shoulder strips).
+        self._poly(tex, junction, ASPHALT)
+        for name in g.arm_names:
+            u, n, e = layout.arm(name)
+            # Edge lines (solid white), centre line (dashed yellow), stop line on incoming lane.
+            for side in (1, -1):
+                self._strip(tex, u * e + side * n * (lane - 0.1),
+                            u * (length + 15) + side * n * (lane - 0.1), 0.15, WHITE)
+            r = e + 1.0
+            while r < length + 15:
+                self._strip(tex, u * r, u * min(r + 3.0, length + 15), 0.15, YELLOW)
+                r += 6.0
+            self._strip(tex, u * (e + 0.2) + n * 0.1, u * (e + 0.2) + n * (lane - 0.1), 0.4,
+                        WHITE)
+
+    # ----------------------------------------------------------------- per frame
+    def render(self, cam_xy: tuple[float, float], cam_yaw_rad: float, vehicles: BoxSet
+               ) -> np.ndarray:
+        """Image (h, w, 3) uint8 RGB of a camera at the given vehicle pose.
+
+        ``vehicles`` are the boxes of all other vehicles in the world (never the camera's own).
+        """
+        cfg = self._cfg
+        cy, sy = math.cos(cam_yaw_rad), math.sin(cam_yaw_rad)
+        pitch = math.radians(cfg.camera_pitch_deg)
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        pos = np.array([cam_xy[0] + cfg.camera_forward_m * cy,
+                        cam_xy[1] + cfg.camera_forward_m * sy, cfg.camera_height_m])
+        fwd = np.array([cy * cp, sy * cp, -sp])
+        right = np.array([sy, -cy, 0.0])
+        down = np.cross(fwd, right)
+        rot = np.stack([right, down, fwd])  # world -> camera (x right, y down, z forward)
+        t = -rot @ pos
+        h_ground = self._k @ np.column_stack([rot[:, 0], rot[:, 1], t])
+        # Destination pixel -> texture pixel, so OpenCV need not invert anything.
+        m = self._world_to_tex @ np.linalg.inv(h_ground)
+        img = cv2.warpPerspective(self._texture, m, (self._w, self._h),
+                                  flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
+        img[: self._sky_rows] = SKY
+        self._draw_boxes(img, pos, rot, t, vehicles)
+        return img
+
+    def _draw_boxes(self, img: np.ndarray, pos: np.ndarray, rot: np.ndarray, t: np.ndarray,
+                    vehicles: BoxSet) -> None:
+        cfg = self._cfg
+        if len(vehicles.yaws):
+            corners = np.concatenate([self._static_corners, vehicles.corners()])
+            normals = np.concatenate([self._static_normals, vehicles.normals()])
+            colors = np.concatenate([self._static.colors, vehicles.colors])
+        else:
+            corners, normals, colors = (self._static_corners, self._static_normals,
+                                        self._static.colors)
+        if not len(corners):
+            return
+        cam = corners @ rot.T + t  # (M, 8, 3) camera coordinates
+        z = cam[..., 2]
+        x_over_z_lim = (self._w / 2) / self._f + 0.05
+        visible = (z.max(axis=1) > _NEAR_M) & (z.min(axis=1) < cfg.camera_view_distance_m)
+        # Frustum side culling: all corners on one side of the horizontal view cone.
+        zp = np.maximum(z, 1e-6)
+        left_out = np.all(cam[..., 0] < -x_over_z_lim * zp, axis=1) & np.all(z > 0, axis=1)
+        right_out = np.all(cam[..., 0] > x_over_z_lim * zp, axis=1) & np.all(z > 0, axis=1)
+        visible &= ~(left_out | right_out)
+        idx = np.nonzero(visible)[0]
+        if not len(idx):
+            return
+        centre_dist = np.linalg.norm(corners[idx].mean(axis=1) - pos, axis=1)
+        order = idx[np.argsort(-centre_dist, kind="stable")]
+        face_centres = corners[order][:, _FACES].mean(axis=2)  # (V, 5, 3)
+        facing = np.einsum("vfk,vfk->vf", normals[order], face_centres - pos) < 0
+        f, cx, cyy = self._f, self._w / 2, self._h / 2
+        scale = float(1 << _SUBPIX)
+        for row, m in enumerate(order):
+            base = colors[m].astype(np.float64)
+            for fi in np.nonzero(facing[row])[0]:
+                poly = cam[m, _FACES[fi]]
+                if poly[:, 2].min() < _NEAR_M:
+                    poly = _clip_near(poly)
+                    if len(poly) < 3:
+                        continue
+                u = cx + f * poly[:, 0] / poly[:, 2]
+                v = cyy + f * poly[:, 1] / poly[:, 2]
+                pts = np.clip(np.column_stack([u, v]) * scale, -1e6, 1e6).astype(np.int32)
+                shade = tuple(int(c) for c in np.clip(base * _FACE_SHADE[fi], 0, 255))
+                cv2.fillPoly(img, [pts], shade, lineType=cv2.LINE_8, shift=_SUBPIX)
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a camera-space polygon against z >= near."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        ina, inb = a[2] >= _NEAR_M, b[2] >= _NEAR_M
+        if ina:
+            out.append(a)
+        if ina != inb:
+            s = (_NEAR_M - a[2]) / (b[2] - a[2])
+            out.append(a + s * (b - a))
+    return np.array(out) if out else np.zeros((0, 3))
+
+
+def vehicle_boxes(xy: np.ndarray, yaw: np.ndarray, length_m: float, width_m: float,
+                  height_m: float, colors: np.ndarray) -> BoxSet:
+    """BoxSet of vehicles with equal dimensions standing on the ground."""
+    n = len(yaw)
+    centers = np.column_stack([xy.reshape(-1, 2), np.full(n, height_m / 2)])
+    half = np.tile([length_m / 2, width_m / 2, height_m / 2], (n, 1))
+    return BoxSet(centers, np.asarray(yaw, float), half, np.asarray(colors, np.uint8))

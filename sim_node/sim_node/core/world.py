@@ -1,0 +1,117 @@
+"""Collision world: one pybullet client per environment (DIRECT mode, no global state).
+
+Vehicles are kinematic boxes (mass 0) moved with resetBasePositionAndOrientation; kerbs and
+buildings are static boxes. pybullet filters static-static pairs out of its own contact
+pipeline, so after each tick we ask it directly: a cheap numpy bounding-circle test picks the
+candidate pairs, and ``getClosestPoints(distance=0)`` decides whether the boxes touch.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pybullet
+from pybullet_utils.bullet_client import BulletClient
+
+from sim_node.core.layout import Box
+
+#: Where removed vehicles go: far below and away from the map, spaced so they never touch.
+_PARK_Z_M = -500.0
+
+
+class CollisionWorld:
+    """Static obstacles plus kinematic vehicle boxes, with pairwise contact queries."""
+
+    def __init__(self) -> None:
+        self._client = BulletClient(connection_mode=pybullet.DIRECT)
+        self._static_ids: list[int] = []
+        self._static_xy = np.zeros((0, 2))
+        self._static_radius = np.zeros(0)
+        self._vehicle_body: dict[int, int] = {}
+        self._vehicle_radius: dict[int, float] = {}
+
+    def close(self) -> None:
+        """Disconnect the pybullet client (idempotent)."""
+        if self._client is not None:
+            try:
+                self._client.disconnect()
+            except pybullet.error:
+                pass
+            self._client = None  # type: ignore[assignment]
+
+    def build(self, boxes: list[Box]) -> None:
+        """Forget everything and create the static boxes of a new episode."""
+        c = self._client
+        c.resetSimulation()
+        self._vehicle_body.clear()
+        self._vehicle_radius.clear()
+        self._static_ids = []
+        xy, radius = [], []
+        for box in boxes:
+            shape = c.createCollisionShape(pybullet.GEOM_BOX, halfExtents=box.half_extents)
+            body = c.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                     basePosition=box.center,
+                                     baseOrientation=c.getQuaternionFromEuler([0, 0, box.yaw_rad]))
+            self._static_ids.append(body)
+            xy.append(box.center[:2])
+            radius.append(math.hypot(box.half_extents[0], box.half_extents[1]))
+        self._static_xy = np.array(xy, dtype=np.float64).reshape(-1, 2)
+        self._static_radius = np.array(radius, dtype=np.float64)
+
+    def add_vehicle(self, vehicle_id: int, length_m: float, width_m: float,
+                    height_m: float) -> None:
+        """Create a vehicle's box (parked until placed)."""
+        c = self._client
+        shape = c.createCollisionShape(pybullet.GEOM_BOX,
+                                       halfExtents=(length_m / 2, width_m / 2, height_m / 2))
+        body = c.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                 basePosition=self._park_position(vehicle_id))
+        self._vehicle_body[vehicle_id] = body
+        self._vehicle_radius[vehicle_id] = 0.5 * math.hypot(length_m, width_m)
+        self._half_height = height_m / 2
+
+    def _park_position(self, vehicle_id: int) -> tuple[float, float, float]:
+        return (1000.0 + 20.0 * vehicle_id, 1000.0, _PARK_Z_M)
+
+    def place(self, vehicle_id: int, x_m: float, y_m: float, yaw_rad: float) -> None:
+        """Move a vehicle's box to a pose (kinematic: no dynamics are simulated)."""
+        q = (0.0, 0.0, math.sin(yaw_rad / 2), math.cos(yaw_rad / 2))
+        self._client.resetBasePositionAndOrientation(
+            self._vehicle_body[vehicle_id], (x_m, y_m, self._half_height), q)
+
+    def park(self, vehicle_id: int) -> None:
+        """Take a vehicle out of the world (done vehicles stay out of the way)."""
+        self._client.resetBasePositionAndOrientation(
+            self._vehicle_body[vehicle_id], self._park_position(vehicle_id), (0, 0, 0, 1))
+
+    def _touch(self, body_a: int, body_b: int) -> bool:
+        return len(self._client.getClosestPoints(body_a, body_b, 0.0)) > 0
+
+    def contacts(self, poses: dict[int, tuple[float, float]]
+                 ) -> tuple[dict[int, set[int]], set[int]]:
+        """Contacts of the given live vehicles (id -> (x, y)).
+
+        Returns (vehicle id -> ids of vehicles it touches, ids of vehicles touching a static
+        obstacle).
+        """
+        ids = sorted(poses)
+        hit_vehicle: dict[int, set[int]] = {i: set() for i in ids}
+        hit_other: set[int] = set()
+        xy = np.array([poses[i] for i in ids], dtype=np.float64).reshape(-1, 2)
+        for a_idx, a in enumerate(ids):
+            ra = self._vehicle_radius[a]
+            body_a = self._vehicle_body[a]
+            for b_idx in range(a_idx + 1, len(ids)):
+                b = ids[b_idx]
+                if np.hypot(*(xy[a_idx] - xy[b_idx])) < ra + self._vehicle_radius[b]:
+                    if self._touch(body_a, self._vehicle_body[b]):
+                        hit_vehicle[a].add(b)
+                        hit_vehicle[b].add(a)
+            if len(self._static_ids):
+                d = np.hypot(*(self._static_xy - xy[a_idx]).T)
+                for k in np.nonzero(d < ra + self._static_radius)[0]:
+                    if self._touch(body_a, self._static_ids[int(k)]):
+                        hit_other.add(a)
+                        break
+        return hit_vehicle, hit_other
