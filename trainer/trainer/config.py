@@ -18,7 +18,7 @@ from trainer.errors import ConfigError
 
 __all__ = ["METHODS", "TrainConfig"]
 
-#: Training methods (``--method``). "bc" (behaviour cloning) is in trainer.pretrain.
+#: PPO-family training methods (``--method``); "bc" (behaviour cloning) is separate.
 METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
 CREDIT_SIGNS: tuple[str, ...] = ("as_printed", "penalise")
 C1_SCALES: tuple[str, ...] = ("rms", "l2")
@@ -102,7 +102,7 @@ class TrainConfig:
         if self.method not in METHODS:
             raise ConfigError(
                 f"TrainConfig.method {self.method!r} is unknown; valid methods: {list(METHODS)} "
-                "(behaviour cloning is `python -m trainer.pretrain`)"
+                "(behaviour cloning is `python -m trainer.train --method bc`)"
             )
         _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
         _choice("c1_scale", self.c1_scale, C1_SCALES)

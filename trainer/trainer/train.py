@@ -1,0 +1,486 @@
+"""Training entry point: collect -> learn -> checkpoint, for every method; and behaviour cloning.
+
+Usage (also ``ros2 run trainer train``)::
+
+    python -m trainer.train --method rccmarl --iterations 100 --episodes-per-iter 4 \\
+        --scenario S1 --seed 0 --out runs/rcc0 [--resume runs/rcc0/ckpt_last.pt] \\
+        [--init-checkpoint PATH] [--data BAG [BAG ...]]
+    python -m trainer.train --method bc --bc-samples 3000 --out runs/bc0   # autopilot clone
+
+Every iteration writes ``<out>/ckpt_last.pt``: a policy checkpoint the agent nodes load
+(``agent_node.checkpoint``, method recorded) that also carries the full trainer state in
+its ``extra["trainer_state"]`` (optimiser, multipliers, RNG states, iteration counter, env seed
+sequence), so ``--resume`` continues bit for bit: N iterations in one go equal k iterations
+then a resume up to N. ``--iterations`` is the run's total, not the number still to do.
+To split a run, pass the same ``--iterations N`` and ``--stop-after k`` (the learning-rate decay
+depends on N). Logs: one line per iteration (logging) and TensorBoard events under ``<out>/tb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from agent_node.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.errors import CheckpointError
+from agent_node.model import ModelConfig, UniversalPolicy, command_to_raw, images_to_tensor
+from trainer.config import METHODS, TrainConfig
+from trainer.errors import ConfigError, TrainerError
+from trainer.methods import get_method
+from trainer.ppo import Multipliers, build_batch, forward_frames, neighbour_slots, ppo_update
+from trainer.schema import EpisodeData
+
+__all__ = ["Trainer", "behaviour_clone", "main"]
+
+_LOG = logging.getLogger(__name__)
+STATE_FORMAT = 1
+
+
+def _seeded_model(config: ModelConfig, seed: int) -> UniversalPolicy:
+    """Build the model from ``seed`` without touching the global torch RNG's state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return UniversalPolicy(config)
+
+
+def _optimizer_state_to_extra(state: dict[str, Any]) -> dict[str, Any]:
+    """Adam's state dict with str keys (checkpoint extras are weights_only dicts of str keys)."""
+    return {
+        "state": {str(k): v for k, v in state["state"].items()},
+        "param_groups": state["param_groups"],
+    }
+
+
+def _optimizer_state_from_extra(saved: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "state": {int(k): v for k, v in saved["state"].items()},
+        "param_groups": saved["param_groups"],
+    }
+
+
+class Trainer:
+    """One training run: model, optimiser, multipliers, experience source, logs, checkpoints.
+
+    Args:
+        cfg: the run's configuration (its ``model`` is the network shape).
+        out_dir: run folder (checkpoints, TensorBoard events).
+        init_checkpoint: start from these weights (must match ``cfg.model``).
+        data: bag paths to learn from offline instead of collecting in-process.
+        episodes: already-loaded episodes to learn from offline (tests, notebooks).
+        sim_overrides: extra SimConfig fields for the in-process collector.
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        out_dir: str | Path,
+        init_checkpoint: str | Path | None = None,
+        data: Sequence[str | Path] | None = None,
+        episodes: list[EpisodeData] | None = None,
+        sim_overrides: dict[str, Any] | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.cfg = cfg
+        self.spec = get_method(cfg.method)
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.progress = progress
+        torch.set_num_threads(cfg.num_threads)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(3)
+        if init_checkpoint is not None:
+            self.model = self._load_weights(init_checkpoint)
+        else:
+            self.model = _seeded_model(cfg.model, int(seeds[0].generate_state(1)[0]))
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=cfg.lr_start, eps=cfg.adam_eps
+        )
+        self.multipliers = Multipliers(cfg.alpha_init, cfg.beta_init)
+        self.learn_generator = torch.Generator().manual_seed(int(seeds[1].generate_state(1)[0]))
+        self.iteration = 0
+        self.offline_cursor = 0
+        self.offline: list[EpisodeData] | None = episodes
+        if data:
+            from trainer.dataset import load_episodes
+
+            result = load_episodes([str(p) for p in data],
+                                   require_adversarial=self.spec.needs_adv_images)
+            if result.report.missing or result.report.episodes_cut:
+                _LOG.warning("dataset report:\n%s", result.report.summary())
+            self.offline = result.episodes
+            if not self.offline:
+                raise TrainerError(f"no complete episode in {list(map(str, data))}")
+        self.collector: Any = None
+        if self.offline is None:
+            from trainer.collector import Collector
+
+            self.collector = Collector(self.model, cfg, sim_overrides=sim_overrides)
+        self.writer: Any = None
+        self.history: list[dict[str, float]] = []
+
+    # ------------------------------------------------------------------ checkpoints
+    def _load_weights(self, path: str | Path) -> UniversalPolicy:
+        try:
+            loaded = load_checkpoint(path, expect_config=self.cfg.model)
+        except CheckpointError as exc:
+            raise TrainerError(
+                f"cannot start from {path}: {exc}. The network shape of the run (TrainConfig."
+                "model) must equal the checkpoint's; start a fresh run or pass a matching one"
+            ) from exc
+        return loaded.model
+
+    def state_extra(self) -> dict[str, Any]:
+        """Everything besides the weights needed to resume exactly."""
+        return {
+            "format": STATE_FORMAT,
+            "iteration": self.iteration,
+            "train_config": self.cfg.to_dict(),
+            "optimizer": _optimizer_state_to_extra(self.optimizer.state_dict()),
+            "alpha": self.multipliers.alpha,
+            "beta": self.multipliers.beta,
+            "learn_generator": self.learn_generator.get_state(),
+            "collector": self.collector.state_dict() if self.collector is not None else None,
+            "offline_cursor": self.offline_cursor,
+        }
+
+    def save(self, path: str | Path) -> str:
+        """Write a policy checkpoint carrying the trainer state; return its checkpoint_id."""
+        return save_checkpoint(
+            path, self.model, method=self.cfg.method,
+            extra={"iteration": self.iteration, "trainer_state": self.state_extra()},
+        )
+
+    def resume(self, path: str | Path) -> None:
+        """Restore weights and trainer state from a checkpoint written by :meth:`save`."""
+        model = self._load_weights(path)
+        meta = load_checkpoint(path).meta
+        state = meta.get("trainer_state")
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise TrainerError(
+                f"{path} has no trainer state (a policy-only checkpoint?); use "
+                "--init-checkpoint to start a new run from its weights"
+            )
+        saved_cfg = TrainConfig.from_dict(state["train_config"])
+        diff = [
+            k for k, v in saved_cfg.to_dict().items()
+            if k != "iterations" and self.cfg.to_dict()[k] != v
+        ]
+        if diff:
+            raise TrainerError(
+                f"cannot resume {path}: its configuration differs in {diff}; resume with the "
+                "same options (only --iterations may grow)"
+            )
+        self.model.load_state_dict(model.state_dict())
+        self.model.train()
+        self.optimizer.load_state_dict(_optimizer_state_from_extra(state["optimizer"]))
+        self.multipliers = Multipliers(float(state["alpha"]), float(state["beta"]))
+        self.learn_generator.set_state(state["learn_generator"])
+        if self.collector is not None and state["collector"] is not None:
+            self.collector.load_state_dict(state["collector"])
+        self.offline_cursor = int(state["offline_cursor"])
+        self.iteration = int(state["iteration"])
+        _LOG.info("resumed %s at iteration %d", path, self.iteration)
+
+    # ------------------------------------------------------------------ experience
+    def _next_episodes(self) -> tuple[list[EpisodeData], dict[str, float]]:
+        cfg = self.cfg
+        if self.collector is not None:
+            episodes, cstats = self.collector.collect(cfg.episodes_per_iter, cfg.memory_size)
+            return episodes, {
+                "collect_samples_per_s": cstats.samples_per_s,
+                "collect_time_s": cstats.wall_s,
+                "attack_time_s": cstats.attack_s,
+            }
+        assert self.offline is not None
+        # Offline: walk the loaded episodes in order, cycling, up to the memory size.
+        chosen: list[EpisodeData] = []
+        samples = 0
+        while len(chosen) < min(cfg.episodes_per_iter, len(self.offline)):
+            ep = self.offline[self.offline_cursor % len(self.offline)]
+            self.offline_cursor += 1
+            chosen.append(ep)
+            samples += int(np.asarray(ep.alive).sum())
+            if samples >= cfg.memory_size:
+                break
+        return chosen, {}
+
+    # ------------------------------------------------------------------ loop
+    def train(self, stop_after: int | None = None) -> list[dict[str, float]]:
+        """Run iterations until ``cfg.iterations``; return the per-iteration statistics.
+
+        ``stop_after`` ends the call once that many iterations are done in total, keeping the
+        schedule (learning-rate decay) of the full ``cfg.iterations``; a later resume then
+        continues exactly as if the run had never stopped.
+        """
+        from torch.utils.tensorboard import SummaryWriter
+
+        cfg = self.cfg
+        # purge_step drops events a crashed run wrote after the checkpoint it resumes from.
+        self.writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.iteration)
+        bar = tqdm(
+            total=cfg.iterations, initial=self.iteration, desc=f"{cfg.method}",
+            disable=not self.progress, unit="it",
+        )
+        try:
+            last = cfg.iterations if stop_after is None else min(stop_after, cfg.iterations)
+            while self.iteration < last:
+                stats = self.step()
+                bar.update(1)
+                bar.set_postfix(ret=f"{stats['mean_return']:.1f}",
+                                kl=f"{stats.get('approx_kl', 0.0):.4f}")
+        finally:
+            bar.close()
+            self.writer.close()
+            if self.collector is not None:
+                self.collector.close()
+        return self.history
+
+    def step(self) -> dict[str, float]:
+        """One iteration: experience -> batch -> PPO update -> log -> checkpoint."""
+        cfg = self.cfg
+        lr = cfg.learning_rate(self.iteration)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        episodes, extra_stats = self._next_episodes()
+        batch = build_batch(episodes, cfg, self.spec)
+        stats = ppo_update(
+            self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator
+        )
+        stats.update(extra_stats)
+        stats["learning_rate"] = lr
+        stats["mean_return"] = float(np.mean(batch.episode_returns))
+        stats["success_rate"] = float(np.mean(batch.episode_success))
+        stats["episodes"] = float(len(episodes))
+        self.iteration += 1
+        self._log(stats)
+        self.history.append(stats)
+        self.save(self.out_dir / "ckpt_last.pt")
+        return stats
+
+    def _log(self, stats: dict[str, float]) -> None:
+        names = [
+            ("mean_return", "return"), ("success_rate", "success"), ("policy_loss", "pi"),
+            ("value_loss", "v"), ("safety_loss", "s"), ("entropy", "ent"), ("approx_kl", "kl"),
+            ("clip_fraction", "clip"), ("explained_variance", "ev"), ("reg", "reg"),
+            ("c1", "C1"), ("c2", "C2"), ("alpha", "alpha"), ("beta", "beta"),
+            ("ernie_reg", "ernie"),
+        ]
+        parts = [f"{short} {stats[key]:.4g}" for key, short in names if key in stats]
+        _LOG.info("iter %d/%d | %s", self.iteration, self.cfg.iterations, " | ".join(parts))
+        if self.writer is not None:
+            for key, value in stats.items():
+                if math.isfinite(value):
+                    self.writer.add_scalar(f"train/{key}", value, self.iteration)
+            self.writer.flush()
+
+
+# ---------------------------------------------------------------------- behaviour cloning
+
+
+def behaviour_clone(
+    out_path: str | Path,
+    samples: int = 3000,
+    epochs: int = 8,
+    minibatch: int = 64,
+    lr: float = 3e-4,
+    seed: int = 0,
+    scenario: str = "S1",
+    max_ticks: int | None = None,
+    steer_noise: float = 0.1,
+    model_config: ModelConfig | None = None,
+    num_threads: int = 2,
+    sim_overrides: dict[str, Any] | None = None,
+) -> dict[str, float]:
+    """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
+
+    Episodes are driven by ``sim_node.core.autopilot`` (its command plus uniform steering
+    noise of +-``steer_noise`` is executed, so the data also shows recoveries from small
+    errors; the label is always the clean autopilot command). The policy maximises the Beta
+    log-likelihood of the labels (raw actions clipped into (0.01, 0.99), where the density
+    is finite), with neighbour slots from the same tick, as at run time.
+    """
+    from sim_node.core.autopilot import drive
+    from sim_node.core.config import SimConfig
+    from sim_node.core.env import IntersectionEnv, VehicleCommand
+
+    torch.set_num_threads(num_threads)
+    mcfg = model_config if model_config is not None else ModelConfig()
+    seeds = np.random.SeedSequence(seed).spawn(3)
+    model = _seeded_model(mcfg, int(seeds[0].generate_state(1)[0]))
+    seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
+    noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
+    sim_kwargs: dict[str, Any] = {"scenario": scenario, "render_images": True}
+    if max_ticks is not None:
+        sim_kwargs["max_ticks"] = max_ticks
+    sim_kwargs.update(sim_overrides or {})
+    env = IntersectionEnv(SimConfig(**sim_kwargs))
+    frames_img: list[np.ndarray] = []
+    frames_num: list[np.ndarray] = []
+    frames_pos: list[np.ndarray] = []
+    frames_alive: list[np.ndarray] = []
+    frames_raw: list[np.ndarray] = []
+    total = 0
+    try:
+        while total < samples:
+            obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
+            vids = sorted(obs)
+            while total < samples:
+                alive = np.array([not obs[v].done for v in vids])
+                if not alive.any():
+                    break
+                labels = drive(env, [v for v, a in zip(vids, alive) if a])
+                raw = np.full((len(vids), 2), 0.5, np.float32)
+                commands: dict[int, VehicleCommand] = {}
+                for i, v in enumerate(vids):
+                    if not alive[i]:
+                        continue
+                    cmd = labels[v]
+                    raw[i] = command_to_raw(
+                        torch.tensor(cmd.steer), torch.tensor(cmd.throttle)
+                    ).numpy()
+                    noisy = float(np.clip(cmd.steer + noise_rng.uniform(-1, 1) * steer_noise,
+                                          -1.0, 1.0))
+                    commands[v] = VehicleCommand(steer=noisy, throttle=cmd.throttle)
+                frames_img.append(np.stack([obs[v].image for v in vids]))
+                frames_num.append(np.stack([obs[v].features for v in vids]).astype(np.float32))
+                frames_pos.append(np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32))
+                frames_alive.append(alive)
+                frames_raw.append(raw)
+                total += int(alive.sum())
+                res = env.step(commands)
+                obs = res.observations
+                if res.info.episode_done:
+                    break
+    finally:
+        env.close()
+
+    images = np.stack(frames_img)
+    numeric = torch.from_numpy(np.stack(frames_num))
+    alive_all = np.stack(frames_alive)
+    idx, mask = neighbour_slots(np.stack(frames_pos), alive_all, mcfg.max_neighbours)
+    idx_t, mask_t = torch.from_numpy(idx), torch.from_numpy(mask)
+    targets = torch.from_numpy(np.clip(np.stack(frames_raw), 0.01, 0.99))
+    valid = torch.from_numpy(alive_all)
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    shuffle = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
+    num_frames = images.shape[0]
+    frames_per_mb = max(1, minibatch // len(frames_img[0]))
+    model.train()
+    nll = mae = 0.0
+    for epoch in range(epochs):
+        order = torch.randperm(num_frames, generator=shuffle)
+        sum_nll = sum_mae = 0.0
+        count = 0
+        for start in range(0, num_frames, frames_per_mb):
+            mb = order[start : start + frames_per_mb]
+            x = images_to_tensor(images[mb.numpy()].reshape(-1, *images.shape[2:]))
+            out, _ = forward_frames(
+                model, x, numeric[mb].reshape(-1, numeric.shape[-1]), idx_t[mb], mask_t[mb]
+            )
+            mb_valid = valid[mb].reshape(-1)
+            target = targets[mb].reshape(-1, 2)
+            logp = out.distribution().log_prob(target)
+            loss = -(logp * mb_valid).sum() / mb_valid.sum().clamp_min(1)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            with torch.no_grad():
+                err = (out.mean() - target).abs().mean(dim=1)
+            n_valid = int(mb_valid.sum())
+            sum_nll += float(loss.detach()) * n_valid
+            sum_mae += float((err * mb_valid).sum())
+            count += n_valid
+        nll, mae = sum_nll / max(count, 1), sum_mae / max(count, 1)
+        _LOG.info("bc epoch %d/%d | nll %.4f | mean-action abs error %.4f", epoch + 1, epochs,
+                  nll, mae)
+    model.eval()
+    ckpt_id = save_checkpoint(
+        out_path, model, method="bc",
+        extra={"samples": int(valid.sum()), "epochs": epochs, "seed": seed,
+               "scenario": scenario, "final_nll": nll, "final_mean_abs_error": mae,
+               "note": "behaviour clone of sim_node.core.autopilot"},
+    )
+    _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
+    return {"nll": nll, "mean_abs_error": mae, "samples": float(valid.sum())}
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface (see the module docstring)."""
+    p = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", required=True, choices=[*METHODS, "bc"])
+    p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
+    p.add_argument("--episodes-per-iter", type=int, default=TrainConfig.episodes_per_iter)
+    p.add_argument("--memory-size", type=int, default=TrainConfig.memory_size)
+    p.add_argument("--scenario", default="S1", choices=["S1", "S2"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-ticks", type=int, default=None, help="episode length override")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, tb events)")
+    p.add_argument("--resume", default=None, help="ckpt_last.pt of the run to continue")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop once this many iterations are done (resume later, same schedule)")
+    p.add_argument("--init-checkpoint", default=None, help="start from these weights")
+    p.add_argument("--data", nargs="+", default=None,
+                   help="learn offline from these bags (recorded live or by the collector)")
+    p.add_argument("--epochs", type=int, default=TrainConfig.update_epochs)
+    p.add_argument("--minibatches", type=int, default=TrainConfig.num_minibatches)
+    p.add_argument("--attack-iterations", type=int, default=TrainConfig.attack_iterations)
+    p.add_argument("--adv-every-k", type=int, default=TrainConfig.adv_every_k_ticks)
+    p.add_argument("--credit-sign", default="as_printed", choices=["as_printed", "penalise"])
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--bc-samples", type=int, default=3000, help="bc: agent-ticks to clone")
+    p.add_argument("--bc-epochs", type=int, default=8)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        if args.method == "bc":
+            behaviour_clone(
+                Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
+                epochs=args.bc_epochs, seed=args.seed, scenario=args.scenario,
+                max_ticks=args.max_ticks, num_threads=args.threads,
+            )
+            return 0
+        model_config = ModelConfig()
+        if args.init_checkpoint is not None:
+            # Fine-tuning adopts the initial checkpoint's network shape.
+            model_config = load_checkpoint(args.init_checkpoint).config
+        elif args.resume is not None:
+            model_config = load_checkpoint(args.resume).config
+        cfg = TrainConfig(
+            method=args.method, seed=args.seed, scenario=args.scenario,
+            iterations=args.iterations, episodes_per_iter=args.episodes_per_iter,
+            memory_size=args.memory_size, max_ticks=args.max_ticks,
+            update_epochs=args.epochs, num_minibatches=args.minibatches,
+            attack_iterations=args.attack_iterations, adv_every_k_ticks=args.adv_every_k,
+            credit_sign=args.credit_sign, num_threads=args.threads, model=model_config,
+        )
+        trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
+                          progress=not args.no_progress)
+        if args.resume is not None:
+            trainer.resume(args.resume)
+        trainer.train(stop_after=args.stop_after)
+    except (TrainerError, CheckpointError, ConfigError) as exc:
+        _LOG.error("%s", exc)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
