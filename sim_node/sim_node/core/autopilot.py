@@ -11,7 +11,7 @@ sensibly:
   last line of defence);
 - junction: before its stop line a vehicle yields to every vehicle on a conflicting route (the
   routes come closer than CONFLICT_DISTANCE_M inside the junction) that is already in or
-  committed to the junction, or that will reach the conflict earlier (ties by lower id). The
+  committed to the junction, or that will reach its stop line earlier (ties by lower id). The
   (ETA, id) order is total, so waiting vehicles cannot deadlock each other. A vehicle that can
   no longer stop comfortably before its stop line is committed and does not yield.
 
@@ -37,7 +37,7 @@ if TYPE_CHECKING:
 CONFLICT_DISTANCE_M = 2.6
 APPROACH_M = 30.0
 LATERAL_ACCEL_MPS2 = 2.0
-IDM_ACCEL_MPS2 = 2.0
+IDM_ACCEL_MPS2 = 2.5
 IDM_BRAKE_MPS2 = 3.0
 IDM_MIN_GAP_M = 1.5
 IDM_HEADWAY_S = 1.2
@@ -93,15 +93,15 @@ class Autopilot:
         c = self._conflict(me.route, other.route)
         if c is None or self._committed(me) or me.s_m - me.length_m / 2 > c.me_out_m:
             return False
-        if other.s_m - other.length_m > c.other_out_m:
+        if other.s_m - other.length_m / 2 > c.other_out_m:
             return False  # other has cleared the conflict
         if self._committed(other) or other.s_m + other.length_m / 2 > c.other_in_m:
             return True
         if other.route.entry_s_m - (other.s_m + other.length_m / 2) > APPROACH_M:
             return False
-        eta_me = max(c.me_in_m - me.s_m, 0.0) / max(me.speed_mps, 1.5)
-        eta_other = max(c.other_in_m - other.s_m, 0.0) / max(other.speed_mps, 1.5)
-        return (eta_other, other.vehicle_id) < (eta_me, me.vehicle_id)
+        # First come, first served at the stop lines: a vehicle waiting at its line has an
+        # ETA near 0 and goes before anyone still approaching.
+        return (_eta_s(other), other.vehicle_id) < (_eta_s(me), me.vehicle_id)
 
     # ---------------------------------------------------------------- control
     def command(self, me: DriverView, others: Sequence[DriverView],
@@ -150,6 +150,11 @@ class Autopilot:
         return VehicleCommand(steer=steer, throttle=accel_to_pedal(acc, cfg))
 
 
+def _eta_s(v: DriverView) -> float:
+    """Time for a vehicle's front to reach its stop line at (at least) 1.5 m/s."""
+    return max(v.route.entry_s_m - (v.s_m + v.length_m / 2), 0.0) / max(v.speed_mps, 1.5)
+
+
 def accel_to_pedal(accel_mps2: float, cfg: SimConfig) -> float:
     """Inverse of the contract's pedal map: throttle in [0, 1] giving this acceleration."""
     u = accel_mps2 / cfg.max_accel_mps2 if accel_mps2 >= 0 else accel_mps2 / cfg.max_brake_mps2
@@ -164,8 +169,8 @@ def _route_conflict(me: Route, other: Route) -> _Conflict | None:
     """
     if me.from_arm == other.from_arm:
         return None
-    ma = (me.s_m >= me.entry_s_m - 1.0) & (me.s_m <= me.exit_s_m + 12.0)
-    oa = (other.s_m >= other.entry_s_m - 1.0) & (other.s_m <= other.exit_s_m + 12.0)
+    ma = (me.s_m >= me.entry_s_m - 1.0) & (me.s_m <= me.exit_s_m + 3.0)
+    oa = (other.s_m >= other.entry_s_m - 1.0) & (other.s_m <= other.exit_s_m + 3.0)
     pm, po = me.points[ma], other.points[oa]
     d = np.hypot(pm[:, None, 0] - po[None, :, 0], pm[:, None, 1] - po[None, :, 1])
     close = d < CONFLICT_DISTANCE_M
