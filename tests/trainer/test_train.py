@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -76,3 +77,36 @@ def test_cli_unknown_method_exits_with_message(capsys: pytest.CaptureFixture[str
         main(["--method", "sac", "--out", "x"])
     assert "invalid choice" in capsys.readouterr().err
 
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("method", ["mappo", "risk_only", "rccmarl", "ernie"])
+def test_in_process_two_iterations(tmp_path: Path, method: str) -> None:
+    pytest.importorskip("pybullet")
+    cfg = tiny_config(method, iterations=2, episodes_per_iter=1, max_ticks=4,
+                      attack_iterations=1)
+    history = Trainer(cfg, tmp_path, progress=False).train()
+    assert len(history) == 2
+    for stats in history:
+        for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "mean_return"):
+            assert np.isfinite(stats[key]), (key, stats)
+    if method == "rccmarl":
+        assert {"c1", "c2", "alpha", "beta", "reg"} <= set(history[-1])
+    assert load_checkpoint(tmp_path / "ckpt_last.pt").method == method
+
+
+@pytest.mark.slow
+def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
+    pytest.importorskip("pybullet")
+    cfg = tiny_config("rccmarl", iterations=2, episodes_per_iter=1, max_ticks=3,
+                      attack_iterations=1)
+    full = Trainer(cfg, tmp_path / "full", progress=False)
+    full.train()
+    part = Trainer(cfg, tmp_path / "part", progress=False)
+    part.train(stop_after=1)
+    rest = Trainer(cfg, tmp_path / "part", progress=False)
+    rest.resume(tmp_path / "part" / "ckpt_last.pt")
+    rest.train()
+    for x, y in zip(_weights(full.model), _weights(rest.model)):
+        assert torch.equal(x, y)
+    assert full.history[-1]["mean_return"] == rest.history[-1]["mean_return"]
