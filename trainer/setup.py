@@ -18,7 +18,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-
+            "record = trainer.record:main",
+            "replay = trainer.replay:main",
         ],
     },
 )

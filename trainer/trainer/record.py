@@ -1,0 +1,287 @@
+"""The bag recorder node: ``ros2 run trainer record --ros-args -p output:=bags/<name>``.
+
+It polls the ROS graph for topics (all rccmarl topics and ``/clock`` by default, or the names
+/ glob patterns in ``topics``), subscribes to each with a *raw* subscription (CDR bytes, never
+deserialised) and writes them through :class:`trainer.bagio.BagWriter` into a rosbag2 MCAP bag.
+
+QoS: keep-last, depth ``qos_depth`` (100: the design card measured no loss at the lockstep
+rate), reliable unless a publisher of the topic offers only best effort (a reliable reader
+would not match it), volatile durability (it matches transient-local publishers too).
+
+Log time of a message = the DDS *received* timestamp from the message info (system clock, ns),
+falling back to the recorder's system clock when the middleware gives none; sim time is in the
+messages' header stamps, which is what the dataset joins on.
+
+Crash safety: chunks are closed and flushed every ``flush_period_s`` and whenever they exceed
+``chunk_size_bytes``, so a SIGKILL loses at most that much; the dataset reads such a bag
+without its metadata.yaml (see :mod:`trainer.bagio`). SIGINT / SIGTERM, ``duration_s`` and
+``stop_when_idle_s`` stop it cleanly (summary, metadata.yaml) and print a summary.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import importlib
+import re
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+from trainer.bagio import TOPIC_CLOCK, BagError, BagWriter, is_rccmarl_topic, typestore
+from trainer.errors import ConfigError
+
+__all__ = ["RecorderConfig", "Recorder", "main"]
+
+#: Characters a topic filter may hold: ROS name characters plus the glob wildcards * and ?.
+_FILTER_SYNTAX = re.compile(r"^/[A-Za-z0-9_/*?]*$")
+
+
+@dataclass(frozen=True)
+class RecorderConfig:
+    """Recorder settings (ROS parameters of the same names)."""
+
+    output: str = ""  # bag directory to create; must not exist
+    topics: tuple[str, ...] = ()  # absolute names or globs (/vehicle_*/state); () = rccmarl + /clock
+    duration_s: float = 0.0  # stop after this wall time; 0 = until SIGINT/SIGTERM
+    stop_when_idle_s: float = 0.0  # stop when nothing arrived for this long (after the first)
+    discovery_period_s: float = 0.5  # graph polling period for new topics
+    qos_depth: int = 100  # keep-last depth of every subscription
+    flush_period_s: float = 0.25  # close and flush the open chunk this often
+    chunk_size_bytes: int = 512 * 1024  # close a chunk once it is this big
+    fsync: bool = False  # fsync every flushed chunk (survives power loss, costs I/O)
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the bad field and what is allowed."""
+        if not self.output:
+            raise ConfigError("output is required: -p output:=bags/<name> (a new directory)")
+        if Path(self.output).exists():
+            raise ConfigError(f"output {self.output} exists already; choose a new bag name "
+                              "(the recorder never overwrites or appends)")
+        for pattern in self.topics:
+            if not _FILTER_SYNTAX.match(pattern):
+                raise ConfigError(
+                    f"topics entry {pattern!r} is not a valid filter: use absolute topic names "
+                    "or globs with * and ? only, e.g. /clock or /vehicle_*/camera/*")
+        for name in ("duration_s", "stop_when_idle_s"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"{name}={getattr(self, name)} must be >= 0 (0 = off)")
+        for name in ("discovery_period_s", "flush_period_s"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"{name}={getattr(self, name)} must be > 0")
+        if not 1 <= self.qos_depth <= 10000:
+            raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
+        if self.chunk_size_bytes < 1024:
+            raise ConfigError(f"chunk_size_bytes={self.chunk_size_bytes} must be >= 1024")
+
+    def wants(self, topic: str) -> bool:
+        """True when ``topic`` is to be recorded."""
+        if not self.topics:
+            return topic == TOPIC_CLOCK or is_rccmarl_topic(topic)
+        return any(fnmatch.fnmatchcase(topic, p) for p in self.topics)
+
+
+def _import_msg(type_name: str) -> Any:
+    """``"pkg/msg/Name"`` -> the generated message class (import error propagates)."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
+
+
+class Recorder:
+    """Graph discovery + raw subscriptions + the bag writer, on one rclpy node."""
+
+    def __init__(self, node: Any, cfg: RecorderConfig) -> None:
+        from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
+                               ReliabilityPolicy)
+
+        self._qos_t = (QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy)
+        self.node = node
+        self.cfg = cfg
+        self.log = node.get_logger()
+        self.writer = BagWriter(cfg.output, chunk_size_bytes=cfg.chunk_size_bytes,
+                                fsync=cfg.fsync, custom_data={"rccmarl.writer": "record"})
+        self.writer.open()
+        self._subs: dict[str, Any] = {}
+        self._skipped: set[str] = set()
+        self.started_wall = time.monotonic()
+        self.last_msg_wall: float | None = None
+        self.errors = 0
+        self._discovery = node.create_timer(cfg.discovery_period_s, self.poll_graph)
+        self._flusher = node.create_timer(cfg.flush_period_s, self._flush)
+        self.poll_graph()
+
+    def poll_graph(self) -> None:
+        """Subscribe to every wanted topic that appeared since the last poll."""
+        try:
+            for topic, types in self.node.get_topic_names_and_types():
+                if topic in self._subs or topic in self._skipped or not self.cfg.wants(topic):
+                    continue
+                self._subscribe(topic, types)
+        except Exception as exc:  # noqa: BLE001 - a timer callback must log and go on
+            self.log.error(f"graph poll failed: {exc!r}")
+
+    def _subscribe(self, topic: str, types: list[str]) -> None:
+        if len(types) != 1:
+            self.log.warning(f"not recording {topic}: it has several types {types}")
+            self._skipped.add(topic)
+            return
+        type_name = types[0]
+        store = typestore()
+        if type_name not in store.types:
+            self.log.warning(f"not recording {topic}: type {type_name} is not in the bag "
+                             "typestore (ROS 2 Jazzy standard types + rccmarl_msgs)")
+            self._skipped.add(topic)
+            return
+        infos = self.node.get_publishers_info_by_topic(topic)
+        ours = store.hash_rihs01(type_name)
+        theirs = {str(i.topic_type_hash) for i in infos} - {"", "None"}
+        if theirs and any(h.startswith("RIHS01_") and h != ours for h in theirs):
+            self.log.error(f"not recording {topic}: publishers' type hash {sorted(theirs)} "
+                           f"differs from the bag's {ours} ({type_name} changed; rebuild "
+                           "rccmarl_msgs and restart)")
+            self._skipped.add(topic)
+            return
+        try:
+            msg_cls = _import_msg(type_name)
+        except (ImportError, AttributeError, ValueError) as exc:
+            self.log.warning(f"not recording {topic}: cannot import {type_name}: {exc}")
+            self._skipped.add(topic)
+            return
+        qos_profile, reliability, durability, history = self._qos_t
+        best_effort = any(i.qos_profile.reliability == reliability.BEST_EFFORT for i in infos)
+        qos = qos_profile(history=history.KEEP_LAST, depth=self.cfg.qos_depth,
+                          reliability=(reliability.BEST_EFFORT if best_effort
+                                       else reliability.RELIABLE),
+                          durability=durability.VOLATILE)
+        self.writer.add_topic(topic, type_name)
+        self._subs[topic] = self.node.create_subscription(
+            msg_cls, topic, lambda data, info, t=topic: self._on_message(t, data, info), qos,
+            raw=True)
+        self.log.info(f"recording {topic} [{type_name}]"
+                      + (" (best effort: its publisher offers no more)" if best_effort else ""))
+
+    def _on_message(self, topic: str, data: bytes, info: Any) -> None:
+        try:
+            stamp = 0
+            if isinstance(info, dict):
+                stamp = int(info.get("received_timestamp", 0) or 0)
+            self.writer.write_raw(topic, stamp or time.time_ns(), data)
+            self.last_msg_wall = time.monotonic()
+        except Exception as exc:  # noqa: BLE001 - log and go on; never lose the whole bag
+            self.errors += 1
+            self.log.error(f"cannot write a message of {topic}: {exc!r}")
+
+    def _flush(self) -> None:
+        try:
+            self.writer.flush()
+        except Exception as exc:  # noqa: BLE001
+            self.log.error(f"flush failed: {exc!r}")
+
+    def should_stop(self) -> str | None:
+        """Reason to stop from duration / idleness, or None to go on."""
+        now = time.monotonic()
+        if self.cfg.duration_s and now - self.started_wall >= self.cfg.duration_s:
+            return f"duration_s={self.cfg.duration_s} reached"
+        if (self.cfg.stop_when_idle_s and self.last_msg_wall is not None
+                and now - self.last_msg_wall >= self.cfg.stop_when_idle_s):
+            return f"no message for stop_when_idle_s={self.cfg.stop_when_idle_s}"
+        return None
+
+    def close(self) -> str:
+        """Close the bag (summary + metadata.yaml) and return the end-of-run summary text."""
+        for sub in self._subs.values():
+            self.node.destroy_subscription(sub)
+        self.writer.close()
+        wall = time.monotonic() - self.started_wall
+        counts = self.writer.counts
+        size = self.writer.size_bytes()
+        span_s = ((self.writer.last_time_ns - (self.writer.first_time_ns or 0)) / 1e9
+                  if self.writer.first_time_ns is not None else 0.0)
+        lines = [f"recorded {sum(counts.values())} messages on {len(counts)} topics in "
+                 f"{wall:.1f} s (messages span {span_s:.1f} s), {size / 2**20:.2f} MiB "
+                 f"on disk: {Path(self.cfg.output).resolve()}"]
+        width = max((len(t) for t in counts), default=0)
+        lines += [f"  {t:<{width}}  {n}" for t, n in sorted(counts.items())]
+        if self.errors:
+            lines.append(f"  write errors: {self.errors} (see the log)")
+        return "\n".join(lines)
+
+
+def _declare_config(node: Any) -> RecorderConfig:
+    """Declare the ROS parameters from RecorderConfig's fields and build the config."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.parameter import Parameter
+
+    values: dict[str, Any] = {}
+    for f in fields(RecorderConfig):
+        if f.name == "topics":
+            node.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
+            try:
+                values["topics"] = tuple(node.get_parameter("topics").value or ())
+            except ParameterUninitializedException:
+                values["topics"] = ()
+            continue
+        default = f.default
+        # Dynamic typing so `-p duration_s:=5` (an integer) is accepted for a float field.
+        node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
+        value = node.get_parameter(f.name).value
+        if isinstance(default, bool) and isinstance(value, str):
+            raise ConfigError(f"{f.name}={value!r} must be true or false")
+        values[f.name] = type(default)(value)
+    return RecorderConfig(**values)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+
+    # Own signal handling: SIGINT and SIGTERM both mean "close the bag properly and stop".
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    reason = ["signal"]
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        reason[0] = signal.Signals(signum).name
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    node = Node("recorder")
+    try:
+        try:
+            cfg = _declare_config(node)
+            recorder = Recorder(node, cfg)
+        except Exception as exc:  # noqa: BLE001 - any bad parameter stops the node at start
+            node.get_logger().fatal(f"bad parameter: {exc}")
+            print(f"record: {exc}", file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        node.get_logger().info(f"recording into {cfg.output}")
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.05)
+            why = recorder.should_stop()
+            if why:
+                reason[0] = why
+                break
+        node.get_logger().info(f"stopping: {reason[0]}")
+        print(recorder.close(), flush=True)
+        return 0
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,295 @@
+"""The bag player node: ``ros2 run trainer replay --ros-args -p bag:=bags/<name> -p rate:=1.0``.
+
+Publishes a bag's topics so agents and the attacker can run open-loop on recorded inputs.
+Messages go out as the CDR bytes stored in the bag (``Publisher.publish(bytes)``), never
+deserialised, on reliable keep-last-``qos_depth`` publishers.
+
+Pacing:
+
+- ``mode:=timed`` (default): message ``i`` is published at ``start + (log_time_i - log_time_0) /
+  rate`` on the monotonic wall clock (absolute deadlines, so sleep jitter does not accumulate).
+- ``mode:=as_fast``: messages go out back to back, and whenever ``qos_depth / 2`` messages of
+  a topic are unacknowledged the player waits (``Publisher.wait_for_all_acked``, at most
+  ``ack_timeout_s``) until every matched reliable subscriber has acknowledged them, so the
+  writer's history never overwrites a sample a reader still lacks; at the end it waits for
+  all acknowledgements. (Waiting after every message would crawl: Fast DDS acknowledges with
+  its heartbeats.) Acknowledged means the subscriber's DDS reader holds the sample; a
+  subscriber whose callbacks fall more than its own queue depth behind can still drop, so
+  subscribers should use depth >= 100 as the live system does.
+
+Before the first message it waits up to ``wait_for_subscribers_s`` until every selected topic
+has a matched subscriber (DDS discovery takes a moment; messages published before a match are
+lost for volatile readers). ``/clock`` in the bag is republished like any topic (so nodes with
+``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
+(names or globs); ``remap:=[/from:=/to, ...]`` renames topics on the way out.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import re
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+from dataclasses import dataclass, fields
+from typing import Any
+
+from trainer.bagio import TOPIC_CLOCK, BagError, OpenedBag, RawMessage, open_bag
+from trainer.errors import ConfigError
+from trainer.record import _import_msg
+
+__all__ = ["ReplayConfig", "Replayer", "main"]
+
+_NAME = re.compile(r"^/[A-Za-z0-9_/]+$")
+_FILTER = re.compile(r"^/[A-Za-z0-9_/*?]*$")
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """Player settings (ROS parameters of the same names)."""
+
+    bag: str = ""  # bag directory or .mcap/.db3 file
+    rate: float = 1.0  # timed mode: playback speed factor (2.0 = twice as fast)
+    mode: str = "timed"  # "timed" | "as_fast"
+    topics: tuple[str, ...] = ()  # names or globs to publish; () = all
+    remap: tuple[str, ...] = ()  # "/from:=/to" renames
+    clock: bool = True  # republish the bag's /clock
+    wait_for_subscribers_s: float = 2.0  # wait for a matched subscriber per topic before start
+    ack_timeout_s: float = 5.0  # as_fast: longest wait for acknowledgements of one message
+    qos_depth: int = 100  # keep-last depth of the publishers
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise ConfigError naming the bad field and what is allowed."""
+        if not self.bag:
+            raise ConfigError("bag is required: -p bag:=bags/<name>")
+        if not self.rate > 0:
+            raise ConfigError(f"rate={self.rate} must be > 0 (1.0 = recorded speed)")
+        if self.mode not in ("timed", "as_fast"):
+            raise ConfigError(f"mode={self.mode!r} must be 'timed' or 'as_fast'")
+        for p in self.topics:
+            if not _FILTER.match(p):
+                raise ConfigError(f"topics entry {p!r} is not a valid filter: absolute names "
+                                  "or globs with * and ?")
+        self.remap_table()
+        if self.wait_for_subscribers_s < 0 or not self.ack_timeout_s > 0:
+            raise ConfigError("wait_for_subscribers_s must be >= 0 and ack_timeout_s > 0")
+        if not 1 <= self.qos_depth <= 10000:
+            raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
+
+    def remap_table(self) -> dict[str, str]:
+        """``remap`` as a dict, validated."""
+        table: dict[str, str] = {}
+        for rule in self.remap:
+            src, sep, dst = rule.partition(":=")
+            if not sep or not _NAME.match(src) or not _NAME.match(dst):
+                raise ConfigError(f"remap entry {rule!r} must be '/from:=/to' with absolute "
+                                  "topic names")
+            table[src] = dst
+        return table
+
+    def wants(self, topic: str) -> bool:
+        """True when ``topic`` (bag name) is to be published."""
+        if topic == TOPIC_CLOCK and not self.clock:
+            return False
+        return not self.topics or any(fnmatch.fnmatchcase(topic, p) for p in self.topics)
+
+
+class Replayer:
+    """Publishes one bag on one rclpy node (see the module docstring for the pacing)."""
+
+    def __init__(self, node: Any, cfg: ReplayConfig) -> None:
+        self.node = node
+        self.cfg = cfg
+        self.log = node.get_logger()
+        self.remap = cfg.remap_table()
+        self.bag: OpenedBag = open_bag(cfg.bag)
+        topics = dict(self.bag.topics)
+        if self.bag.recovered:  # no index: one pass to learn the topics of a truncated bag
+            for raw in self.bag.messages():
+                topics.setdefault(raw.topic, raw.msgtype)
+            self.bag = open_bag(cfg.bag)
+        self.types = {t: ty for t, ty in topics.items() if cfg.wants(t)}
+        if not self.types:
+            raise BagError(f"{cfg.bag}: none of its topics {sorted(topics)} is selected by "
+                           f"topics={list(cfg.topics)}")
+        self.pubs: dict[str, Any] = {}
+        self.counts: Counter[str] = Counter()
+        self.late = 0  # timed mode: messages published more than 10 ms after their deadline
+        self.unacked = 0
+        for topic, type_name in self.types.items():
+            self._make_publisher(topic, type_name)
+
+    def _make_publisher(self, topic: str, type_name: str) -> None:
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.cfg.qos_depth,
+                         reliability=ReliabilityPolicy.RELIABLE,
+                         durability=DurabilityPolicy.VOLATILE)
+        try:
+            cls = _import_msg(type_name)
+        except (ImportError, AttributeError, ValueError) as exc:
+            self.log.warning(f"not replaying {topic}: cannot import {type_name}: {exc}")
+            return
+        out = self.remap.get(topic, topic)
+        self.pubs[topic] = self.node.create_publisher(cls, out, qos)
+        self.log.info(f"replaying {topic}" + (f" as {out}" if out != topic else "")
+                      + f" [{type_name}]")
+
+    def wait_for_subscribers(self, stop: threading.Event) -> bool:
+        """Wait until every publisher has a matched subscriber, or the timeout; True if all."""
+        deadline = time.monotonic() + self.cfg.wait_for_subscribers_s
+        while not stop.is_set():
+            if all(p.get_subscription_count() > 0 for p in self.pubs.values()):
+                return True
+            if time.monotonic() >= deadline:
+                idle = [t for t, p in self.pubs.items() if p.get_subscription_count() == 0]
+                if self.cfg.wait_for_subscribers_s > 0:
+                    self.log.warning(f"starting without subscribers on {idle}")
+                return False
+            stop.wait(0.02)
+        return False
+
+    def run(self, stop: threading.Event) -> None:
+        """Publish every selected message, paced by the mode; returns at the end or on stop."""
+        from rclpy.duration import Duration
+
+        ack_timeout = Duration(nanoseconds=int(self.cfg.ack_timeout_s * 1e9))
+        t0_ns: int | None = None
+        wall0 = 0.0
+        pending: Counter[str] = Counter()  # as_fast: messages published since the last ack wait
+        for raw in self.bag.messages():
+            if stop.is_set():
+                break
+            pub = self.pubs.get(raw.topic)
+            if pub is None:
+                continue
+            if self.cfg.mode == "timed":
+                if t0_ns is None:
+                    t0_ns, wall0 = raw.log_time_ns, time.monotonic()
+                due = wall0 + (raw.log_time_ns - t0_ns) / 1e9 / self.cfg.rate
+                delay = due - time.monotonic()
+                if delay > 0 and stop.wait(delay):
+                    break
+                if time.monotonic() - due > 0.010:
+                    self.late += 1
+            self._publish(pub, raw)
+            if self.cfg.mode == "as_fast":
+                pending[raw.topic] += 1
+                # Acknowledgements come with DDS heartbeats (up to ~1 s apart here), so waiting
+                # after every message would crawl; waiting whenever half the writer's history
+                # is unacknowledged keeps every sample in it until the readers have it.
+                if pending[raw.topic] >= max(1, self.cfg.qos_depth // 2):
+                    pending[raw.topic] = 0
+                    if not pub.wait_for_all_acked(ack_timeout):
+                        self.unacked += 1
+                        self.log.warning(f"{raw.topic}: not acknowledged within "
+                                         f"{self.cfg.ack_timeout_s} s; going on")
+
+    def _publish(self, pub: Any, raw: RawMessage) -> None:
+        try:
+            pub.publish(bytes(raw.data))
+            self.counts[raw.topic] += 1
+        except Exception as exc:  # noqa: BLE001 - log and go on with the next message
+            self.log.error(f"cannot publish on {raw.topic}: {exc!r}")
+
+    def summary(self, wall_s: float) -> str:
+        """End-of-run summary text."""
+        lines = [f"replayed {sum(self.counts.values())} messages on {len(self.counts)} topics "
+                 f"in {wall_s:.2f} s from {self.cfg.bag} (mode {self.cfg.mode}"
+                 + (f", rate {self.cfg.rate}" if self.cfg.mode == "timed" else "") + ")"]
+        if self.late:
+            lines.append(f"  late by more than 10 ms: {self.late}")
+        if self.unacked:
+            lines.append(f"  not acknowledged in time: {self.unacked}")
+        width = max((len(t) for t in self.counts), default=0)
+        lines += [f"  {self.remap.get(t, t):<{width}}  {n}" for t, n in sorted(self.counts.items())]
+        return "\n".join(lines)
+
+
+def _declare_config(node: Any) -> ReplayConfig:
+    """Declare the ROS parameters from ReplayConfig's fields and build the config."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import ParameterUninitializedException
+    from rclpy.parameter import Parameter
+
+    values: dict[str, Any] = {}
+    for f in fields(ReplayConfig):
+        if f.name in ("topics", "remap"):
+            node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY)
+            try:
+                values[f.name] = tuple(node.get_parameter(f.name).value or ())
+            except ParameterUninitializedException:
+                values[f.name] = ()
+            continue
+        node.declare_parameter(f.name, f.default, ParameterDescriptor(dynamic_typing=True))
+        value = node.get_parameter(f.name).value
+        if isinstance(f.default, bool) and not isinstance(value, bool):
+            raise ConfigError(f"{f.name}={value!r} must be true or false")
+        values[f.name] = type(f.default)(value)
+    return ReplayConfig(**values)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run trainer replay`` (also ``python -m trainer.replay``)."""
+    import rclpy
+    from rclpy.duration import Duration
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.signals import SignalHandlerOptions
+
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    node = Node("replay")
+    executor = SingleThreadedExecutor(context=node.context)
+    executor.add_node(node)
+    # Publishing needs no spinning, but the node's services (parameters) and graph do.
+    spinner = threading.Thread(target=_spin, args=(executor, stop), daemon=True)
+    try:
+        try:
+            cfg = _declare_config(node)
+            player = Replayer(node, cfg)
+        except Exception as exc:  # noqa: BLE001 - any bad parameter or bag stops at start
+            node.get_logger().fatal(f"cannot start: {exc}")
+            print(f"replay: {exc}", file=sys.stderr)
+            return 2
+        spinner.start()
+        player.wait_for_subscribers(stop)
+        start = time.monotonic()
+        try:
+            player.run(stop)
+        except BagError as exc:
+            node.get_logger().error(str(exc))
+            print(player.summary(time.monotonic() - start), flush=True)
+            return 1
+        wall = time.monotonic() - start
+        # Give reliable readers the chance to fetch the tail before the publishers go away.
+        for pub in player.pubs.values():
+            pub.wait_for_all_acked(Duration(seconds=1.0))
+        print(player.summary(wall), flush=True)
+        return 0
+    finally:
+        stop.set()
+        if spinner.is_alive():
+            spinner.join(timeout=1.0)
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+def _spin(executor: Any, stop: threading.Event) -> None:
+    while not stop.is_set():
+        try:
+            executor.spin_once(timeout_sec=0.05)
+        except Exception:  # noqa: BLE001 - context shut down while stopping
+            return
+
+
+if __name__ == "__main__":
+    sys.exit(main())
