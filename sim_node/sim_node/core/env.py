@@ -363,6 +363,9 @@ class IntersectionEnv:
             raise SimError("the episode is over (all agents done); call reset(seed)")
         self._validate(actions)
         cfg = self.config
+        for v in self._vehicles.values():
+            if v.done:
+                v.state.speed_mps = 0.0
         traffic_cmds = self.autopilot_commands(
             [v.vehicle_id for v in self._vehicles.values() if not v.is_agent and v.live])
         for v in self._vehicles.values():
@@ -400,8 +403,9 @@ class IntersectionEnv:
                 rewards[v.vehicle_id] = step_reward(v.state.speed_mps, v.offset_m,
                                                     v.heading_error_rad, v.status, cfg)
             if v.done:
-                # Done vehicles stop and leave the world so they never block anyone.
-                v.state.speed_mps = 0.0
+                # Done vehicles leave the world so they never block anyone. This tick's
+                # observation still shows the state the reward was computed from; the speed
+                # drops to 0 from the next tick on (the vehicle has stopped).
                 self._world.park(v.vehicle_id)
                 if v.status in (Status.COLLISION_VEHICLE, Status.COLLISION_OTHER):
                     _log.debug("tick %d: vehicle %d %s", self._tick, v.vehicle_id,
