@@ -8,20 +8,23 @@ Pacing:
 
 - ``mode:=timed`` (default): message ``i`` is published at ``start + (log_time_i - log_time_0) /
   rate`` on the monotonic wall clock (absolute deadlines, so sleep jitter does not accumulate).
-- ``mode:=as_fast``: messages go out back to back, and whenever ``qos_depth / 2`` messages of
-  a topic are unacknowledged the player waits (``Publisher.wait_for_all_acked``, at most
-  ``ack_timeout_s``) until every matched reliable subscriber has acknowledged them, so the
-  writer's history never overwrites a sample a reader still lacks; at the end it waits for
-  all acknowledgements. (Waiting after every message would crawl: Fast DDS acknowledges with
-  its heartbeats.) Acknowledged means the subscriber's DDS reader holds the sample; a
-  subscriber whose callbacks fall more than its own queue depth behind can still drop, so
-  subscribers should use depth >= 100 as the live system does.
+- ``mode:=as_fast``: messages go out back to back on *keep-all* reliable publishers, so the
+  writer keeps every sample until each matched reader has acknowledged it (DDS retransmits
+  whatever a reader missed; nothing is overwritten on the player's side), and at the end the
+  player waits (``Publisher.wait_for_all_acked``, at most ``ack_timeout_s``) until every
+  subscriber has acknowledged everything before it exits. It does not wait for
+  acknowledgements per message: Fast DDS acknowledges on its heartbeats, measured here at up
+  to 3 s per wait, which would make "as fast" crawl. Acknowledged means the subscriber's DDS
+  reader holds the sample; a subscriber whose callbacks fall more than its own queue depth
+  behind can still drop, so use depth >= 1000 for bulk consumers or ``timed`` for nodes that
+  must see every message at their own pace (agents, attacker).
 
 Before the first message it waits up to ``wait_for_subscribers_s`` until every selected topic
 has a matched subscriber (DDS discovery takes a moment; messages published before a match are
 lost for volatile readers). ``/clock`` in the bag is republished like any topic (so nodes with
 ``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
-(names or globs); ``remap:=[/from:=/to, ...]`` renames topics on the way out.
+(names or globs); ``remap:=[/from=/to, ...]`` renames topics on the way out (``:=`` works too
+inside YAML quotes: ``-p "remap:=['/from:=/to']"``; unquoted, rcl's YAML parser rejects it).
 """
 
 from __future__ import annotations
@@ -54,10 +57,10 @@ class ReplayConfig:
     rate: float = 1.0  # timed mode: playback speed factor (2.0 = twice as fast)
     mode: str = "timed"  # "timed" | "as_fast"
     topics: tuple[str, ...] = ()  # names or globs to publish; () = all
-    remap: tuple[str, ...] = ()  # "/from:=/to" renames
+    remap: tuple[str, ...] = ()  # "/from:=/to" (or "/from=/to") renames
     clock: bool = True  # republish the bag's /clock
     wait_for_subscribers_s: float = 2.0  # wait for a matched subscriber per topic before start
-    ack_timeout_s: float = 5.0  # as_fast: longest wait for acknowledgements of one message
+    ack_timeout_s: float = 5.0  # longest wait at the end for subscribers to acknowledge all
     qos_depth: int = 100  # keep-last depth of the publishers
 
     def __post_init__(self) -> None:
@@ -85,10 +88,12 @@ class ReplayConfig:
         """``remap`` as a dict, validated."""
         table: dict[str, str] = {}
         for rule in self.remap:
-            src, sep, dst = rule.partition(":=")
+            # ":=" as in ROS remapping (needs YAML quotes on the command line:
+            # -p "remap:=['/a:=/b']"), or a plain "=" that needs none: -p remap:=[/a=/b].
+            src, sep, dst = rule.partition(":=") if ":=" in rule else rule.partition("=")
             if not sep or not _NAME.match(src) or not _NAME.match(dst):
-                raise ConfigError(f"remap entry {rule!r} must be '/from:=/to' with absolute "
-                                  "topic names")
+                raise ConfigError(f"remap entry {rule!r} must be '/from:=/to' (or /from=/to) "
+                                  "with absolute topic names")
             table[src] = dst
         return table
 
@@ -127,7 +132,9 @@ class Replayer:
     def _make_publisher(self, topic: str, type_name: str) -> None:
         from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=self.cfg.qos_depth,
+        keep_all = self.cfg.mode == "as_fast"
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+                         depth=self.cfg.qos_depth,
                          reliability=ReliabilityPolicy.RELIABLE,
                          durability=DurabilityPolicy.VOLATILE)
         try:
@@ -156,12 +163,8 @@ class Replayer:
 
     def run(self, stop: threading.Event) -> None:
         """Publish every selected message, paced by the mode; returns at the end or on stop."""
-        from rclpy.duration import Duration
-
-        ack_timeout = Duration(nanoseconds=int(self.cfg.ack_timeout_s * 1e9))
         t0_ns: int | None = None
         wall0 = 0.0
-        pending: Counter[str] = Counter()  # as_fast: messages published since the last ack wait
         for raw in self.bag.messages():
             if stop.is_set():
                 break
@@ -178,17 +181,6 @@ class Replayer:
                 if time.monotonic() - due > 0.010:
                     self.late += 1
             self._publish(pub, raw)
-            if self.cfg.mode == "as_fast":
-                pending[raw.topic] += 1
-                # Acknowledgements come with DDS heartbeats (up to ~1 s apart here), so waiting
-                # after every message would crawl; waiting whenever half the writer's history
-                # is unacknowledged keeps every sample in it until the readers have it.
-                if pending[raw.topic] >= max(1, self.cfg.qos_depth // 2):
-                    pending[raw.topic] = 0
-                    if not pub.wait_for_all_acked(ack_timeout):
-                        self.unacked += 1
-                        self.log.warning(f"{raw.topic}: not acknowledged within "
-                                         f"{self.cfg.ack_timeout_s} s; going on")
 
     def _publish(self, pub: Any, raw: RawMessage) -> None:
         try:
@@ -269,9 +261,12 @@ def main(args: list[str] | None = None) -> int:
             print(player.summary(time.monotonic() - start), flush=True)
             return 1
         wall = time.monotonic() - start
-        # Give reliable readers the chance to fetch the tail before the publishers go away.
-        for pub in player.pubs.values():
-            pub.wait_for_all_acked(Duration(seconds=1.0))
+        # Reliable readers fetch the tail (as_fast: possibly most of the bag) before we go.
+        for topic, pub in player.pubs.items():
+            if not pub.wait_for_all_acked(Duration(seconds=cfg.ack_timeout_s)):
+                player.unacked += 1
+                node.get_logger().warning(f"{topic}: not all acknowledged within "
+                                          f"{cfg.ack_timeout_s} s")
         print(player.summary(wall), flush=True)
         return 0
     finally:
