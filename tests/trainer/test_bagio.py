@@ -248,3 +248,27 @@ def test_sqlite3_bag_of_another_writer_reads_the_same(tmp_path: Path) -> None:
     writer.close()
     assert list((tmp_path / "sqlite").glob("*.db3"))
     assert_same(ep, load_episodes(tmp_path / "sqlite").episodes[0])
+
+
+def test_convert_repairs_a_truncated_bag(tmp_path: Path) -> None:
+    from trainer.convert import convert_bag, main
+
+    ep = make_episode(0, ticks=4)
+    write_episodes(tmp_path / "bag", [ep], chunk_size_bytes=32 * 1024)
+    (tmp_path / "bag" / "metadata.yaml").unlink()
+    summary = convert_bag(tmp_path / "bag", tmp_path / "fixed")
+    assert (tmp_path / "fixed" / "metadata.yaml").exists()
+    res = load_episodes(tmp_path / "fixed")
+    assert not res.report.recovered
+    assert_same(ep, res.episodes[0])
+    assert summary.num_messages == sum(res.report.message_counts.values())
+    assert main([str(tmp_path / "fixed"), str(tmp_path / "clock"), "--topics", "/clock"]) == 0
+    assert set(load_counts(tmp_path / "clock")) == {"/clock"}
+    assert main([str(tmp_path / "missing"), str(tmp_path / "x")]) == 2
+
+
+def load_counts(path: Path) -> dict[str, int]:
+    counts: dict[str, int] = {}
+    for raw in open_bag(path).messages():
+        counts[raw.topic] = counts.get(raw.topic, 0) + 1
+    return counts
