@@ -93,6 +93,7 @@ class Renderer:
         self._static = _empty_boxes()
         self._static_corners = np.zeros((0, 8, 3))
         self._static_normals = np.zeros((0, 5, 3))
+        self._static_shades = np.empty((0, 5), dtype=object)
 
     # ----------------------------------------------------------------- episode set-up
     def build(self, layout: Layout) -> None:
@@ -115,6 +116,7 @@ class Renderer:
             np.array([b.color for b in boxes], np.uint8).reshape(-1, 3))
         self._static_corners = self._static.corners()
         self._static_normals = self._static.normals()
+        self._static_shades = _shades(self._static.colors)
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
         """World points (K, 2) -> fixed-point texture pixels for cv2 drawing."""
@@ -198,43 +200,68 @@ class Renderer:
         if len(vehicles.yaws):
             corners = np.concatenate([self._static_corners, vehicles.corners()])
             normals = np.concatenate([self._static_normals, vehicles.normals()])
-            colors = np.concatenate([self._static.colors, vehicles.colors])
+            shades = np.concatenate([self._static_shades, _shades(vehicles.colors)])
         else:
-            corners, normals, colors = (self._static_corners, self._static_normals,
-                                        self._static.colors)
+            corners, normals, shades = (self._static_corners, self._static_normals,
+                                        self._static_shades)
         if not len(corners):
             return
         cam = corners @ rot.T + t  # (M, 8, 3) camera coordinates
         z = cam[..., 2]
-        x_over_z_lim = (self._w / 2) / self._f + 0.05
+        lim = (self._w / 2) / self._f + 0.05
         visible = (z.max(axis=1) > _NEAR_M) & (z.min(axis=1) < cfg.camera_view_distance_m)
-        # Frustum side culling: all corners on one side of the horizontal view cone.
+        # Frustum side culling: every corner in front and outside the same side of the view.
+        in_front = np.all(z > 0, axis=1)
         zp = np.maximum(z, 1e-6)
-        left_out = np.all(cam[..., 0] < -x_over_z_lim * zp, axis=1) & np.all(z > 0, axis=1)
-        right_out = np.all(cam[..., 0] > x_over_z_lim * zp, axis=1) & np.all(z > 0, axis=1)
-        visible &= ~(left_out | right_out)
-        idx = np.nonzero(visible)[0]
+        outside = (np.all(cam[..., 0] < -lim * zp, axis=1)
+                   | np.all(cam[..., 0] > lim * zp, axis=1)) & in_front
+        # Level of detail: a box whose height spans under a pixel at its nearest possible
+        # distance is left out (far kerbs: the ground texture already shows them).
+        centres = corners.mean(axis=1)
+        reach = np.linalg.norm(corners[:, 0, :2] - centres[:, :2], axis=1)
+        nearest = np.maximum(np.linalg.norm(centres - pos, axis=1) - reach, _NEAR_M)
+        height = corners[:, :, 2].max(axis=1) - corners[:, :, 2].min(axis=1)
+        visible &= height * self._f / nearest >= 1.0
+        idx = np.nonzero(visible & ~outside)[0]
         if not len(idx):
             return
-        centre_dist = np.linalg.norm(corners[idx].mean(axis=1) - pos, axis=1)
+        centre_dist = np.linalg.norm(centres[idx] - pos, axis=1)
         order = idx[np.argsort(-centre_dist, kind="stable")]
-        face_centres = corners[order][:, _FACES].mean(axis=2)  # (V, 5, 3)
-        facing = np.einsum("vfk,vfk->vf", normals[order], face_centres - pos) < 0
-        f, cx, cyy = self._f, self._w / 2, self._h / 2
-        scale = float(1 << _SUBPIX)
-        for row, m in enumerate(order):
-            base = colors[m].astype(np.float64)
-            for fi in np.nonzero(facing[row])[0]:
-                poly = cam[m, _FACES[fi]]
-                if poly[:, 2].min() < _NEAR_M:
-                    poly = _clip_near(poly)
-                    if len(poly) < 3:
-                        continue
-                u = cx + f * poly[:, 0] / poly[:, 2]
-                v = cyy + f * poly[:, 1] / poly[:, 2]
-                pts = np.clip(np.column_stack([u, v]) * scale, -1e6, 1e6).astype(np.int32)
-                shade = tuple(int(c) for c in np.clip(base * _FACE_SHADE[fi], 0, 255))
-                cv2.fillPoly(img, [pts], shade, lineType=cv2.LINE_8, shift=_SUBPIX)
+        world_faces = corners[order][:, _FACES]  # (V, 5, 4, 3)
+        facing = np.einsum("vfk,vfk->vf", normals[order],
+                           world_faces.mean(axis=2) - pos) < 0
+        polys = cam[order][:, _FACES]  # (V, 5, 4, 3)
+        needs_clip = polys[..., 2].min(axis=-1) < _NEAR_M
+        # Project every face at once; faces crossing the near plane are redone below.
+        zc = np.maximum(polys[..., 2], _NEAR_M)
+        scale = self._f * float(1 << _SUBPIX)
+        uv = np.empty(polys.shape[:-1] + (2,))
+        uv[..., 0] = (self._w / 2) * (1 << _SUBPIX) + scale * polys[..., 0] / zc
+        uv[..., 1] = (self._h / 2) * (1 << _SUBPIX) + scale * polys[..., 1] / zc
+        pts = np.clip(uv, -1e6, 1e6).astype(np.int32)
+        colours = shades[order]  # (V, 5) of RGB tuples
+        for row, fi in np.argwhere(facing).tolist():  # row-major keeps painter's order
+            if needs_clip[row, fi]:
+                poly = _clip_near(polys[row, fi])
+                if len(poly) < 3:
+                    continue
+                q = np.column_stack([(self._w / 2) * (1 << _SUBPIX) + scale * poly[:, 0]
+                                     / poly[:, 2], (self._h / 2) * (1 << _SUBPIX)
+                                     + scale * poly[:, 1] / poly[:, 2]])
+                face = np.clip(q, -1e6, 1e6).astype(np.int32)
+            else:
+                face = pts[row, fi]
+            cv2.fillPoly(img, [face], colours[row, fi], lineType=cv2.LINE_8, shift=_SUBPIX)
+
+
+def _shades(colors: np.ndarray) -> np.ndarray:
+    """(M, 5) object array of per-face RGB tuples: the base colour shaded per orientation."""
+    out = np.empty((len(colors), 5), dtype=object)
+    shaded = np.clip(colors[:, None, :].astype(np.float64) * _FACE_SHADE[None, :, None], 0, 255)
+    for m, row in enumerate(shaded.astype(int).tolist()):
+        for fi in range(5):
+            out[m, fi] = tuple(row[fi])
+    return out
 
 
 def _clip_near(poly: np.ndarray) -> np.ndarray:
