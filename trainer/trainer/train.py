@@ -22,6 +22,7 @@ import argparse
 import logging
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,8 @@ from tqdm import tqdm
 
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
-from agent_node.model import ModelConfig, UniversalPolicy, command_to_raw, images_to_tensor
+from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
+from trainer import losses
 from trainer.config import METHODS, TrainConfig
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
@@ -284,10 +286,130 @@ class Trainer:
 # ---------------------------------------------------------------------- behaviour cloning
 
 
+@dataclass
+class _CloneData:
+    """Frames of (image, numeric, position, alive) with the autopilot's raw action labels."""
+
+    images: list[np.ndarray] = field(default_factory=list)  # (N, H, W, 3) per frame
+    numeric: list[np.ndarray] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    alive: list[np.ndarray] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)  # (N, 2) raw in [0, 1]
+    samples: int = 0
+
+
+def _clone_rollouts(
+    env: Any, data: _CloneData, samples: int, seed_rng: np.random.Generator,
+    noise_rng: np.random.Generator, steer_noise: float, model: UniversalPolicy | None,
+) -> dict[str, float]:
+    """Drive ``samples`` agent-ticks, labelling every live agent with the autopilot command.
+
+    ``model`` None: the autopilot drives (plus steering noise); otherwise the policy's Beta
+    mean drives (DAgger: states the learner visits, labels from the expert).
+    """
+    from sim_node.core.autopilot import drive
+    from sim_node.core.env import VehicleCommand
+
+    target = data.samples + samples
+    episodes = goals = agents = 0
+    while data.samples < target:
+        obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
+        vids = sorted(obs)
+        episodes += 1
+        while True:
+            alive = np.array([not obs[v].done for v in vids])
+            labels = drive(env, [v for v, a in zip(vids, alive) if a])
+            raw = np.full((len(vids), 2), 0.5, np.float32)
+            for i, v in enumerate(vids):
+                if alive[i]:
+                    cmd = labels[v]
+                    raw[i] = ((cmd.steer + 1.0) * 0.5, cmd.throttle)
+            images = np.stack([obs[v].image for v in vids])
+            numeric = np.stack([obs[v].features for v in vids]).astype(np.float32)
+            positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32)
+            if model is None:
+                act = raw.copy()
+                act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
+            else:
+                idx, mask = neighbour_slots(positions[None], alive[None],
+                                            model.config.max_neighbours)
+                with torch.no_grad():
+                    out, _ = forward_frames(
+                        model, images_to_tensor(images), torch.from_numpy(numeric),
+                        torch.from_numpy(idx), torch.from_numpy(mask),
+                    )
+                act = out.mean().numpy()
+            commands = {
+                v: VehicleCommand(steer=float(np.clip(2.0 * act[i, 0] - 1.0, -1.0, 1.0)),
+                                  throttle=float(np.clip(act[i, 1], 0.0, 1.0)))
+                for i, v in enumerate(vids) if alive[i]
+            }
+            data.images.append(images)
+            data.numeric.append(numeric)
+            data.positions.append(positions)
+            data.alive.append(alive)
+            data.labels.append(raw)
+            data.samples += int(alive.sum())
+            res = env.step(commands)
+            obs = res.observations
+            if res.info.episode_done or data.samples >= target:
+                if res.info.episode_done:
+                    goals += int(np.sum(np.asarray(res.info.statuses) == 1))
+                    agents += len(vids)
+                break
+    return {"episodes": float(episodes), "goal_rate": goals / agents if agents else float("nan")}
+
+
+def _clone_fit(
+    model: UniversalPolicy, optimizer: torch.optim.Optimizer, data: _CloneData, epochs: int,
+    minibatch: int, shuffle: torch.Generator,
+) -> tuple[float, float]:
+    """Maximise the Beta log-likelihood of the labels; return the last epoch's (nll, mae)."""
+    images = np.stack(data.images)
+    numeric = torch.from_numpy(np.stack(data.numeric))
+    alive = np.stack(data.alive)
+    idx, mask = neighbour_slots(np.stack(data.positions), alive, model.config.max_neighbours)
+    idx_t, mask_t = torch.from_numpy(idx), torch.from_numpy(mask)
+    # Clip into (0.01, 0.99): the Beta density (and its log) is unbounded at the edges.
+    targets = torch.from_numpy(np.clip(np.stack(data.labels), 0.01, 0.99))
+    valid = torch.from_numpy(alive)
+    num_frames = images.shape[0]
+    frames_per_mb = max(1, minibatch // images.shape[1])
+    model.train()
+    nll = mae = float("nan")
+    for _ in range(epochs):
+        order = torch.randperm(num_frames, generator=shuffle)
+        sum_nll = sum_mae = 0.0
+        count = 0
+        for start in range(0, num_frames, frames_per_mb):
+            mb = order[start : start + frames_per_mb]
+            x = images_to_tensor(images[mb.numpy()].reshape(-1, *images.shape[2:]))
+            out, _ = forward_frames(
+                model, x, numeric[mb].reshape(-1, numeric.shape[-1]), idx_t[mb], mask_t[mb]
+            )
+            mb_valid = valid[mb].reshape(-1)
+            target = targets[mb].reshape(-1, 2)
+            loss = -losses.masked_mean(out.distribution().log_prob(target), mb_valid)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            with torch.no_grad():
+                err = (out.mean() - target).abs().mean(dim=1)
+            n_valid = int(mb_valid.sum())
+            sum_nll += float(loss.detach()) * n_valid
+            sum_mae += float((err * mb_valid).sum())
+            count += n_valid
+        nll, mae = sum_nll / max(count, 1), sum_mae / max(count, 1)
+    model.eval()
+    return nll, mae
+
+
 def behaviour_clone(
     out_path: str | Path,
     samples: int = 3000,
     epochs: int = 8,
+    dagger_rounds: int = 2,
     minibatch: int = 64,
     lr: float = 3e-4,
     seed: int = 0,
@@ -300,116 +422,53 @@ def behaviour_clone(
 ) -> dict[str, float]:
     """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
 
-    Episodes are driven by ``sim_node.core.autopilot`` (its command plus uniform steering
-    noise of +-``steer_noise`` is executed, so the data also shows recoveries from small
-    errors; the label is always the clean autopilot command). The policy maximises the Beta
-    log-likelihood of the labels (raw actions clipped into (0.01, 0.99), where the density
-    is finite), with neighbour slots from the same tick, as at run time.
+    Round 0 lets ``sim_node.core.autopilot`` drive (its command plus uniform steering noise of
+    +-``steer_noise`` executed, the clean command as the label). Plain cloning drifts off the
+    road (compounding errors), so ``dagger_rounds`` DAgger rounds (Ross et al. 2011) follow:
+    the policy's Beta mean drives, the autopilot labels the states the policy reaches, and the
+    policy is refit on everything collected. Each round adds ``samples`` agent-ticks and runs
+    ``epochs`` epochs of Beta log-likelihood maximisation (neighbour slots as at run time).
     """
-    from sim_node.core.autopilot import drive
     from sim_node.core.config import SimConfig
-    from sim_node.core.env import IntersectionEnv, VehicleCommand
+    from sim_node.core.env import IntersectionEnv
 
     torch.set_num_threads(num_threads)
     mcfg = model_config if model_config is not None else ModelConfig()
-    seeds = np.random.SeedSequence(seed).spawn(3)
+    seeds = np.random.SeedSequence(seed).spawn(4)
     model = _seeded_model(mcfg, int(seeds[0].generate_state(1)[0]))
     seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
     noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
+    shuffle = torch.Generator().manual_seed(int(seeds[3].generate_state(1)[0]))
     sim_kwargs: dict[str, Any] = {"scenario": scenario, "render_images": True}
     if max_ticks is not None:
         sim_kwargs["max_ticks"] = max_ticks
     sim_kwargs.update(sim_overrides or {})
     env = IntersectionEnv(SimConfig(**sim_kwargs))
-    frames_img: list[np.ndarray] = []
-    frames_num: list[np.ndarray] = []
-    frames_pos: list[np.ndarray] = []
-    frames_alive: list[np.ndarray] = []
-    frames_raw: list[np.ndarray] = []
-    total = 0
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    data = _CloneData()
+    result: dict[str, float] = {}
     try:
-        while total < samples:
-            obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
-            vids = sorted(obs)
-            while total < samples:
-                alive = np.array([not obs[v].done for v in vids])
-                if not alive.any():
-                    break
-                labels = drive(env, [v for v, a in zip(vids, alive) if a])
-                raw = np.full((len(vids), 2), 0.5, np.float32)
-                commands: dict[int, VehicleCommand] = {}
-                for i, v in enumerate(vids):
-                    if not alive[i]:
-                        continue
-                    cmd = labels[v]
-                    raw[i] = command_to_raw(
-                        torch.tensor(cmd.steer), torch.tensor(cmd.throttle)
-                    ).numpy()
-                    noisy = float(np.clip(cmd.steer + noise_rng.uniform(-1, 1) * steer_noise,
-                                          -1.0, 1.0))
-                    commands[v] = VehicleCommand(steer=noisy, throttle=cmd.throttle)
-                frames_img.append(np.stack([obs[v].image for v in vids]))
-                frames_num.append(np.stack([obs[v].features for v in vids]).astype(np.float32))
-                frames_pos.append(np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32))
-                frames_alive.append(alive)
-                frames_raw.append(raw)
-                total += int(alive.sum())
-                res = env.step(commands)
-                obs = res.observations
-                if res.info.episode_done:
-                    break
+        for round_ in range(dagger_rounds + 1):
+            roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
+                                   None if round_ == 0 else model)
+            nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle)
+            driver = "autopilot" if round_ == 0 else "policy"
+            _LOG.info("bc round %d/%d (%s drove, goal rate %.2f) | %d samples | nll %.4f | "
+                      "mean-action abs error %.4f", round_, dagger_rounds, driver,
+                      roll["goal_rate"], data.samples, nll, mae)
+            result = {"nll": nll, "mean_abs_error": mae, "samples": float(data.samples),
+                      f"goal_rate_round{round_}": roll["goal_rate"], **result}
     finally:
         env.close()
-
-    images = np.stack(frames_img)
-    numeric = torch.from_numpy(np.stack(frames_num))
-    alive_all = np.stack(frames_alive)
-    idx, mask = neighbour_slots(np.stack(frames_pos), alive_all, mcfg.max_neighbours)
-    idx_t, mask_t = torch.from_numpy(idx), torch.from_numpy(mask)
-    targets = torch.from_numpy(np.clip(np.stack(frames_raw), 0.01, 0.99))
-    valid = torch.from_numpy(alive_all)
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    shuffle = torch.Generator().manual_seed(int(seeds[2].generate_state(1)[0]))
-    num_frames = images.shape[0]
-    frames_per_mb = max(1, minibatch // len(frames_img[0]))
-    model.train()
-    nll = mae = 0.0
-    for epoch in range(epochs):
-        order = torch.randperm(num_frames, generator=shuffle)
-        sum_nll = sum_mae = 0.0
-        count = 0
-        for start in range(0, num_frames, frames_per_mb):
-            mb = order[start : start + frames_per_mb]
-            x = images_to_tensor(images[mb.numpy()].reshape(-1, *images.shape[2:]))
-            out, _ = forward_frames(
-                model, x, numeric[mb].reshape(-1, numeric.shape[-1]), idx_t[mb], mask_t[mb]
-            )
-            mb_valid = valid[mb].reshape(-1)
-            target = targets[mb].reshape(-1, 2)
-            logp = out.distribution().log_prob(target)
-            loss = -(logp * mb_valid).sum() / mb_valid.sum().clamp_min(1)
-            optimizer.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-            optimizer.step()
-            with torch.no_grad():
-                err = (out.mean() - target).abs().mean(dim=1)
-            n_valid = int(mb_valid.sum())
-            sum_nll += float(loss.detach()) * n_valid
-            sum_mae += float((err * mb_valid).sum())
-            count += n_valid
-        nll, mae = sum_nll / max(count, 1), sum_mae / max(count, 1)
-        _LOG.info("bc epoch %d/%d | nll %.4f | mean-action abs error %.4f", epoch + 1, epochs,
-                  nll, mae)
-    model.eval()
     ckpt_id = save_checkpoint(
         out_path, model, method="bc",
-        extra={"samples": int(valid.sum()), "epochs": epochs, "seed": seed,
-               "scenario": scenario, "final_nll": nll, "final_mean_abs_error": mae,
-               "note": "behaviour clone of sim_node.core.autopilot"},
+        extra={"samples": data.samples, "epochs": epochs, "dagger_rounds": dagger_rounds,
+               "seed": seed, "scenario": scenario, "final_nll": result["nll"],
+               "final_mean_abs_error": result["mean_abs_error"],
+               "note": "behaviour clone (DAgger) of sim_node.core.autopilot"},
     )
     _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
-    return {"nll": nll, "mean_abs_error": mae, "samples": float(valid.sum())}
+    return result
 
 
 # ---------------------------------------------------------------------- CLI
@@ -441,7 +500,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--bc-samples", type=int, default=3000, help="bc: agent-ticks to clone")
-    p.add_argument("--bc-epochs", type=int, default=8)
+    p.add_argument("--bc-epochs", type=int, default=8, help="bc: epochs per round")
+    p.add_argument("--bc-dagger-rounds", type=int, default=2,
+                   help="bc: rounds where the policy drives and the autopilot labels")
     return p
 
 
@@ -453,7 +514,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.method == "bc":
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
-                epochs=args.bc_epochs, seed=args.seed, scenario=args.scenario,
+                epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed, scenario=args.scenario,
                 max_ticks=args.max_ticks, num_threads=args.threads,
             )
             return 0
