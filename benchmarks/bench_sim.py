@@ -28,11 +28,8 @@ from typing import Any, Callable
 import numpy as np
 
 from sim_node.core import env as env_mod
-from sim_node.core.autopilot import Autopilot
 from sim_node.core.config import SimConfig
 from sim_node.core.env import IntersectionEnv
-from sim_node.core.render import Renderer
-from sim_node.core.world import CollisionWorld
 
 HIGHWAY_CONFIG: dict[str, Any] = {
     "controlled_vehicles": 3,
@@ -217,6 +214,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    # The instrumented classes are imported so a reader sees what is timed.
-    _ = (Autopilot, CollisionWorld, Renderer)
     main()

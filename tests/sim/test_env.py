@@ -219,3 +219,14 @@ def test_bad_calls_and_actions_raise_sim_error(make_env) -> None:
     assert env.tick == 0  # nothing advanced on a rejected action
     with pytest.raises(SimError, match="unknown vehicle id"):
         env.route(42)
+
+
+def test_feature_controller_keeps_the_lane_from_features_alone(make_env) -> None:
+    env = make_env(scenario="S1", render_images=False)
+    obs = env.reset(seed=2)
+    for _ in range(25):  # agent 1 drives straight towards the junction
+        cmds = {1: autopilot.feature_controller(obs[1].features, target_speed_mps=5.0)}
+        res = env.step(cmds)
+        obs = res.observations
+    assert obs[1].status == Status.ACTIVE
+    assert abs(obs[1].features[3]) < 0.3 and obs[1].speed_mps > 3.0

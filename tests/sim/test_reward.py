@@ -74,7 +74,6 @@ def test_goal_gives_plus_20_once_then_zero(make_env) -> None:
 
 
 def _lane_pose(env: IntersectionEnv, vid: int, ahead_m: float = 0.0):
-    obs = env.last_info  # noqa: F841 - keep the API exercised
     route = env.route(vid)
     s = route.entry_s_m - 12.0 + ahead_m
     return route.pose_at(s)

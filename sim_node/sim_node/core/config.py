@@ -112,7 +112,8 @@ class SimConfig:
         if self.camera_hfov_deg >= 170:
             raise SimError(f"SimConfig.camera_hfov_deg={self.camera_hfov_deg} must be < 170")
         if not 0 <= self.camera_pitch_deg < 60:
-            raise SimError(f"SimConfig.camera_pitch_deg={self.camera_pitch_deg} must be in [0, 60)")
+            raise SimError(
+                f"SimConfig.camera_pitch_deg={self.camera_pitch_deg} must be in [0, 60)")
         if self.v_min_mps > self.v_max_mps:
             raise SimError(
                 f"SimConfig.v_min_mps={self.v_min_mps} must be <= v_max_mps={self.v_max_mps}"

@@ -143,7 +143,7 @@ class Layout:
     @property
     def half_road_m(self) -> float:
         """Half width of a road including its shoulders (kerbs start here)."""
-        return 2 * self.geometry.lane_width_m / 2 + SHOULDER_M
+        return self.geometry.lane_width_m + SHOULDER_M
 
     def bounds_m(self) -> tuple[float, float, float, float]:
         """(xmin, xmax, ymin, ymax) that contains the whole map."""
@@ -234,7 +234,8 @@ def build_layout(scenario: str, geometry_index: int) -> Layout:
     try:
         geom = GEOMETRIES[scenario][geometry_index]
     except (KeyError, IndexError):
-        raise SimError(f"no junction geometry {geometry_index} for scenario {scenario!r}") from None
+        raise SimError(
+            f"no junction geometry {geometry_index} for scenario {scenario!r}") from None
     n_arms = len(geom.arm_names)
     half = geom.lane_width_m + SHOULDER_M
     kerb_off = half + KERB_WIDTH_M / 2
