@@ -83,7 +83,8 @@ def test_risk_advantage_and_credit_hand_case() -> None:
 
 
 def test_safety_loss_masks_rows() -> None:
-    loss = losses.safety_loss(_t([1.0, 3.0, 100.0]), _t([0.0, 1.0, 0.0]), _t([1, 1, 0], torch.bool))
+    mask = _t([1, 1, 0], torch.bool)
+    loss = losses.safety_loss(_t([1.0, 3.0, 100.0]), _t([0.0, 1.0, 0.0]), mask)
     assert float(loss) == pytest.approx((1.0 + 4.0) / 2)
 
 
@@ -137,7 +138,8 @@ def test_regulariser_zero_for_identical_inputs_with_finite_gradient() -> None:
     # Different distributions: positive and equal to sqrt(0.5 KL + eps) - sqrt(eps).
     kl = losses.beta_kl(a, b, a + 1.0, b)
     reg2 = losses.kl_regulariser(a, b, a + 1.0, b, eps=1e-6)
-    assert float(reg2.detach()) == pytest.approx(math.sqrt(0.5 * float(kl.detach()) + 1e-6) - 1e-3, rel=1e-5)
+    expect = math.sqrt(0.5 * float(kl.detach()) + 1e-6) - 1e-3
+    assert float(reg2.detach()) == pytest.approx(expect, rel=1e-5)
 
 
 def test_perturbation_constraint_rms_and_l2() -> None:

@@ -110,3 +110,32 @@ def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
     for x, y in zip(_weights(full.model), _weights(rest.model)):
         assert torch.equal(x, y)
     assert full.history[-1]["mean_return"] == rest.history[-1]["mean_return"]
+
+
+@pytest.mark.slow
+def test_behaviour_clone_tiny(tmp_path: Path) -> None:
+    pytest.importorskip("pybullet")
+    from trainer.train import behaviour_clone
+
+    from test_ppo import TINY_MODEL
+
+    result = behaviour_clone(tmp_path / "bc.pt", samples=9, epochs=1, dagger_rounds=1,
+                             max_ticks=3, model_config=TINY_MODEL, num_threads=1)
+    assert np.isfinite(result["nll"])
+    assert load_checkpoint(tmp_path / "bc.pt").method == "bc"
+
+
+@pytest.mark.slow
+def test_cli_trains_and_resumes(tmp_path: Path) -> None:
+    pytest.importorskip("pybullet")
+    out = tmp_path / "run"
+    common = ["--method", "mappo", "--iterations", "2", "--episodes-per-iter", "1",
+              "--max-ticks", "2", "--epochs", "1", "--threads", "1", "--no-progress",
+              "--out", str(out)]
+    assert main(common + ["--stop-after", "1"]) == 0
+    assert load_checkpoint(out / "ckpt_last.pt").meta["iteration"] == 1
+    assert main(common + ["--resume", str(out / "ckpt_last.pt")]) == 0
+    assert load_checkpoint(out / "ckpt_last.pt").meta["iteration"] == 2
+    # a different configuration cannot resume this run
+    assert main([*common[:-2], "--seed", "1", "--out", str(out),
+                 "--resume", str(out / "ckpt_last.pt")]) == 2

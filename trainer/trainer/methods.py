@@ -59,7 +59,9 @@ _SPECS: dict[str, MethodSpec] = {
     "risk_only": MethodSpec(
         "risk_only", risk=True, kl_regulariser=False, constraints=False, ernie=False
     ),
-    "rccmarl": MethodSpec("rccmarl", risk=True, kl_regulariser=True, constraints=True, ernie=False),
+    "rccmarl": MethodSpec(
+        "rccmarl", risk=True, kl_regulariser=True, constraints=True, ernie=False
+    ),
     "ernie": MethodSpec("ernie", risk=False, kl_regulariser=False, constraints=False, ernie=True),
 }
 assert tuple(_SPECS) == METHODS

@@ -399,8 +399,9 @@ def ppo_update(
 
             if spec.constraints and c1_value is not None and c2_value is not None:
                 # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
-                multipliers.alpha = losses.dual_ascent(multipliers.alpha, c1_value, cfg.lagrange_lr)
-                multipliers.beta = losses.dual_ascent(multipliers.beta, c2_value, cfg.lagrange_lr)
+                lr_dual = cfg.lagrange_lr
+                multipliers.alpha = losses.dual_ascent(multipliers.alpha, c1_value, lr_dual)
+                multipliers.beta = losses.dual_ascent(multipliers.beta, c2_value, lr_dual)
 
             steps += 1
             epoch_kl.append(float(pg.approx_kl))

@@ -514,7 +514,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.method == "bc":
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
-                epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed, scenario=args.scenario,
+                epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
+                scenario=args.scenario,
                 max_ticks=args.max_ticks, num_threads=args.threads,
             )
             return 0
