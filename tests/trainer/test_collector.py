@@ -60,3 +60,16 @@ def test_same_seed_same_experience_and_memory_cap() -> None:
     finally:
         collector.close()
     assert st.samples >= 5 and len(eps) == 1 and eps[0].truncated
+
+
+def test_collected_bag_trains_offline(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    pytest.importorskip("rosbags")
+    from trainer.collector import write_bag
+    from trainer.train import Trainer
+
+    episodes, _ = _collect("rccmarl")
+    write_bag(tmp_path / "bag", episodes)
+    cfg = tiny_config("rccmarl", iterations=1, episodes_per_iter=1)
+    trainer = Trainer(cfg, tmp_path / "run", data=[tmp_path / "bag"], progress=False)
+    history = trainer.train()
+    assert np.isfinite(history[0]["policy_loss"]) and "c2" in history[0]
