@@ -2,6 +2,7 @@ cmake_minimum_required(VERSION 3.16)
 project(rccmarl_msgs)
 
 find_package(ament_cmake REQUIRED)
+find_package(ament_cmake_python REQUIRED)
 find_package(rosidl_default_generators REQUIRED)
 find_package(std_msgs REQUIRED)
 
@@ -15,6 +16,9 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "srv/ReloadCheckpoint.srv"
   DEPENDENCIES std_msgs
 )
+
+# rccmarl_ros: helpers shared by the nodes' ROS shells (parameters from configs, clean exit)
+ament_python_install_package(rccmarl_ros)
 
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()

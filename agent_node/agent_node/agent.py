@@ -1,0 +1,235 @@
+"""``ros2 run agent_node agent``: one vehicle's universal policy, sharing features over DDS.
+
+    ros2 run agent_node agent --ros-args -r __ns:=/vehicle_2 -p vehicle_id:=2 \\
+        [-p checkpoint:=path.pt] [-p deterministic:=false -p seed:=7] \\
+        [-r camera/image_raw:=camera/image_attacked]     # put the attacker in the path
+
+Per tick (docs/architecture.md, "Lockstep protocol"): when the camera frame and the state of a
+tick have both arrived it encodes them and publishes ``features`` at once; then, when every
+live neighbour's features for that tick have arrived (or ``neighbour_timeout_s`` passed: it
+then acts without them and says so in the control message and the log) it publishes
+``control``. Malformed input (wrong image size/encoding, NaN state, features of another
+checkpoint) is rejected with a log line and the node keeps running. The checkpoint is
+reloaded by the ``reload_checkpoint`` service or by setting the ``checkpoint`` parameter.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+
+from agent_node.checkpoint import CheckpointError
+from agent_node.convert import (
+    ConversionError,
+    features_from_msg,
+    image_from_msg,
+    numeric_from_state,
+    stamp_key,
+)
+from agent_node.runner import AgentConfig, PolicyRunner, TickExchange
+from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
+from rccmarl_msgs.srv import ReloadCheckpoint
+from rccmarl_ros.node_util import ParameterError, declare_config, run
+
+#: lockstep keeps one tick in flight; the depth only absorbs bursts (no loss at 300 Hz)
+QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class AgentNode(Node):
+    """Thin shell around :class:`PolicyRunner` and :class:`TickExchange`."""
+
+    def __init__(self) -> None:
+        super().__init__("agent")
+        self.config = declare_config(self, AgentConfig)
+        try:
+            self.runner = PolicyRunner(self.config)
+        except CheckpointError as exc:
+            raise ParameterError(f"checkpoint: {exc}") from exc
+        self.exchange = TickExchange(self.config.peers, self.config.neighbour_timeout_s)
+        self.episode: int | None = None
+        self.rejected = 0
+        self.ticks_acted = 0
+        self.ticks_timed_out = 0
+
+        self.features_pub = self.create_publisher(EncodedFeatures, "features", QOS)
+        self.control_pub = self.create_publisher(VehicleControl, "control", QOS)
+        self.create_subscription(Image, "camera/image_raw", self.on_image, QOS)
+        self.create_subscription(VehicleState, "state", self.on_state, QOS)
+        for peer in self.config.peers:
+            self.create_subscription(
+                EncodedFeatures, f"/vehicle_{peer}/features",
+                lambda msg, peer=peer: self.on_neighbour(peer, msg), QOS)
+        self.create_service(ReloadCheckpoint, "reload_checkpoint", self.on_reload)
+        self.add_on_set_parameters_callback(self.on_parameters)
+        # timeouts are checked on a short timer; arrivals are handled in their callbacks
+        self.create_timer(0.005, self.check_timeouts)
+        self.get_logger().info(
+            f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
+            f"({self.runner.loaded.method}), peers {list(self.config.peers)}, "
+            f"{'deterministic' if self.config.deterministic else 'stochastic'}, "
+            f"camera topic {self.resolve_topic_name('camera/image_raw')}")
+
+    # --- inputs --------------------------------------------------------------------------
+    def _reject(self, what: str, exc: Exception) -> None:
+        self.rejected += 1
+        self.get_logger().warning(f"rejected {what}: {exc} (rejected so far: {self.rejected})")
+
+    def on_image(self, msg: Image) -> None:
+        """Camera frame of a tick: check it, keep it until the state of the tick arrives."""
+        cfg = self.runner.loaded.config
+        try:
+            image = image_from_msg(msg, cfg.image_height_px, cfg.image_width_px)
+        except ConversionError as exc:
+            self._reject("camera image", exc)
+            return
+        key = stamp_key(msg.header.stamp)
+        self.exchange.add_image(key, image)
+        self.try_encode(key)
+
+    def on_state(self, msg: VehicleState) -> None:
+        """State of a tick: check it, start a new episode's bookkeeping if needed."""
+        if msg.vehicle_id != self.config.vehicle_id:
+            self._reject("state", ConversionError(
+                f"state is for vehicle {msg.vehicle_id}, this agent drives "
+                f"{self.config.vehicle_id}"))
+            return
+        try:
+            numeric_from_state(msg)
+        except ConversionError as exc:
+            self._reject("state", exc)
+            return
+        if self.episode != msg.episode:
+            if self.episode is not None:
+                self.get_logger().info(f"episode {msg.episode} started")
+            self.episode = msg.episode
+            self.exchange.reset(before=stamp_key(msg.header.stamp))
+        key = stamp_key(msg.header.stamp)
+        self.exchange.add_state(key, msg)
+        self.try_encode(key)
+
+    def on_neighbour(self, peer: int, msg: EncodedFeatures) -> None:
+        """A neighbour's features: usable if same model, right length, finite."""
+        key = stamp_key(msg.header.stamp)
+        xy = (float(msg.x_m), float(msg.y_m))
+        features = None
+        if msg.done:
+            pass  # a done neighbour is masked, never waited for
+        elif msg.checkpoint_id != self.runner.checkpoint_id:
+            self.rejected += 1
+            self.get_logger().warning(
+                f"rejected features of vehicle {peer}: checkpoint {msg.checkpoint_id!r} is "
+                f"not this agent's {self.runner.checkpoint_id!r}",
+                throttle_duration_sec=5.0)
+        else:
+            try:
+                features = features_from_msg(msg, self.runner.feature_dim)
+            except ConversionError as exc:
+                self._reject(f"features of vehicle {peer}", exc)
+        self.exchange.add_neighbour(key, peer, xy, features, bool(msg.done))
+        self.try_act(key)
+
+    # --- the tick ------------------------------------------------------------------------
+    def try_encode(self, key: int) -> None:
+        """Once image and state of a tick are in: encode, publish features, maybe act."""
+        obs = self.exchange.observation(key)
+        if obs is None:
+            return
+        image, state = obs
+        numeric = numeric_from_state(state)
+        features = self.runner.encode(image, numeric)
+        out = EncodedFeatures()
+        out.header = state.header
+        out.vehicle_id = self.config.vehicle_id
+        out.episode, out.tick = state.episode, state.tick
+        out.checkpoint_id = self.runner.checkpoint_id
+        out.x_m, out.y_m = state.x_m, state.y_m
+        out.done = bool(state.done)
+        out.features = features.tolist()
+        self.features_pub.publish(out)
+        self.exchange.set_features(key, features, time.monotonic())
+        if state.done:
+            self.exchange.take(key)  # a done vehicle needs no control
+            return
+        self.try_act(key)
+
+    def try_act(self, key: int) -> None:
+        """Act on the tick if every awaited neighbour was heard (or it timed out)."""
+        may_act, timed_out = self.exchange.ready(key, time.monotonic())
+        if not may_act:
+            return
+        tick, neighbours = self.exchange.take(key)
+        state: Any = tick.state
+        decision = self.runner.act(tick.features, (state.x_m, state.y_m), neighbours)
+        msg = VehicleControl()
+        msg.header = state.header
+        msg.vehicle_id = self.config.vehicle_id
+        msg.episode, msg.tick = state.episode, state.tick
+        msg.steer, msg.throttle = decision.steer, decision.throttle
+        msg.raw_action = list(decision.raw_action)
+        msg.log_prob, msg.value, msg.safety = decision.log_prob, decision.value, decision.safety
+        msg.deterministic = self.config.deterministic
+        msg.neighbours_used = decision.neighbours_used
+        msg.neighbours_timed_out = timed_out
+        msg.checkpoint_id = self.runner.checkpoint_id
+        self.control_pub.publish(msg)
+        self.ticks_acted += 1
+        if timed_out:
+            self.ticks_timed_out += 1
+            missing = sorted(self.exchange.absent)
+            self.get_logger().warning(
+                f"tick {state.tick}: acted without features of vehicle(s) {missing} "
+                f"(no message within {self.config.neighbour_timeout_s:.2f} s)",
+                throttle_duration_sec=2.0)
+
+    def check_timeouts(self) -> None:
+        """Timer: act on ticks whose neighbour wait has run out."""
+        for key in self.exchange.pending_keys():
+            self.try_act(key)
+
+    # --- reload --------------------------------------------------------------------------
+    def _reload(self, path: str) -> tuple[bool, str]:
+        try:
+            new_id = self.runner.reload(path or self.config.checkpoint)
+        except CheckpointError as exc:
+            self.get_logger().error(f"reload failed, keeping {self.runner.checkpoint_id}: {exc}")
+            return False, str(exc)
+        self.get_logger().info(f"loaded checkpoint {new_id} from {path or 'default'}")
+        return True, f"loaded {new_id}"
+
+    def on_reload(self, request: Any, response: Any) -> Any:
+        """Service ``reload_checkpoint``: load ``request.path`` ("" = the current one)."""
+        response.success, response.message = self._reload(request.path)
+        response.checkpoint_id = self.runner.checkpoint_id
+        return response
+
+    def on_parameters(self, params: list[Any]) -> SetParametersResult:
+        """Setting ``checkpoint`` at run time reloads it; other parameters are fixed."""
+        for p in params:
+            if p.name != "checkpoint":
+                return SetParametersResult(
+                    successful=False, reason=f"{p.name} can only be set at start")
+        for p in params:
+            ok, message = self._reload(str(p.value))
+            if not ok:
+                return SetParametersResult(successful=False, reason=message)
+        return SetParametersResult(successful=True)
+
+    def close(self) -> None:
+        """Final log line with the node's counters."""
+        self.get_logger().info(
+            f"stopping: acted on {self.ticks_acted} ticks, {self.ticks_timed_out} without all "
+            f"neighbours, {self.rejected} inputs rejected")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run agent_node agent``."""
+    return run(AgentNode, args=args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

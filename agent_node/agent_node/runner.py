@@ -1,0 +1,278 @@
+"""The agent's pure core: run the policy for one vehicle, and keep one tick's exchange in order.
+
+No rclpy here. :class:`PolicyRunner` owns the model loaded from a checkpoint and turns one
+observation into high-level features and then into a control decision. :class:`TickExchange`
+is the bookkeeping of the lockstep protocol for one vehicle (docs/architecture.md): which
+observation parts of a tick have arrived, which neighbours' features have, and when the agent
+may act (all live neighbours heard from, or the timeout passed). The node (``agent.py``) only
+moves messages in and out of these two.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from agent_node.checkpoint import LoadedCheckpoint, default_checkpoint_path, load_checkpoint
+from agent_node.errors import AgentError
+from agent_node.model import images_to_tensor, order_neighbours, raw_to_command
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Parameters of one agent node (ROS parameters are declared from these fields).
+
+    Fields:
+        vehicle_id: the vehicle this agent drives (1-based).
+        num_agents: agents in the system; neighbours are the other ids in 1..num_agents.
+        checkpoint: policy checkpoint file; "" = the default checkpoint shipped with agent_node.
+        deterministic: act with the Beta mean (inference, paper 3.5.2) instead of sampling.
+        seed: seed of the sampling generator (stochastic mode).
+        neighbour_timeout_s: how long to wait for neighbours' features of a tick before
+            acting without the missing ones (wall-clock seconds).
+        torch_threads: intra-op threads of this process (several agents share the CPU).
+    """
+
+    vehicle_id: int = 1
+    num_agents: int = 3
+    checkpoint: str = ""
+    deterministic: bool = True
+    seed: int = 0
+    neighbour_timeout_s: float = 0.2
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.num_agents < 1:
+            raise AgentError(f"num_agents must be >= 1, got {self.num_agents}")
+        if not 1 <= self.vehicle_id <= self.num_agents:
+            raise AgentError(
+                f"vehicle_id must be in 1..num_agents={self.num_agents}, got {self.vehicle_id}"
+            )
+        if not (math.isfinite(self.neighbour_timeout_s) and self.neighbour_timeout_s >= 0):
+            raise AgentError(
+                f"neighbour_timeout_s must be a finite number >= 0, got "
+                f"{self.neighbour_timeout_s}"
+            )
+        if self.torch_threads < 1:
+            raise AgentError(f"torch_threads must be >= 1, got {self.torch_threads}")
+
+    @property
+    def peers(self) -> tuple[int, ...]:
+        """Ids of the neighbours whose features this agent fuses."""
+        return tuple(i for i in range(1, self.num_agents + 1) if i != self.vehicle_id)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One control decision and what the policy computed for it."""
+
+    raw_action: tuple[float, float]
+    steer: float
+    throttle: float
+    log_prob: float
+    value: float
+    safety: float
+    neighbours_used: int
+
+
+class PolicyRunner:
+    """The universal policy for one vehicle: encode an observation, then act on it."""
+
+    def __init__(self, config: AgentConfig) -> None:
+        self.config = config
+        torch.set_num_threads(config.torch_threads)
+        self._generator = torch.Generator().manual_seed(config.seed)
+        self.loaded: LoadedCheckpoint = self._load(config.checkpoint)
+
+    @staticmethod
+    def _load(path: str) -> LoadedCheckpoint:
+        return load_checkpoint(path or default_checkpoint_path())
+
+    @property
+    def checkpoint_id(self) -> str:
+        """Identity of the loaded weights (travels in EncodedFeatures / VehicleControl)."""
+        return self.loaded.checkpoint_id
+
+    @property
+    def feature_dim(self) -> int:
+        """Length F of the shared high-level feature vector."""
+        return self.loaded.config.feature_dim
+
+    def reload(self, path: str) -> str:
+        """Load another checkpoint (same shape or not); keeps the old one if loading fails."""
+        self.loaded = self._load(path)
+        return self.checkpoint_id
+
+    def check_image_shape(self, image: npt.NDArray[np.uint8]) -> None:
+        """Raise AgentError unless ``image`` is (H, W, 3) uint8 of the model's size."""
+        cfg = self.loaded.config
+        want = (cfg.image_height_px, cfg.image_width_px, 3)
+        if image.shape != want or image.dtype != np.uint8:
+            raise AgentError(f"image must be {want} uint8, got {image.shape} {image.dtype}")
+
+    @torch.inference_mode()
+    def encode(self, image: npt.NDArray[np.uint8], numeric: npt.NDArray[np.float32]
+               ) -> npt.NDArray[np.float32]:
+        """High-level features (F,) of one observation."""
+        self.check_image_shape(image)
+        numeric_t = torch.as_tensor(np.asarray(numeric, dtype=np.float32)).reshape(1, -1)
+        feats = self.loaded.model.encode(images_to_tensor(image), numeric_t)
+        return feats[0].numpy().copy()
+
+    @torch.inference_mode()
+    def act(
+        self,
+        own_features: npt.NDArray[np.float32],
+        own_xy: tuple[float, float],
+        neighbours: list[tuple[tuple[float, float], npt.NDArray[np.float32], bool]],
+    ) -> Decision:
+        """Decide on own features and the neighbours' ``(xy, features, done)`` of this tick."""
+        cfg = self.loaded.config
+        neigh, mask = order_neighbours(own_xy, neighbours, cfg)
+        out = self.loaded.model.heads(
+            torch.as_tensor(own_features).reshape(1, -1),
+            torch.as_tensor(neigh)[None],
+            torch.as_tensor(mask)[None],
+        )
+        dist = out.distribution()
+        if self.config.deterministic:
+            raw = out.mean()
+        else:
+            # torch's Beta.sample draws from the global generator; draw from ours instead,
+            # so an agent's samples depend only on its seed
+            raw = _beta_sample(out.alpha, out.beta, self._generator)
+        # keep the sample strictly inside (0, 1): the Beta density is 0 on the boundary
+        raw = raw.clamp(1e-6, 1.0 - 1e-6)
+        steer, throttle = raw_to_command(raw)
+        return Decision(
+            raw_action=(float(raw[0, 0]), float(raw[0, 1])),
+            steer=float(steer[0]),
+            throttle=float(throttle[0]),
+            log_prob=float(dist.log_prob(raw)[0]),
+            value=float(out.value[0]),
+            safety=float(out.safety[0]),
+            neighbours_used=int(mask.sum()),
+        )
+
+
+def _beta_sample(alpha: torch.Tensor, beta: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """Beta(alpha, beta) samples from ``gen`` via two Gamma draws (X / (X + Y))."""
+    x = torch._standard_gamma(alpha, generator=gen)
+    y = torch._standard_gamma(beta, generator=gen)
+    return x / (x + y)
+
+
+@dataclass
+class _Tick:
+    image: npt.NDArray[np.uint8] | None = None
+    state: object | None = None
+    features: npt.NDArray[np.float32] | None = None  # own, once encoded
+    started_s: float | None = None  # wall time own features were published
+    acted: bool = False
+
+
+@dataclass
+class TickExchange:
+    """Lockstep bookkeeping of one vehicle: observation parts, neighbours, when to act.
+
+    Keys are the tick's header stamp in integer nanoseconds: simulation time never repeats
+    across episodes, so a stamp names one tick of one episode. The node feeds arrivals in and
+    asks what to do next; old ticks are forgotten so a long run keeps constant memory.
+    """
+
+    peers: tuple[int, ...]
+    timeout_s: float
+    keep_ticks: int = 8
+    _ticks: dict[int, _Tick] = field(default_factory=dict)
+    # neighbours' features: stamp -> vehicle_id -> (xy, features, done)
+    _neigh: dict[int, dict[int, tuple[tuple[float, float], object, bool]]] = field(
+        default_factory=dict
+    )
+    # peers that timed out and have not been heard from since: not waited for again
+    absent: set[int] = field(default_factory=set)
+
+    def _tick(self, key: int) -> _Tick:
+        if key not in self._ticks:
+            self._ticks[key] = _Tick()
+            self._forget_old()
+        return self._ticks[key]
+
+    def _forget_old(self) -> None:
+        for store in (self._ticks, self._neigh):
+            while len(store) > self.keep_ticks:
+                del store[min(store)]
+
+    def add_image(self, key: int, image: npt.NDArray[np.uint8]) -> None:
+        """The camera frame of a tick arrived."""
+        self._tick(key).image = image
+
+    def add_state(self, key: int, state: object) -> None:
+        """The state message of a tick arrived."""
+        self._tick(key).state = state
+
+    def observation(self, key: int) -> tuple[npt.NDArray[np.uint8], object] | None:
+        """Image and state of the tick, once both arrived and not yet encoded."""
+        t = self._ticks.get(key)
+        if t is None or t.image is None or t.state is None or t.features is not None:
+            return None
+        return t.image, t.state
+
+    def set_features(self, key: int, features: npt.NDArray[np.float32],
+                     now_s: float) -> None:
+        """Own features of the tick were computed and published at ``now_s``."""
+        t = self._tick(key)
+        t.features = features
+        t.started_s = now_s
+
+    def add_neighbour(self, key: int, vehicle_id: int, xy: tuple[float, float],
+                      features: object, done: bool) -> None:
+        """A neighbour's features for a tick arrived (``features`` None = unusable)."""
+        self.absent.discard(vehicle_id)
+        self._neigh.setdefault(key, {})[vehicle_id] = (xy, features, done)
+        self._forget_old()
+
+    def ready(self, key: int, now_s: float) -> tuple[bool, bool]:
+        """``(may_act, timed_out)`` for the tick: all awaited peers heard, or timeout passed."""
+        t = self._ticks.get(key)
+        if t is None or t.features is None or t.acted or t.started_s is None:
+            return False, False
+        heard = self._neigh.get(key, {})
+        waiting = [p for p in self.peers if p not in heard and p not in self.absent]
+        if not waiting:
+            return True, False
+        if now_s - t.started_s >= self.timeout_s:
+            self.absent.update(waiting)
+            return True, True
+        return False, False
+
+    def take(self, key: int) -> tuple[_Tick, list[tuple[tuple[float, float],
+                                                                     npt.NDArray[np.float32],
+                                                                     bool]]]:
+        """Mark the tick acted on; return it and the usable neighbours' data."""
+        t = self._ticks[key]
+        t.acted = True
+        usable = [
+            (xy, np.asarray(f, dtype=np.float32), done)
+            for xy, f, done in self._neigh.get(key, {}).values()
+            if f is not None
+        ]
+        return t, usable
+
+    def pending_keys(self) -> list[int]:
+        """Ticks encoded but not yet acted on, oldest first."""
+        return sorted(k for k, t in self._ticks.items() if t.features is not None and not t.acted)
+
+    def reset(self, before: int | None = None) -> None:
+        """A new episode started: forget the ticks stamped before ``before`` (all if None).
+
+        Parts of the new episode's first tick may already be in (the camera frame often
+        arrives before the state that announces the episode), so those are kept.
+        """
+        for store in (self._ticks, self._neigh):
+            for key in [k for k in store if before is None or k < before]:
+                del store[key]
+        self.absent.clear()

@@ -1,0 +1,135 @@
+"""Declare ROS parameters from a frozen config dataclass, and run a node with clean shutdown.
+
+Every node of rccmarl has one frozen dataclass config (fields with units, validated in
+``__post_init__``). :func:`declare_config` declares one ROS parameter per field, with the
+field's default and type, reads the values given with ``--ros-args -p name:=value`` and builds
+the config, so a bad value stops the node at start with the config's own message.
+:func:`run` wraps a node's main: Ctrl-C and SIGTERM shut it down with exit status 0, a bad
+parameter exits with status 2 and a one-line reason.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import typing
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+C = TypeVar("C")
+
+
+class ParameterError(Exception):
+    """A ROS parameter given to a node is missing, of the wrong type, or invalid."""
+
+
+def _coerce(name: str, value: Any, kind: Any) -> Any:
+    origin = typing.get_origin(kind)
+    if kind is bool:
+        if not isinstance(value, bool):
+            raise ParameterError(f"parameter '{name}' must be a bool, got {value!r}")
+        return value
+    if kind is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ParameterError(f"parameter '{name}' must be an integer, got {value!r}")
+        return value
+    if kind is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ParameterError(f"parameter '{name}' must be a number, got {value!r}")
+        return float(value)
+    if kind is str:
+        if not isinstance(value, str):
+            raise ParameterError(f"parameter '{name}' must be a string, got {value!r}")
+        return value
+    if origin is tuple:
+        (item,) = {a for a in typing.get_args(kind) if a is not Ellipsis}
+        if not isinstance(value, (list, tuple)):
+            raise ParameterError(f"parameter '{name}' must be a list, got {value!r}")
+        return tuple(_coerce(name, v, item) for v in value)
+    raise ParameterError(f"parameter '{name}' has an unsupported type {kind}")
+
+
+def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) -> C:
+    """Declare one parameter per field of ``cls`` on ``node``; return the validated config.
+
+    List fields (``tuple[int, ...]`` etc.) with an empty default are declared with their
+    element type so ``-p targets:=[2]`` is accepted. Raises :class:`ParameterError` (with the
+    config's own message for invalid values).
+    """
+    from rclpy.parameter import Parameter
+
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    array_types = {int: Parameter.Type.INTEGER_ARRAY, float: Parameter.Type.DOUBLE_ARRAY,
+                   str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        if f.name in exclude or not f.init:
+            continue
+        kind = hints[f.name]
+        default = f.default
+        if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
+            default = f.default_factory()
+        try:
+            if typing.get_origin(kind) is tuple:
+                (item,) = {a for a in typing.get_args(kind) if a is not Ellipsis}
+                param = node.declare_parameter(
+                    f.name, Parameter.Type.from_parameter_value(list(default))
+                    if default else array_types[item])
+                raw = param.value if param.value is not None else []
+                if param.type_ == Parameter.Type.NOT_SET:
+                    raw = list(default)
+            else:
+                raw = node.declare_parameter(f.name, default).value
+        except Exception as exc:  # rclpy raises its own types for mismatched overrides
+            raise ParameterError(f"parameter '{f.name}': {exc}") from exc
+        values[f.name] = _coerce(f.name, raw, kind)
+    try:
+        return cls(**values)
+    except (ValueError, TypeError) as exc:
+        raise ParameterError(str(exc)) from exc
+    except Exception as exc:
+        # each package's config raises its own error root; surface it as a parameter error
+        raise ParameterError(str(exc)) from exc
+
+
+def _raise_interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt(f"signal {signum}")
+
+
+def run(make_node: Callable[[], Any], *, spin: Callable[[Any], None] | None = None,
+        args: list[str] | None = None) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C / SIGTERM; return the exit status."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.signals import SignalHandlerOptions
+
+    # Ctrl-C and SIGTERM raise KeyboardInterrupt in the spinning thread (rather than rclpy's
+    # handler shutting the context down under us), so the node can still log its last words.
+    rclpy.init(args=args if args is not None else sys.argv,
+               signal_handler_options=SignalHandlerOptions.NO)
+    signal.signal(signal.SIGTERM, _raise_interrupt)
+    node = None
+    status = 0
+    try:
+        node = make_node()
+        if spin is not None:
+            spin(node)
+        else:
+            rclpy.spin(node)
+    except ParameterError as exc:
+        print(f"[FATAL] bad parameter: {exc}", file=sys.stderr, flush=True)
+        status = 2
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if callable(close):
+                close()
+            try:
+                node.destroy_node()
+            except Exception:  # already destroyed with the context
+                pass
+        rclpy.try_shutdown()
+    return status

@@ -1,0 +1,257 @@
+"""``ros2 run sim_node sim``: the pybullet intersection simulator as a ROS 2 node.
+
+    ros2 run sim_node sim --ros-args -p scenario:=S1 -p seed:=0 -p mode:=lockstep \\
+        [-p episodes:=1] [-p control_timeout_s:=2.0] [-p max_ticks:=300]
+
+Per tick it publishes ``/clock``, then for each agent vehicle k ``/vehicle_k/camera/image_raw``
+(sensor_msgs/Image rgb8 160x80) and ``/vehicle_k/state``, then ``/sim/step_info``. In lockstep
+mode it then waits for ``/vehicle_k/control`` of that tick from every live vehicle; after
+``control_timeout_s`` a vehicle without one brakes, the wait is logged and flagged in the next
+step info, so a crashed agent never deadlocks the simulator. In realtime mode it steps at
+``rate_hz`` with the latest command of each vehicle. A control with NaN or out-of-range values
+or of an unknown vehicle is rejected with a log line. ``/sim/reset_episode`` starts a new
+episode (scenario, seed). At the end of each episode it logs each agent's outcome, return and
+risk. All simulation is done by :mod:`sim_node.core`; this file only moves messages.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image
+
+from rccmarl_msgs.msg import StepInfo, VehicleControl, VehicleState
+from rccmarl_msgs.srv import ResetEpisode
+from rccmarl_ros.node_util import ParameterError, declare_config, run
+from sim_node.convert import command_from_msg, image_msg, stamp_of, state_msg, step_info_msg
+from sim_node.core.config import SCENARIOS, SimConfig
+from sim_node.core.env import IntersectionEnv, Status
+from sim_node.core.errors import SimError
+from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig
+
+QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class SimNode(Node):
+    """Thin shell around :class:`IntersectionEnv` and :class:`ControlGate`."""
+
+    def __init__(self) -> None:
+        super().__init__("sim")
+        self.config = declare_config(self, SimNodeConfig)
+        cfg = self.config
+        try:
+            self.env = IntersectionEnv(SimConfig(
+                scenario=cfg.scenario, geometry=cfg.geometry, max_ticks=cfg.max_ticks,
+                traffic_count=cfg.traffic_count, render_images=cfg.render_images))
+        except SimError as exc:
+            raise ParameterError(str(exc)) from exc
+        self.agent_ids = tuple(self.env.agent_ids)
+        self.gate = ControlGate(self.agent_ids)
+        self.latest: dict[int, Any] = {}  # realtime: latest command per vehicle
+        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/camera/image_raw", QOS)
+                           for k in self.agent_ids}
+        self.state_pubs = {k: self.create_publisher(VehicleState, f"/vehicle_{k}/state", QOS)
+                           for k in self.agent_ids}
+        for k in self.agent_ids:
+            self.create_subscription(VehicleControl, f"/vehicle_{k}/control",
+                                     lambda msg, k=k: self.on_control(k, msg), QOS)
+        self.info_pub = self.create_publisher(StepInfo, "/sim/step_info", QOS)
+        self.clock_pub = self.create_publisher(Clock, "/clock", QOS)
+        self.create_service(ResetEpisode, "/sim/reset_episode", self.on_reset)
+
+        self.episodes_done = 0
+        self.next_seed = cfg.seed
+        self.next_scenario = cfg.scenario
+        self.summary: EpisodeSummary | None = None
+        self.rejected = 0
+        self.timed_out_last: list[bool] = [False] * len(self.agent_ids)
+        self.started = False
+        self.finished = False
+        self.exit_requested = False
+        self._obs: dict[int, Any] = {}
+        self.start_deadline = time.monotonic() + cfg.start_timeout_s
+        self.tick_wall: list[float] = []
+        period = 1.0 / cfg.rate_hz if cfg.mode == "realtime" else 0.002
+        self.create_timer(period, self.on_timer)
+        self.get_logger().info(
+            f"{cfg.scenario} {cfg.mode}, seed {cfg.seed}, "
+            f"{cfg.episodes or 'unlimited'} episode(s); waiting for agents' controls")
+
+    # --- episodes --------------------------------------------------------------------------
+    def start_episode(self) -> None:
+        """Reset the core with the next seed/scenario and publish tick 0."""
+        seed, scenario = self.next_seed, self.next_scenario
+        self.next_seed += 1
+        self._obs = self.env.reset(seed=seed, scenario=scenario)
+        self.summary = EpisodeSummary(self.agent_ids)
+        self.timed_out_last = [False] * len(self.agent_ids)
+        info = self.env.last_info
+        assert info is not None
+        self.summary.add(info)
+        self.get_logger().info(
+            f"episode {self.env.episode}: {scenario} geometry {info.geometry} seed {seed}")
+        self.publish_tick()
+
+    def end_episode(self) -> None:
+        """Log the summary; start the next episode or finish."""
+        assert self.summary is not None
+        s = self.summary
+        lines = [f"episode {self.env.episode} finished after {s.ticks} ticks "
+                 f"(team return {sum(s.returns.values()):.2f}, team risk {s.team_risk:.2f}, "
+                 f"{s.timeouts} control timeouts)"]
+        for vid in self.agent_ids:
+            lines.append(f"  vehicle {vid}: outcome {Status(s.statuses[vid]).name:<17} "
+                         f"return {s.returns[vid]:8.2f}  risk {s.risks[vid]:7.2f}")
+        self.get_logger().info("\n".join(lines))
+        self.episodes_done += 1
+        if self.config.episodes and self.episodes_done >= self.config.episodes:
+            self.finished = True
+            ticks = len(self.tick_wall)
+            if ticks > 1:
+                rate = (ticks - 1) / (self.tick_wall[-1] - self.tick_wall[0])
+                self.get_logger().info(f"ran {ticks} ticks at {rate:.1f} ticks/s wall time")
+            if self.config.exit_when_done:
+                self.get_logger().info("all episodes done, exiting")
+                self.exit_requested = True
+            return
+        self.start_episode()
+
+    # --- ticks -----------------------------------------------------------------------------
+    def publish_tick(self) -> None:
+        """Publish the current tick's clock, frames, states and step info; open the gate."""
+        env = self.env
+        sec, nsec = stamp_of(env.sim_time_s)
+        clock = Clock()
+        clock.clock.sec, clock.clock.nanosec = sec, nsec
+        self.clock_pub.publish(clock)
+        obs = self._obs
+        for vid in self.agent_ids:
+            o = obs[vid]
+            self.image_pubs[vid].publish(image_msg(o, sec, nsec))
+            self.state_pubs[vid].publish(state_msg(o, env.episode, env.tick, sec, nsec))
+        info = env.last_info
+        assert info is not None
+        self.info_pub.publish(step_info_msg(info, self.timed_out_last, sec, nsec))
+        self.tick_wall.append(time.monotonic())
+        live = {vid for vid in self.agent_ids if not obs[vid].done}
+        self.gate.open(env.episode, env.tick, live, time.monotonic(),
+                       self.config.control_timeout_s)
+
+    def advance(self, commands: dict[int, Any], timed_out: list[int]) -> None:
+        """Step the core with the commands, then publish the new tick (or end the episode)."""
+        result = self.env.step(commands)
+        self._obs = result.observations
+        self.timed_out_last = [vid in timed_out for vid in self.agent_ids]
+        assert self.summary is not None
+        self.summary.add(result.info, len(timed_out))
+        if result.info.episode_done:
+            # publish the final tick too: recorders and agents see every outcome
+            self.publish_tick()
+            self.gate.take()
+            self.end_episode()
+        else:
+            self.publish_tick()
+
+    def on_control(self, topic_vehicle: int, msg: VehicleControl) -> None:
+        """A vehicle's control: check it, hand it to the gate; step when the tick is complete."""
+        reason = ""
+        if msg.vehicle_id != topic_vehicle:
+            reason = (f"control on /vehicle_{topic_vehicle}/control names unknown vehicle id "
+                      f"{msg.vehicle_id}")
+        else:
+            try:
+                command = command_from_msg(msg)
+            except SimError as exc:
+                reason = f"control of vehicle {topic_vehicle} rejected: {exc}"
+        if not reason:
+            if self.config.mode == "realtime":
+                self.latest[topic_vehicle] = command
+                return
+            reason = self.gate.offer(topic_vehicle, msg.episode, msg.tick, command)
+        if reason:
+            self.rejected += 1
+            self.get_logger().warning(f"{reason} (rejected so far: {self.rejected})")
+            return
+        if self.started and self.gate.waiting_for and self.gate.complete():
+            self.advance(*self.gate.take())
+
+    def on_timer(self) -> None:
+        """Start when the agents are there; lockstep timeouts; realtime stepping."""
+        if self.finished:
+            return
+        if not self.started:
+            # every agent is up: its control publisher is in the graph and its camera and
+            # state subscriptions are matched with our publishers (else tick 0 would be lost)
+            ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
+                        and self.image_pubs[k].get_subscription_count() > 0
+                        and self.state_pubs[k].get_subscription_count() > 0
+                        for k in self.agent_ids)
+            if not ready and time.monotonic() < self.start_deadline:
+                return
+            if not ready:
+                self.get_logger().warning(
+                    f"not every agent is up after {self.config.start_timeout_s:.0f} s; "
+                    "starting anyway (missing vehicles brake)")
+            else:
+                time.sleep(0.2)  # let the matched endpoints finish their handshake
+            self.started = True
+            self.start_episode()
+            return
+        if self.config.mode == "realtime":
+            commands = {vid: c for vid, c in self.latest.items() if self.env.is_live(vid)}
+            missing = [vid for vid in self.gate.waiting_for if vid not in self.latest]
+            self.gate.take()
+            self.advance(commands, missing)
+            return
+        if self.gate.waiting_for and self.gate.expired(time.monotonic()):
+            missing = self.gate.missing()
+            self.get_logger().warning(
+                f"tick {self.gate.tick}: no control from vehicle(s) {missing} within "
+                f"{self.config.control_timeout_s:.2f} s; they brake")
+            self.advance(*self.gate.take())
+
+    def on_reset(self, request: Any, response: Any) -> Any:
+        """Service: start a new episode now with the given scenario / seed."""
+        scenario = request.scenario or self.next_scenario
+        if scenario not in SCENARIOS:
+            response.success = False
+            response.message = f"unknown scenario {scenario!r}; use one of {SCENARIOS}"
+            return response
+        self.next_scenario = scenario
+        if request.seed >= 0:
+            self.next_seed = int(request.seed)
+        response.seed = self.next_seed
+        self.gate.take()
+        self.finished = False
+        self.started = True
+        self.start_episode()
+        response.success = True
+        response.episode = self.env.episode
+        response.message = f"episode {self.env.episode}: {scenario} seed {response.seed}"
+        return response
+
+    def close(self) -> None:
+        """Log counters at shutdown."""
+        self.get_logger().info(
+            f"stopping after {self.episodes_done} episode(s); {self.rejected} controls rejected")
+        self.env.close()
+
+
+def _spin(node: SimNode) -> None:
+    import rclpy
+
+    while rclpy.ok() and not node.exit_requested:
+        rclpy.spin_once(node, timeout_sec=0.1)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run sim_node sim``."""
+    return run(SimNode, spin=_spin, args=args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
