@@ -18,7 +18,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "sim = sim_node.sim:main"
+            "sim = sim_node.sim:main",
+            "driver = sim_node.driver:main"
         ],
     },
 )

@@ -116,7 +116,10 @@ def run(make_node: Callable[[], Any], *, spin: Callable[[Any], None] | None = No
         if spin is not None:
             spin(node)
         else:
-            rclpy.spin(node)
+            # short waits: a Python signal handler only runs between them (rclpy.spin blocks
+            # in C until the next callback, so Ctrl-C would wait for traffic)
+            while rclpy.ok():
+                rclpy.spin_once(node, timeout_sec=0.1)
     except ParameterError as exc:
         print(f"[FATAL] bad parameter: {exc}", file=sys.stderr, flush=True)
         status = 2

@@ -184,10 +184,10 @@ class SimNode(Node):
         if self.finished:
             return
         if not self.started:
-            # every agent is up: its control publisher is in the graph and its camera and
-            # state subscriptions are matched with our publishers (else tick 0 would be lost)
+            # every agent is up: its control publisher is in the graph and its state
+            # subscription is matched with our publisher (else tick 0 would be lost); a
+            # camera subscription, where there is one, comes up with it
             ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
-                        and self.image_pubs[k].get_subscription_count() > 0
                         and self.state_pubs[k].get_subscription_count() > 0
                         for k in self.agent_ids)
             if not ready and time.monotonic() < self.start_deadline:

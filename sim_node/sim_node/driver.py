@@ -1,0 +1,81 @@
+"""``ros2 run sim_node driver``: a rule-based driver for agent vehicles (no policy).
+
+    ros2 run sim_node driver --ros-args -p vehicle_ids:=[1,2,3] [-p target_speed_mps:=6.0]
+
+It answers each vehicle's ``/vehicle_k/state`` with a ``/vehicle_k/control`` for the same tick,
+steering from the numeric features alone (lane keeping, speed control; it ignores other
+vehicles). It is the scripted control publisher of the sim's tests and a policy-free baseline.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+
+from rccmarl_msgs.msg import VehicleControl, VehicleState
+from rccmarl_ros.node_util import declare_config, run
+from sim_node.core.autopilot import feature_controller
+from sim_node.core.errors import SimError
+
+QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+
+
+@dataclass(frozen=True)
+class DriverConfig:
+    """Parameters of the rule-based driver.
+
+    Fields:
+        vehicle_ids: vehicles to drive.
+        target_speed_mps: cruise speed of the speed controller.
+    """
+
+    vehicle_ids: tuple[int, ...] = (1, 2, 3)
+    target_speed_mps: float = 6.0
+
+    def __post_init__(self) -> None:
+        if not self.vehicle_ids or any(v < 1 for v in self.vehicle_ids):
+            raise SimError(f"vehicle_ids={list(self.vehicle_ids)} must be ids >= 1")
+        if not (math.isfinite(self.target_speed_mps) and self.target_speed_mps >= 0):
+            raise SimError(f"target_speed_mps={self.target_speed_mps} must be >= 0")
+
+
+class DriverNode(Node):
+    """Answers states with lane-keeping controls."""
+
+    def __init__(self) -> None:
+        super().__init__("driver")
+        self.config = declare_config(self, DriverConfig)
+        self.pubs = {}
+        for vid in self.config.vehicle_ids:
+            self.pubs[vid] = self.create_publisher(VehicleControl, f"/vehicle_{vid}/control", QOS)
+            self.create_subscription(VehicleState, f"/vehicle_{vid}/state",
+                                     lambda msg, vid=vid: self.on_state(vid, msg), QOS)
+        self.get_logger().info(f"driving vehicles {list(self.config.vehicle_ids)}")
+
+    def on_state(self, vid: int, msg: VehicleState) -> None:
+        """Answer a live vehicle's state of a tick with a control for that tick."""
+        if msg.done:
+            return
+        cmd = feature_controller(
+            (msg.throttle, msg.velocity_mps, msg.steer, msg.center_offset_m,
+             msg.heading_error_rad), target_speed_mps=self.config.target_speed_mps)
+        out = VehicleControl()
+        out.header = msg.header
+        out.vehicle_id, out.episode, out.tick = vid, msg.episode, msg.tick
+        out.steer, out.throttle = cmd.steer, cmd.throttle
+        out.raw_action = [(cmd.steer + 1.0) / 2.0, cmd.throttle]
+        out.deterministic = True
+        out.checkpoint_id = "rule-based"
+        self.pubs[vid].publish(out)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run sim_node driver``."""
+    return run(DriverNode, args=args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

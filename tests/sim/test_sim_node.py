@@ -1,0 +1,122 @@
+"""The sim node as a user runs it: lockstep episodes, dead/bad control publishers, parameters."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import pytest
+
+pytestmark = [pytest.mark.system]
+
+SHORT = {"scenario": "S1", "max_ticks": 40, "seed": 3}
+
+
+def _step_infos(ros_system):
+    from rccmarl_msgs.msg import StepInfo
+    return ros_system.collect("/sim/step_info", StepInfo)
+
+
+def test_lockstep_episode_with_scripted_drivers(ros_system):
+    infos = _step_infos(ros_system)
+    driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    sim = ros_system.start("sim_node", "sim", params=SHORT)
+    assert sim.wait_exit(90) == 0
+    got = infos.snapshot()
+    ticks = [m.tick for m in got]
+    assert ticks == list(range(len(ticks))), "every tick published once, in order"
+    assert got[-1].episode_done
+    assert not any(any(m.control_timed_out) for m in got), "the drivers answered every tick"
+    assert any(r > 0 for m in got for r in m.reward), "driven vehicles earn reward"
+    log = sim.log()
+    assert "episode 0 finished" in log and "vehicle 3: outcome" in log
+    ros_system.stop(driver)
+
+
+def test_survives_a_control_publisher_dying_mid_episode(ros_system):
+    infos = _step_infos(ros_system)
+    driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    sim = ros_system.start("sim_node", "sim", params={**SHORT, "control_timeout_s": 0.2})
+    infos.wait_for(8, timeout_s=60)
+    ros_system.kill(driver)
+    assert sim.wait_exit(90) == 0, "the sim finishes the episode without its drivers"
+    got = infos.snapshot()
+    assert got[-1].episode_done
+    assert any(all(m.control_timed_out) for m in got), "dead driver's vehicles braked"
+    assert "no control from vehicle(s) [1, 2, 3]" in sim.log()
+
+
+def test_rejects_bad_controls_and_goes_on(ros_system):
+    from rccmarl_msgs.msg import VehicleControl
+
+    infos = _step_infos(ros_system)
+    driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    sim = ros_system.start("sim_node", "sim", params={**SHORT, "max_ticks": 60})
+    pub1 = ros_system.publisher("/vehicle_1/control", VehicleControl, wait_for=1)
+    pub2 = ros_system.publisher("/vehicle_2/control", VehicleControl, wait_for=1)
+    first = infos.wait_for(3, timeout_s=60)[-1]
+    bad_nan = VehicleControl(vehicle_id=1, episode=first.episode, tick=first.tick + 1,
+                             steer=math.nan, throttle=0.5)
+    bad_range = VehicleControl(vehicle_id=1, episode=first.episode, tick=first.tick + 1,
+                               steer=0.0, throttle=1.5)
+    bad_id = VehicleControl(vehicle_id=9, episode=first.episode, tick=first.tick + 1,
+                            steer=0.0, throttle=0.5)
+    for _ in range(3):
+        pub1.publish(bad_nan)
+        pub1.publish(bad_range)
+        pub2.publish(bad_id)
+        time.sleep(0.05)
+    assert sim.wait_exit(90) == 0
+    log = sim.log()
+    assert "steer=nan is not a finite number" in log
+    assert "throttle=1.5 is not a finite number in [0.0, 1.0]" in log
+    assert "names unknown vehicle id 9" in log
+    assert infos.snapshot()[-1].episode_done
+    ros_system.stop(driver)
+
+
+def test_realtime_mode_runs_at_its_rate(ros_system):
+    infos = _step_infos(ros_system)
+    ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    sim = ros_system.start("sim_node", "sim",
+                           params={**SHORT, "mode": "realtime", "rate_hz": 20.0})
+    assert sim.wait_exit(90) == 0
+    got = infos.snapshot()
+    assert got[-1].episode_done and got[-1].tick == 40
+
+
+def test_reset_service_starts_the_requested_episode(ros_system):
+    from rccmarl_msgs.srv import ResetEpisode
+
+    infos = _step_infos(ros_system)
+    ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    ros_system.start("sim_node", "sim", params={**SHORT, "episodes": 0})
+    infos.wait_for(3, timeout_s=60)
+    client = ros_system.probe.node.create_client(ResetEpisode, "/sim/reset_episode")
+    assert client.wait_for_service(timeout_sec=30)
+    future = client.call_async(ResetEpisode.Request(scenario="S2", seed=5))
+    deadline = time.monotonic() + 30
+    while not future.done() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    resp = future.result()
+    assert resp.success, resp.message
+    after = infos.wait_for(1, timeout_s=30, where=lambda m: m.scenario == "S2")
+    assert after[0].seed == 5 and after[0].tick == 0
+    bad = client.call_async(ResetEpisode.Request(scenario="S9", seed=1))
+    deadline = time.monotonic() + 30
+    while not bad.done() and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not bad.result().success and "unknown scenario 'S9'" in bad.result().message
+
+
+@pytest.mark.parametrize("params, message", [
+    ({"scenario": "S9"}, "scenario='S9' is unknown"),
+    ({"mode": "fast"}, "mode='fast' is unknown"),
+    ({"control_timeout_s": -1.0}, "control_timeout_s=-1.0 must be"),
+    ({"seed": "abc"}, "parameter 'seed'"),
+])
+def test_bad_parameters_stop_the_node_with_a_message(ros_system, params, message):
+    sim = ros_system.start("sim_node", "sim", params=params)
+    assert sim.wait_exit(30) == 2
+    assert message in sim.log()
+    sim.stop_requested = True  # exiting with 2 is what this test expects
