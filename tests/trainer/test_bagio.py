@@ -1,4 +1,4 @@
-"""bagio: typestore, write_episodes -> load_episodes round trip, bad-input errors (pure, no ROS)."""
+"""bagio: typestore, write_episodes -> load_episodes round trip, bad-input errors (no ROS)."""
 
 from __future__ import annotations
 

@@ -64,7 +64,8 @@ def test_as_fast_delivers_all_with_selection_and_remap(probe: Probe, tmp_path: P
     start = time.monotonic()
     proc = start_node("trainer.replay", {
         "bag": str(tmp_path / "bag"), "mode": "as_fast", "topics": ["/vehicle_*/state"],
-        "remap": ["/vehicle_1/state=/replayed/state", "'/vehicle_2/x:=/y'"], "wait_for_subscribers_s": 15.0,
+        "remap": ["/vehicle_1/state=/replayed/state", "'/vehicle_2/x:=/y'"],
+        "wait_for_subscribers_s": 15.0,
     }, tmp_path, "replay")
     assert proc.popen.wait(timeout=30) == 0, proc.output()
     time.sleep(0.2)

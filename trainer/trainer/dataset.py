@@ -235,7 +235,8 @@ def _row_problems(t: _Tables, ep: int, tick: int, vids: Iterable[int], with_adv:
     for vid in vids:
         st = t.state.get((vid, ep, tick))
         if st is None:
-            problems.append(f"ticks with step info but no state ({vehicle_topic(vid, LEAF_STATE)})")
+            problems.append(f"ticks with step info but no state "
+                            f"({vehicle_topic(vid, LEAF_STATE)})")
             continue
         if bool(st.done):
             continue
@@ -366,8 +367,9 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
             img = t.image.get((vid, stamp))
             if img is not None:
                 images[i, j] = img
-            if adv is not None and t.adv.get((vid, stamp)) is not None:
-                adv[i, j] = t.adv[(vid, stamp)]
+            adv_img = t.adv.get((vid, stamp))
+            if adv is not None and adv_img is not None:
+                adv[i, j] = adv_img
             fe = t.features.get((vid, ep, tick))
             if fe is not None and len(fe.features):
                 feat_rows[(i, j)] = np.asarray(fe.features, np.float32)

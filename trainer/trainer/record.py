@@ -45,7 +45,7 @@ class RecorderConfig:
     """Recorder settings (ROS parameters of the same names)."""
 
     output: str = ""  # bag directory to create; must not exist
-    topics: tuple[str, ...] = ()  # absolute names or globs (/vehicle_*/state); () = rccmarl + /clock
+    topics: tuple[str, ...] = ()  # names or globs (/vehicle_*/state); () = rccmarl + /clock
     duration_s: float = 0.0  # stop after this wall time; 0 = until SIGINT/SIGTERM
     stop_when_idle_s: float = 0.0  # stop when nothing arrived for this long (after the first)
     discovery_period_s: float = 0.5  # graph polling period for new topics
@@ -228,11 +228,11 @@ def _declare_config(node: Any) -> RecorderConfig:
             except ParameterUninitializedException:
                 values["topics"] = ()
             continue
-        default = f.default
+        default: Any = f.default
         # Dynamic typing so `-p duration_s:=5` (an integer) is accepted for a float field.
         node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
         value = node.get_parameter(f.name).value
-        if isinstance(default, bool) and isinstance(value, str):
+        if isinstance(default, bool) and not isinstance(value, bool):
             raise ConfigError(f"{f.name}={value!r} must be true or false")
         values[f.name] = type(default)(value)
     return RecorderConfig(**values)

@@ -199,7 +199,8 @@ class Replayer:
         if self.unacked:
             lines.append(f"  not acknowledged in time: {self.unacked}")
         width = max((len(t) for t in self.counts), default=0)
-        lines += [f"  {self.remap.get(t, t):<{width}}  {n}" for t, n in sorted(self.counts.items())]
+        lines += [f"  {self.remap.get(t, t):<{width}}  {n}"
+                  for t, n in sorted(self.counts.items())]
         return "\n".join(lines)
 
 
@@ -218,11 +219,12 @@ def _declare_config(node: Any) -> ReplayConfig:
             except ParameterUninitializedException:
                 values[f.name] = ()
             continue
-        node.declare_parameter(f.name, f.default, ParameterDescriptor(dynamic_typing=True))
+        default: Any = f.default
+        node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
         value = node.get_parameter(f.name).value
-        if isinstance(f.default, bool) and not isinstance(value, bool):
+        if isinstance(default, bool) and not isinstance(value, bool):
             raise ConfigError(f"{f.name}={value!r} must be true or false")
-        values[f.name] = type(f.default)(value)
+        values[f.name] = type(default)(value)
     return ReplayConfig(**values)
 
 
