@@ -5,7 +5,7 @@ Usage (also ``ros2 run trainer train``)::
     python -m trainer.train --method rccmarl --iterations 100 --episodes-per-iter 4 \\
         --scenario S1 --seed 0 --out runs/rcc0 [--resume runs/rcc0/ckpt_last.pt] \\
         [--init-checkpoint PATH] [--data BAG [BAG ...]]
-    python -m trainer.train --method bc --bc-samples 3000 --out runs/bc0   # autopilot clone
+    python -m trainer.train --method bc --out runs/bc0   # autopilot clone (DAgger), ~3 min
 
 Every iteration writes ``<out>/ckpt_last.pt``: a policy checkpoint the agent nodes load
 (``agent_node.checkpoint``, method recorded) that also carries the full trainer state in
@@ -407,9 +407,9 @@ def _clone_fit(
 
 def behaviour_clone(
     out_path: str | Path,
-    samples: int = 3000,
-    epochs: int = 8,
-    dagger_rounds: int = 2,
+    samples: int = 2000,
+    epochs: int = 6,
+    dagger_rounds: int = 4,
     minibatch: int = 64,
     lr: float = 3e-4,
     seed: int = 0,
@@ -499,9 +499,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--credit-sign", default="as_printed", choices=["as_printed", "penalise"])
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--bc-samples", type=int, default=3000, help="bc: agent-ticks to clone")
-    p.add_argument("--bc-epochs", type=int, default=8, help="bc: epochs per round")
-    p.add_argument("--bc-dagger-rounds", type=int, default=2,
+    p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
+    p.add_argument("--bc-epochs", type=int, default=6, help="bc: epochs per round")
+    p.add_argument("--bc-dagger-rounds", type=int, default=4,
                    help="bc: rounds where the policy drives and the autopilot labels")
     return p
 
