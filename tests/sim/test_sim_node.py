@@ -12,6 +12,14 @@ pytestmark = [pytest.mark.system]
 SHORT = {"scenario": "S1", "max_ticks": 40, "seed": 3}
 
 
+def start_sim(ros_system, **params):
+    """Start the sim first and let the probe match its topics before drivers make it tick."""
+    sim = ros_system.start("sim_node", "sim", params=params)
+    ros_system.wait_for_topic("/sim/step_info")
+    time.sleep(0.5)
+    return sim
+
+
 def _step_infos(ros_system):
     from rccmarl_msgs.msg import StepInfo
     return ros_system.collect("/sim/step_info", StepInfo)
@@ -19,8 +27,8 @@ def _step_infos(ros_system):
 
 def test_lockstep_episode_with_scripted_drivers(ros_system):
     infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **SHORT)
     driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    sim = ros_system.start("sim_node", "sim", params=SHORT)
     assert sim.wait_exit(90) == 0
     got = infos.snapshot()
     ticks = [m.tick for m in got]
@@ -35,8 +43,8 @@ def test_lockstep_episode_with_scripted_drivers(ros_system):
 
 def test_survives_a_control_publisher_dying_mid_episode(ros_system):
     infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **{**SHORT, "control_timeout_s": 0.2})
     driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    sim = ros_system.start("sim_node", "sim", params={**SHORT, "control_timeout_s": 0.2})
     infos.wait_for(8, timeout_s=60)
     ros_system.kill(driver)
     assert sim.wait_exit(90) == 0, "the sim finishes the episode without its drivers"
@@ -50,8 +58,8 @@ def test_rejects_bad_controls_and_goes_on(ros_system):
     from rccmarl_msgs.msg import VehicleControl
 
     infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **{**SHORT, "max_ticks": 60})
     driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    sim = ros_system.start("sim_node", "sim", params={**SHORT, "max_ticks": 60})
     pub1 = ros_system.publisher("/vehicle_1/control", VehicleControl, wait_for=1)
     pub2 = ros_system.publisher("/vehicle_2/control", VehicleControl, wait_for=1)
     first = infos.wait_for(3, timeout_s=60)[-1]
@@ -77,9 +85,8 @@ def test_rejects_bad_controls_and_goes_on(ros_system):
 
 def test_realtime_mode_runs_at_its_rate(ros_system):
     infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **SHORT, mode="realtime", rate_hz=20.0)
     ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    sim = ros_system.start("sim_node", "sim",
-                           params={**SHORT, "mode": "realtime", "rate_hz": 20.0})
     assert sim.wait_exit(90) == 0
     got = infos.snapshot()
     assert got[-1].episode_done and got[-1].tick == 40
@@ -89,8 +96,8 @@ def test_reset_service_starts_the_requested_episode(ros_system):
     from rccmarl_msgs.srv import ResetEpisode
 
     infos = _step_infos(ros_system)
+    start_sim(ros_system, **SHORT, episodes=0)
     ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    ros_system.start("sim_node", "sim", params={**SHORT, "episodes": 0})
     infos.wait_for(3, timeout_s=60)
     client = ros_system.probe.node.create_client(ResetEpisode, "/sim/reset_episode")
     assert client.wait_for_service(timeout_sec=30)

@@ -1,0 +1,159 @@
+"""The agent node as a user runs it: full lockstep system, dead neighbour, bad input, reload."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.system]
+
+
+def start_agents(ros_system, ids=(1, 2, 3), **params):
+    """Start agents and wait until the probe sees their feature/control publishers."""
+    agents = {k: ros_system.start("agent_node", "agent", name=f"agent{k}",
+                                  namespace=f"/vehicle_{k}", params={"vehicle_id": k, **params})
+              for k in ids}
+    for k in ids:
+        ros_system.wait_for_topic(f"/vehicle_{k}/features")
+        ros_system.wait_for_topic(f"/vehicle_{k}/control")
+    time.sleep(0.5)  # graph discovery comes just before endpoint matching
+    return agents
+
+
+def start_sim(ros_system, **params):
+    """Start the sim first and let the probe match its topics before agents make it tick."""
+    sim = ros_system.start("sim_node", "sim", params=params)
+    ros_system.wait_for_topic("/sim/step_info")
+    ros_system.wait_for_topic("/vehicle_1/state")
+    time.sleep(0.5)
+    return sim
+
+
+def collect_all(ros_system):
+    from rccmarl_msgs.msg import EncodedFeatures, StepInfo, VehicleControl
+    feats = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in (1, 2, 3)}
+    ctls = {k: ros_system.collect(f"/vehicle_{k}/control", VehicleControl) for k in (1, 2, 3)}
+    return feats, ctls, ros_system.collect("/sim/step_info", StepInfo)
+
+
+def test_full_lockstep_system_completes_an_episode(ros_system):
+    feats, ctls, infos = collect_all(ros_system)
+    sim = start_sim(ros_system, scenario="S1", max_ticks=30)
+    agents = start_agents(ros_system)
+    assert sim.wait_exit(120) == 0
+    steps = infos.snapshot()
+    assert steps[-1].episode_done and not any(any(m.control_timed_out) for m in steps)
+    for k in (1, 2, 3):
+        col = k - 1
+        live_ticks = [m.tick for m in steps if not m.done[col]]
+        live_ticks += [steps[-1].tick] if not steps[-1].done[col] else []
+        f_ticks = Counter(m.tick for m in feats[k].snapshot())
+        c = ctls[k].snapshot()
+        assert set(f_ticks) == {m.tick for m in steps}, f"vehicle {k} features every tick"
+        assert max(f_ticks.values()) == 1
+        c_ticks = [m.tick for m in c]
+        # a control for every tick the vehicle was live at (the final tick needs none)
+        assert c_ticks == [t for t in range(steps[-1].tick)], f"vehicle {k} controls"
+        assert all(m.neighbours_used == 2 and not m.neighbours_timed_out for m in c)
+        assert all(m.checkpoint_id == feats[k].snapshot()[0].checkpoint_id for m in c)
+        assert all(math.isfinite(m.log_prob) and 0 < m.raw_action[1] < 1 for m in c)
+    for a in agents.values():
+        ros_system.stop(a)
+    assert "0 without all neighbours, 0 inputs rejected" in agents[2].log()
+
+
+def test_agent_keeps_driving_when_a_neighbour_dies(ros_system):
+    feats, ctls, infos = collect_all(ros_system)
+    sim = start_sim(ros_system, scenario="S1", max_ticks=40, control_timeout_s=0.5)
+    agents = start_agents(ros_system, neighbour_timeout_s=0.1)
+    ctls[1].wait_for(8, timeout_s=60)
+    ros_system.kill(agents[3])
+    assert sim.wait_exit(120) == 0
+    c1 = ctls[1].snapshot()
+    assert c1[-1].tick >= 38, "agent 1 drove to the end of the episode"
+    assert any(m.neighbours_timed_out for m in c1), "it noticed the missing neighbour"
+    assert c1[-1].neighbours_used == 1, "and fuses only the live one"
+    assert "acted without features of vehicle(s) [3]" in agents[1].log()
+
+
+def _image(h=80, w=160, enc="rgb8", sec=5):
+    from sensor_msgs.msg import Image
+    msg = Image(height=h, width=w, encoding=enc, step=w * 3)
+    msg.data = bytes(np.full(h * w * 3, 90, np.uint8))
+    msg.header.stamp.sec = sec
+    return msg
+
+
+def _state(sec=5, **kw):
+    from rccmarl_msgs.msg import VehicleState
+    msg = VehicleState(vehicle_id=1, episode=0, tick=sec, velocity_mps=3.0, **kw)
+    msg.header.stamp.sec = sec
+    return msg
+
+
+def test_bad_input_is_rejected_and_the_agent_keeps_running(ros_system):
+    from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
+    from sensor_msgs.msg import Image
+
+    agent = start_agents(ros_system, ids=(1,), neighbour_timeout_s=0.05)[1]
+    ctl = ros_system.collect("/vehicle_1/control", VehicleControl)
+    img_pub = ros_system.publisher("/vehicle_1/camera/image_raw", Image, wait_for=1)
+    st_pub = ros_system.publisher("/vehicle_1/state", VehicleState, wait_for=1)
+    nb_pub = ros_system.publisher("/vehicle_2/features", EncodedFeatures, wait_for=1)
+    img_pub.publish(_image(w=100, sec=1))
+    img_pub.publish(_image(enc="bgr8", sec=2))
+    st_pub.publish(_state(sec=3, steer=math.nan))
+    nb_pub.publish(EncodedFeatures(vehicle_id=2, checkpoint_id="another-model",
+                                   features=[0.0] * 64))
+    agent.wait_for_log("rejected features of vehicle 2: checkpoint 'another-model'")
+    agent.wait_for_log(r"rejected camera image: image is 100x80, expected 160x80")
+    agent.wait_for_log(r"rejected camera image: image encoding is 'bgr8'")
+    agent.wait_for_log(r"rejected state: state has non-finite steer")
+    assert not ctl.snapshot(), "no control from rejected input"
+    img_pub.publish(_image(sec=4))
+    st_pub.publish(_state(sec=4))
+    got = ctl.wait_for(1, timeout_s=20)[0]
+    assert got.tick == 4 and got.neighbours_timed_out and got.neighbours_used == 0
+    assert agent.is_running()
+
+
+def test_reload_checkpoint_service(ros_system, tmp_path):
+    from agent_node.checkpoint import make_default_checkpoint
+    from rccmarl_msgs.srv import ReloadCheckpoint
+
+    other = tmp_path / "other.pt"
+    other_id = make_default_checkpoint(other, seed=5)
+    agent = start_agents(ros_system, ids=(1,))[1]
+    agent.wait_for_log("checkpoint [0-9a-f]{16}")
+    client = ros_system.probe.node.create_client(ReloadCheckpoint, "/vehicle_1/reload_checkpoint")
+    assert client.wait_for_service(timeout_sec=30)
+
+    def call(path):
+        fut = client.call_async(ReloadCheckpoint.Request(path=path))
+        deadline = time.monotonic() + 30
+        while not fut.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return fut.result()
+
+    resp = call(str(other))
+    assert resp.success and resp.checkpoint_id == other_id
+    resp = call(str(tmp_path / "missing.pt"))
+    assert not resp.success and "missing.pt" in resp.message
+    assert resp.checkpoint_id == other_id, "a failed reload keeps the loaded policy"
+    assert agent.is_running()
+
+
+def test_bad_parameters_stop_the_agent(ros_system, tmp_path):
+    bad = ros_system.start("agent_node", "agent", params={"vehicle_id": 7})
+    assert bad.wait_exit(60) == 2 and "vehicle_id must be in 1..num_agents=3" in bad.log()
+    bad.stop_requested = True
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint")
+    bad2 = ros_system.start("agent_node", "agent", params={"vehicle_id": 1,
+                                                           "checkpoint": str(junk)})
+    assert bad2.wait_exit(60) == 2 and "junk.pt" in bad2.log()
+    bad2.stop_requested = True
