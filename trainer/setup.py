@@ -20,6 +20,10 @@ setup(
         "console_scripts": [
             "record = trainer.record:main",
             "replay = trainer.replay:main",
+            "train = trainer.train:main",
+            "collect = trainer.collector:main",
+            "evaluate = trainer.evaluate:main",
+            "bag_repair = trainer.convert:main",
         ],
     },
 )

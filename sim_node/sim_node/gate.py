@@ -37,6 +37,8 @@ class SimNodeConfig:
         exit_when_done: exit (status 0) after the last episode instead of idling.
         start_timeout_s: before the first tick, wait this long for every agent's control
             publisher (0 = start at once).
+        settle_s: once every agent is up, wait this long before tick 0, so late endpoints
+            (a recorder subscribing to the agents' new topics) are matched.
         max_ticks: time limit of an episode in ticks (dt 0.1 s).
         traffic_count: S2 surrounding vehicles (0..7).
         render_images: render the cameras (off only for headless speed tests).
@@ -51,6 +53,7 @@ class SimNodeConfig:
     episodes: int = 1
     exit_when_done: bool = True
     start_timeout_s: float = 30.0
+    settle_s: float = 0.3
     max_ticks: int = 300
     traffic_count: int = 7
     render_images: bool = True
@@ -62,8 +65,10 @@ class SimNodeConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise SimError(f"{name}={value} must be a finite number > 0")
-        if not (math.isfinite(self.start_timeout_s) and self.start_timeout_s >= 0):
-            raise SimError(f"start_timeout_s={self.start_timeout_s} must be >= 0")
+        for name in ("start_timeout_s", "settle_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise SimError(f"{name}={value} must be a finite number >= 0")
         if self.episodes < 0:
             raise SimError(f"episodes={self.episodes} must be >= 0 (0 = until stopped)")
         if self.seed < 0:

@@ -72,6 +72,7 @@ class SimNode(Node):
         self.started = False
         self.finished = False
         self.exit_requested = False
+        self.ready_at: float | None = None
         self._obs: dict[int, Any] = {}
         self.start_deadline = time.monotonic() + cfg.start_timeout_s
         self.tick_wall: list[float] = []
@@ -184,20 +185,25 @@ class SimNode(Node):
         if self.finished:
             return
         if not self.started:
-            # every agent is up: its control publisher is in the graph and its state
-            # subscription is matched with our publisher (else tick 0 would be lost); a
-            # camera subscription, where there is one, comes up with it
-            ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
-                        and self.state_pubs[k].get_subscription_count() > 0
-                        for k in self.agent_ids)
-            if not ready and time.monotonic() < self.start_deadline:
+            now = time.monotonic()
+            if self.ready_at is None:
+                # every agent is up: its control publisher is in the graph and its state
+                # subscription is matched with our publisher (else tick 0 would be lost); a
+                # camera subscription, where there is one, comes up with it
+                ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
+                            and self.state_pubs[k].get_subscription_count() > 0
+                            for k in self.agent_ids)
+                if ready:
+                    self.ready_at = now + self.config.settle_s
+                elif now >= self.start_deadline:
+                    self.get_logger().warning(
+                        f"not every agent is up after {self.config.start_timeout_s:.0f} s; "
+                        "starting anyway (missing vehicles brake)")
+                    self.ready_at = now
+                else:
+                    return
+            if now < self.ready_at:
                 return
-            if not ready:
-                self.get_logger().warning(
-                    f"not every agent is up after {self.config.start_timeout_s:.0f} s; "
-                    "starting anyway (missing vehicles brake)")
-            else:
-                time.sleep(0.2)  # let the matched endpoints finish their handshake
             self.started = True
             self.start_episode()
             return
