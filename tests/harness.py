@@ -216,6 +216,7 @@ class RosSystem:
         )
         self.processes: list[NodeProcess] = []
         self._probe: Probe | None = None
+        self._subscriptions: dict[str, list[Any]] = {}
         self._names = itertools.count()
 
     # --- processes -----------------------------------------------------------------------
@@ -339,10 +340,19 @@ class RosSystem:
     def wait_for_topic(
         self, topic: str, timeout_s: float = 30.0, publishers: int = 1
     ) -> None:
-        """Wait until ``topic`` has at least ``publishers`` publishers in the graph."""
+        """Wait until ``topic`` has ``publishers`` publishers in the graph, and every probe
+        subscription on it (see :meth:`collect`) is matched with them, so nothing they
+        publish from now on is missed."""
         node = self.probe.node
         deadline = time.monotonic() + timeout_s
-        while node.count_publishers(topic) < publishers:
+
+        def short() -> bool:
+            if node.count_publishers(topic) < publishers:
+                return True
+            return any(sub.get_publisher_count() < publishers
+                       for sub in self._subscriptions.get(topic, []))
+
+        while short():
             if time.monotonic() > deadline:
                 running = ", ".join(f"{p.name}(rc={p.returncode})" for p in self.processes)
                 raise HarnessError(
@@ -371,7 +381,8 @@ class RosSystem:
 
         collector = Collector(topic)
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
-        self.probe.node.create_subscription(msg_type, topic, collector._cb, qos)
+        sub = self.probe.node.create_subscription(msg_type, topic, collector._cb, qos)
+        self._subscriptions.setdefault(topic, []).append(sub)
         return collector
 
     def publisher(self, topic: str, msg_type: Any, depth: int = 100, wait_for: int = 0,
