@@ -1,0 +1,250 @@
+"""``ros2 run attacker_node attacker``: white-box BIM on the agents' camera frames (paper 3.3).
+
+    ros2 run attacker_node attacker --ros-args -p targets:=[2] -p eps:=0.1 -p iterations:=20 \\
+        [-p variant:=paper|projected] [-p loss:=intent|eq7|kl] [-p checkpoint:=PATH] \\
+        [-p expect_checkpoint_id:=ID] [-p num_agents:=3] [-p shadow:=false] \\
+        [-p deadline_s:=0.08] [-p late_policy:=delay|pass]
+
+A man in the middle at the topic level (docs/attacks.md): for every vehicle k in
+1..num_agents it reads ``/vehicle_k/camera/image_raw`` and ``/vehicle_k/state`` and publishes
+``/vehicle_k/camera/image_attacked``, which agents read when started with
+``-r camera/image_raw:=camera/image_attacked``. Untargeted vehicles' frames are republished
+unchanged (the same message: byte-identical), so the five paper conditions differ only in
+``targets``. Targeted frames of one tick are attacked in one batched
+:func:`attacker_node.bim.bim_attack` call, on a worker thread, so the executor keeps relaying
+and can pass a frame on clean at its deadline (``late_policy:=pass``). With ``shadow:=true``
+adversarial frames go to ``/vehicle_k/camera/image_adversarial`` only (for training: agents
+keep the clean topic). One ``rccmarl_msgs/AttackReport`` per targeted frame goes to
+``/attacker/report``. The decisions are made by :class:`attacker_node.runner.AttackBook`;
+this file only moves messages and runs the worker.
+"""
+
+from __future__ import annotations
+
+import math
+import queue
+import threading
+import time
+import traceback
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import Image
+
+from agent_node.checkpoint import CheckpointError
+from agent_node.convert import ConversionError, fill_image_msg, image_from_msg, \
+    numeric_from_state, stamp_key
+from attacker_node.errors import AttackError
+from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, AttackJob, Emit, \
+    StateInfo
+from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
+from rccmarl_ros.node_util import ParameterError, declare_config, run
+
+#: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
+QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+NAN = math.nan
+
+
+class AttackerNode(Node):
+    """Thin shell around :class:`AttackEngine` (worker thread) and :class:`AttackBook`."""
+
+    def __init__(self) -> None:
+        super().__init__("attacker")
+        self.config = declare_config(self, AttackerConfig)
+        cfg = self.config
+        try:
+            self.engine = AttackEngine(cfg)
+        except CheckpointError as exc:
+            raise ParameterError(f"checkpoint: {exc}") from exc
+        except AttackError as exc:
+            raise ParameterError(str(exc)) from exc
+        self.book = AttackBook(cfg)
+        self.attack_cfg = cfg.attack_config()
+        self.height, self.width = self.engine.image_shape
+        self.foreign_ids: set[tuple[int, str]] = set()
+        self.reports = 0
+
+        out_topic = "camera/image_adversarial" if cfg.shadow else "camera/image_attacked"
+        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}", QOS)
+                           for k in cfg.vehicle_ids}
+        self.report_pub = self.create_publisher(AttackReport, "/attacker/report", QOS)
+        for k in cfg.vehicle_ids:
+            self.create_subscription(Image, f"/vehicle_{k}/camera/image_raw",
+                                     lambda msg, k=k: self.on_image(k, msg), QOS)
+            if cfg.targets:
+                self.create_subscription(VehicleState, f"/vehicle_{k}/state",
+                                         lambda msg, k=k: self.on_state(k, msg), QOS)
+            self.create_subscription(EncodedFeatures, f"/vehicle_{k}/features",
+                                     lambda msg, k=k: self.on_features(k, msg), QOS)
+
+        # attacks run on one worker thread; results come back through a guard condition, so
+        # publishing and the book are only touched by the executor thread
+        self.jobs: queue.Queue[AttackJob | None] = queue.Queue()
+        self.results: queue.Queue[tuple[int, list[Any], float, str]] = queue.Queue()
+        self.result_guard = self.create_guard_condition(self.on_results)
+        self.worker: threading.Thread | None = None
+        warm = "no attack: pure relay"
+        if cfg.targets:
+            warm = f"warm-up attack {self.engine.warm_up():.1f} ms"
+            self.worker = threading.Thread(target=self._work, name="bim", daemon=True)
+            self.worker.start()
+            self.create_timer(0.005, self.pump)
+        where = "adversarial (shadow)" if cfg.shadow else "attacked"
+        self.get_logger().info(
+            f"targets {list(cfg.targets) or 'none'} of vehicles 1..{cfg.num_agents}: "
+            f"{cfg.variant} BIM, loss {cfg.loss}, eps {cfg.eps:g}, iterations "
+            f"{cfg.iterations}, step {self.attack_cfg.resolved_step_size():g}; checkpoint "
+            f"{self.engine.checkpoint_id} ({self.engine.loaded.method}); out: "
+            f"/vehicle_k/{out_topic} [{where}]; deadline {cfg.deadline_s:g} s, late policy "
+            f"{cfg.late_policy}; {warm}")
+
+    # --- inputs --------------------------------------------------------------------------
+    def on_image(self, vehicle_id: int, msg: Image) -> None:
+        """A clean frame: relay it (untargeted) or keep it for the tick's attack."""
+        now = time.monotonic()
+        key = stamp_key(msg.header.stamp)
+        image, error = None, ""
+        if self.config.targets:  # without targets nothing is decoded: a pure relay
+            try:
+                image = image_from_msg(msg, self.height, self.width)
+            except ConversionError as exc:
+                error = str(exc)
+        self.execute(self.book.add_frame(vehicle_id, key, msg, image, error, now))
+        self.pump()
+
+    def on_state(self, vehicle_id: int, msg: VehicleState) -> None:
+        """A state: the numeric features (and position, done) of its tick."""
+        now = time.monotonic()
+        try:
+            numeric, error = numeric_from_state(msg), ""
+        except ConversionError as exc:
+            numeric, error = None, str(exc)
+        info = StateInfo(numeric, (float(msg.x_m), float(msg.y_m)), bool(msg.done),
+                         int(msg.episode), int(msg.tick), error)
+        self.execute(self.book.add_state(vehicle_id, stamp_key(msg.header.stamp), info, now))
+        self.pump()
+
+    def on_features(self, vehicle_id: int, msg: EncodedFeatures) -> None:
+        """Agents' features: only checked for the checkpoint the agents run."""
+        cid = str(msg.checkpoint_id)
+        if cid and cid != self.engine.checkpoint_id and (vehicle_id, cid) not in self.foreign_ids:
+            self.foreign_ids.add((vehicle_id, cid))
+            self.get_logger().error(
+                f"vehicle {vehicle_id} runs checkpoint {cid}, the attacker attacks "
+                f"{self.engine.checkpoint_id}: the white-box gradient is wrong for it; start "
+                "the attacker with the agents' checkpoint (logged once per vehicle and id)")
+
+    # --- the book and the worker ---------------------------------------------------------
+    def pump(self) -> None:
+        """Deadlines, supersession and launches (after every arrival, and on a 5 ms timer)."""
+        jobs, emits = self.book.poll(time.monotonic())
+        self.execute(emits)
+        for job in jobs:
+            self.jobs.put(job)
+
+    def _work(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            start = time.perf_counter()
+            try:
+                results = self.engine.attack_tick(list(job.targets), job.vehicles)
+                error = ""
+            except Exception as exc:  # a bug must not stop the relay: pass the frames clean
+                results, error = [], f"{type(exc).__name__}: {exc}"
+                self.get_logger().error(f"attack of job {job.job_id} failed:\n"
+                                        + traceback.format_exc())
+            self.results.put((job.job_id, results, (time.perf_counter() - start) * 1e3, error))
+            self.result_guard.trigger()
+
+    def on_results(self) -> None:
+        """Guard condition: publish finished attacks (executor thread)."""
+        while True:
+            try:
+                job_id, results, duration_ms, error = self.results.get_nowait()
+            except queue.Empty:
+                break
+            now = time.monotonic()
+            if error:
+                self.execute(self.book.failed(job_id, error, now))
+            else:
+                self.execute(self.book.complete(job_id, results, duration_ms, now))
+        self.pump()
+
+    # --- outputs -------------------------------------------------------------------------
+    def execute(self, emits: list[Emit]) -> None:
+        """Publish what the book decided, in order, and log its warnings."""
+        for e in emits:
+            if e.warning:
+                self.get_logger().warning(
+                    f"{e.warning} ({self._counts()})", throttle_duration_sec=1.0)
+            if e.publish:
+                if e.image is None:
+                    self.image_pubs[e.vehicle_id].publish(e.msg)  # unchanged, same bytes
+                else:
+                    out = Image()
+                    out.header = e.msg.header
+                    fill_image_msg(out, e.image)
+                    self.image_pubs[e.vehicle_id].publish(out)
+            if e.report is not None:
+                self.report_pub.publish(self._report(e))
+
+    def _report(self, e: Emit) -> AttackReport:
+        cfg, r = self.config, e.report
+        assert r is not None
+        msg = AttackReport()
+        msg.header = e.msg.header
+        msg.vehicle_id, msg.episode, msg.tick = r.vehicle_id, r.episode, r.tick
+        msg.variant, msg.loss, msg.eps = cfg.variant, cfg.loss, float(cfg.eps)
+        msg.step_size = float(self.attack_cfg.resolved_step_size())
+        msg.iterations = int(cfg.iterations)
+        a = r.attack
+        if a is None:  # passed on clean: nothing was added, nothing was evaluated
+            msg.linf = msg.l2 = 0.0
+            msg.loss_before = msg.loss_after = NAN
+            msg.steer_clean = msg.steer_attacked = NAN
+            msg.throttle_clean = msg.throttle_attacked = NAN
+        else:
+            msg.linf, msg.l2 = a.linf, a.l2
+            msg.loss_before, msg.loss_after = a.loss_before, a.loss_after
+            msg.steer_clean, msg.steer_attacked = a.steer_clean, a.steer_attacked
+            msg.throttle_clean, msg.throttle_attacked = a.throttle_clean, a.throttle_attacked
+            msg.iterations, msg.step_size = a.iterations, a.step_size
+        msg.duration_ms = float(r.duration_ms)
+        msg.outcome = int(r.outcome)
+        msg.shadow = bool(cfg.shadow)
+        self.reports += 1
+        return msg
+
+    def _counts(self) -> str:
+        c = self.book.counters
+        return (f"frames {c['frames']}: attacked {c['attacked']}, delayed {c['delayed']}, "
+                f"passed late {c['passed_late']}, malformed {c['passed_malformed']}, "
+                f"done {c['passed_done']}, untargeted {c['passed_untargeted']}")
+
+    def close(self) -> None:
+        """Stop the worker, pass on what is still pending, log the counters."""
+        if self.worker is not None:
+            self.jobs.put(None)
+            self.worker.join(timeout=5.0)
+        try:
+            self.execute(self.book.flush(time.monotonic()))
+        except Exception as exc:  # the context may be gone already at shutdown
+            self.get_logger().warning(f"could not pass on pending frames: {exc}")
+        c = self.book.counters
+        self.get_logger().info(
+            f"stopping: {self._counts()}; {c['late']} past the deadline, "
+            f"{c['discarded_results']} attack results discarded, {c['duplicates']} duplicate "
+            f"frames, {c['attack_errors']} failed attacks, {self.reports} reports, "
+            f"{len(self.foreign_ids)} foreign checkpoint ids seen")
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run attacker_node attacker``."""
+    return run(AttackerNode, args=args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
