@@ -1,0 +1,112 @@
+"""trainer.evaluate: tables, figures and results.json; seeded reproducibility; bad input."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from agent_node.checkpoint import save_checkpoint
+from agent_node.model import ModelConfig, UniversalPolicy
+from trainer.errors import TrainerError
+from trainer.evaluate import CONDITIONS, main
+
+from test_ppo import TINY_MODEL
+
+pytest.importorskip("pybullet")
+pytest.importorskip("matplotlib")
+
+#: Small model so the test stays fast on 2 loaded cores (the default one works the same).
+_FAST = ["--episodes", "2", "--max-ticks", "15", "--iterations", "2", "--no-progress",
+         "--threads", "1"]
+
+
+def _ckpt(path: Path, seed: int, config: ModelConfig = TINY_MODEL) -> str:
+    torch.manual_seed(seed)
+    save_checkpoint(path, UniversalPolicy(config), method="init", extra={"seed": seed})
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def ckpts(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+    d = tmp_path_factory.mktemp("ck")
+    return [_ckpt(d / "a.pt", 1), _ckpt(d / "b.pt", 2)]
+
+
+@pytest.fixture(scope="module")
+def full_run(ckpts: list[str], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("ev") / "r"
+    assert main(["--checkpoints", *ckpts, "--labels", "MAPPO", "R-CCMARL", *_FAST,
+                 "--out", str(out)]) == 0
+    return out
+
+
+def _rows(path: Path) -> list[list[str]]:
+    with open(path, newline="") as fh:
+        return list(csv.reader(fh))
+
+
+def test_every_table_and_figure(full_run: Path) -> None:
+    for name in ("table_normal", "table_attacks", "table_team"):
+        assert (full_run / f"{name}.md").read_text().count("|") > 10
+    normal = _rows(full_run / "table_normal.csv")
+    assert normal[0] == ["Method", "Metrics", "Agent 1", "Agent 2", "Agent 3"]
+    assert len(normal) == 1 + 2 * 3  # methods x (success, return, risk)
+    assert [r[0] for r in normal[1:] if r[0]] == ["MAPPO", "R-CCMARL"]
+    attacks = _rows(full_run / "table_attacks.csv")
+    assert len(attacks[0]) == 2 + 4 * 3 and len(attacks) == 1 + 2 * 3
+    team = _rows(full_run / "table_team.csv")
+    assert len(team) == 1 + 2 * len(CONDITIONS)
+    for fig in ("fig_team_reward.png", "fig_team_risk.png", "fig_action_deviation_MAPPO.png",
+                "fig_action_deviation_R-CCMARL.png"):
+        assert (full_run / fig).stat().st_size > 1000
+    res = json.loads((full_run / "results.json").read_text())
+    assert res["config"]["iterations"] == 2 and res["seeds"] == [0, 1]
+    cond = res["methods"]["MAPPO"]["conditions"]
+    assert set(cond) == set(CONDITIONS)
+    for c in CONDITIONS:
+        eps = cond[c]["episodes"]
+        assert [e["seed"] for e in eps] == [0, 1]
+        assert len(cond[c]["summary"]["team_rewards"]) == 2
+        for e in eps:
+            assert all(r <= 0 for r in e["risks"]) and e["team_risk"] <= 0
+            assert e["team_reward"] == pytest.approx(sum(e["returns"]))
+    dev = cond["all"]["episodes"][0]["deviation"]
+    assert len(dev) == cond["all"]["episodes"][0]["ticks"] and len(dev[0]) == 3
+    assert any(x is not None and x > 0 for t in dev for a in t for x in a)
+    assert "deviation" not in cond["none"]["episodes"][0]
+
+
+def test_same_seeds_same_numbers(ckpts: list[str], full_run: Path, tmp_path: Path) -> None:
+    out = tmp_path / "again"
+    assert main(["--checkpoints", ckpts[0], "--labels", "MAPPO", *_FAST,
+                 "--conditions", "none,all", "--out", str(out)]) == 0
+    first = json.loads((full_run / "results.json").read_text())["methods"]["MAPPO"]
+    again = json.loads((out / "results.json").read_text())["methods"]["MAPPO"]
+    for c in ("none", "all"):
+        assert again["conditions"][c] == first["conditions"][c]
+    assert len(_rows(out / "table_attacks.csv")[0]) == 2 + 3  # only "all" besides "none"
+
+
+@pytest.mark.parametrize("bad", ["unknown", "other_shape", "missing", "none_given"])
+def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path) -> None:
+    args = ["--checkpoints", ckpts[0], *_FAST, "--out", str(tmp_path / "x")]
+    if bad == "unknown":
+        args += ["--conditions", "none,agent7"]
+        match = "unknown condition.*agent7"
+    elif bad == "other_shape":
+        other = _ckpt(tmp_path / "wide.pt", 0, ModelConfig(feature_dim=32))
+        args[1:2] = [ckpts[0], other]
+        match = "wide.pt has another network shape than .*a.pt"
+    elif bad == "missing":
+        args[1] = str(tmp_path / "nope.pt")
+        match = "nope.pt does not exist"
+    else:
+        args = args[2:]
+        match = "no checkpoints"
+    with pytest.raises(TrainerError, match=match):
+        main(args)
+    assert not (tmp_path / "x" / "results.json").exists()
