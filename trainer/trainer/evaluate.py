@@ -1,4 +1,4 @@
-"""Evaluation of trained policies under no attack and BIM attacks (paper 4.2, Tables 2-5, Fig. 6-9).
+"""Evaluation of policies under no attack and BIM attacks (paper 4.2: Tables 2-5, Fig. 6-9).
 
 ``python -m trainer.evaluate --checkpoints a.pt b.pt --labels MAPPO R-CCMARL --scenario S1
 --episodes 50 --eps 0.1 --iterations 20 --variant paper --out results/s1``
@@ -194,7 +194,8 @@ class _Runner:
         ticks = 0
         while True:
             images = np.stack([obs[v].image for v in vids])
-            numeric = torch.from_numpy(np.stack([obs[v].features for v in vids]).astype(np.float32))
+            numeric = torch.from_numpy(
+                np.stack([obs[v].features for v in vids]).astype(np.float32))
             positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32)
             alive = np.array([not obs[v].done for v in vids], bool)
             idx, mask = neighbour_slots(positions[None], alive[None], k)
