@@ -1,0 +1,73 @@
+"""Full system: sim + 3 agents remapped to image_attacked + the attacker on agent 2 (S1)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+pytestmark = [pytest.mark.system]
+
+IDS = (1, 2, 3)
+TICKS = 30
+
+
+def test_attack_on_agent_2_only_perturbs_agent_2(ros_system):
+    from rccmarl_msgs.msg import AttackReport, StepInfo, VehicleControl
+    from sensor_msgs.msg import Image
+
+    raw = {k: ros_system.collect(f"/vehicle_{k}/camera/image_raw", Image) for k in IDS}
+    att = {k: ros_system.collect(f"/vehicle_{k}/camera/image_attacked", Image) for k in IDS}
+    ctls = {k: ros_system.collect(f"/vehicle_{k}/control", VehicleControl) for k in IDS}
+    reports = ros_system.collect("/attacker/report", AttackReport)
+    infos = ros_system.collect("/sim/step_info", StepInfo)
+
+    # the paper's attack (eq. 6, eps 0.1, 20 iterations), in the path before anyone ticks
+    attacker = ros_system.start("attacker_node", "attacker",
+                                params={"targets": [2], "eps": 0.1, "iterations": 20,
+                                        "variant": "paper", "loss": "intent"})
+    attacker.wait_for_log("attacker.*targets", timeout_s=60)
+    agents = {k: ros_system.start("agent_node", "agent", name=f"agent{k}",
+                                  namespace=f"/vehicle_{k}", params={"vehicle_id": k},
+                                  remaps={"camera/image_raw": "camera/image_attacked"})
+              for k in IDS}
+    for k in IDS:
+        ros_system.wait_for_topic(f"/vehicle_{k}/control")
+        # the agent and the probe read the attacked topic; the attacker and the probe the raw
+        ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_attacked", subscribers=2)
+        ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_raw", subscribers=2)
+    time.sleep(0.5)
+    sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": TICKS,
+                                                      "seed": 3})
+    assert sim.wait_exit(120) == 0
+    time.sleep(0.5)
+
+    steps = infos.snapshot()
+    assert steps and steps[-1].episode_done
+    assert not any(any(m.control_timed_out) for m in steps), "the attacker kept the lockstep"
+    stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
+    reps = {stamp(r): r for r in reports.snapshot()}
+    assert reps and all(r.vehicle_id == 2 for r in reps.values())
+    for k in IDS:
+        clean = {stamp(m): bytes(m.data) for m in raw[k].snapshot()}
+        seen = {stamp(m): bytes(m.data) for m in att[k].snapshot()}
+        assert set(seen) == set(clean) and len(clean) == len(steps), f"vehicle {k}: every frame"
+        same = [s for s in clean if seen[s] == clean[s]]
+        if k != 2:
+            assert len(same) == len(clean), f"vehicle {k} sees the clean frames"
+            continue
+        for s, r in reps.items():
+            assert r.outcome in (AttackReport.OUTCOME_ATTACKED, AttackReport.OUTCOME_DELAYED)
+            assert seen[s] != clean[s] and r.linf > 0.1 and r.loss_after >= r.loss_before
+            delta = np.abs(np.frombuffer(seen[s], np.uint8).astype(int)
+                           - np.frombuffer(clean[s], np.uint8).astype(int))
+            assert delta.max() / 255 == pytest.approx(r.linf, abs=1e-6)
+        # frames without a report are those of a done vehicle (passed on clean)
+        assert all(s not in reps for s in same)
+        assert len(reps) >= len([c for c in ctls[2].snapshot()])
+    assert "camera topic /vehicle_2/camera/image_attacked" in agents[2].log()
+    for k in IDS:
+        assert ctls[k].snapshot(), f"agent {k} drove"
+    ros_system.stop(attacker)
+    assert "0 failed attacks" in attacker.log()
