@@ -110,3 +110,25 @@ def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path) 
     with pytest.raises(TrainerError, match=match):
         main(args)
     assert not (tmp_path / "x" / "results.json").exists()
+
+
+def test_metrics_from_bags(tmp_path: Path) -> None:
+    from test_ppo import tiny_config
+    from trainer.collector import Collector, write_bag
+
+    torch.manual_seed(0)
+    collector = Collector(UniversalPolicy(TINY_MODEL), tiny_config("mappo", max_ticks=6))
+    try:
+        episodes, _ = collector.collect(2)
+    finally:
+        collector.close()
+    write_bag(tmp_path / "bag", episodes)
+    out = tmp_path / "out"
+    assert main(["--bags", str(tmp_path / "bag"), "--labels", "X", "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    got = res["methods"]["X"]["conditions"]["none"]["episodes"]
+    assert [e["returns"] for e in got] == [
+        pytest.approx(ep.rewards.sum(axis=0).tolist(), abs=1e-5) for ep in episodes]
+    assert len(_rows(out / "table_normal.csv")) == 1 + 3
+    with pytest.raises(TrainerError, match="nope"):
+        main(["--bags", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")])
