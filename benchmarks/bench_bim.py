@@ -1,20 +1,33 @@
-"""Benchmark: BIM-20 attack time (1 frame and 3 frames batched) and policy forward latency.
+"""Benchmark: BIM-20 attack time (1 frame and 3 frames batched), policy forward latency, and
+the attacker node's end-to-end per-frame latency.
 
 Run from the repository root::
 
     PYTHONPATH=agent_node:attacker_node python benchmarks/bench_bim.py [--threads 2]
-        [--device cpu|cuda] [--repeats 30] [--checkpoint PATH]
+        [--device cpu|cuda] [--repeats 30] [--checkpoint PATH] [--no-node] [--node-ticks 40]
 
 Target (docs/model.md): BIM-20 on one 160x80 frame and on 3 batched frames each under 100 ms
 on 2 CPU cores, so the attacker keeps up with the 10 Hz lockstep simulation.
+
+Node latency (skipped with ``--no-node`` or when there is no ``ros2`` on PATH, i.e. outside
+``source ros_ws/env.sh``): starts ``ros2 run attacker_node attacker`` with ``targets:=[2]`` and
+then ``targets:=[1,2,3]`` (paper BIM-20, eps 0.1) on a private ROS domain, publishes a
+synthetic tick (3 frames + 3 states) at a time from this process and measures, per frame, the
+wall time from publishing the clean frame on ``camera/image_raw`` to receiving it on
+``camera/image_attacked`` (targeted: attacked; untargeted: relayed).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
+import signal
 import statistics
+import subprocess
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -48,6 +61,8 @@ def main() -> int:
     parser.add_argument(
         "--channels-last", action="store_true", help="NHWC images (weights always are)"
     )
+    parser.add_argument("--no-node", action="store_true", help="skip the node latency")
+    parser.add_argument("--node-ticks", type=int, default=40, help="ticks per node run")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -84,7 +99,115 @@ def main() -> int:
             f"BIM-20 {cfg.variant:<9} batch={batch}: median {att[0]:7.2f} ms  p90 {att[1]:7.2f} ms"
             f"  ({'OK' if att[1] < 100 else 'OVER'} vs 100 ms)"
         )
+    if not args.no_node:
+        if shutil.which("ros2") is None:
+            print("node latency: skipped (no ros2 on PATH; source ros_ws/env.sh)")
+        else:
+            for targets in ((2,), (1, 2, 3)):
+                _node_latency(targets, args.node_ticks, args.variant, args.loss)
     return 0
+
+
+def _pct(samples: list[float], q: float) -> float:
+    ordered = sorted(samples)
+    return ordered[min(len(ordered) - 1, int(round(q * (len(ordered) - 1))))]
+
+
+def _node_latency(targets: tuple[int, ...], ticks: int, variant: str, loss: str) -> None:
+    """Frame in -> frame out of the attacker node, per frame, one tick at a time."""
+    import numpy as np
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import AttackReport, VehicleState
+
+    domain = 150 + os.getpid() % 70
+    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    cmd = ["ros2", "run", "attacker_node", "attacker", "--ros-args",
+           "-p", f"targets:=[{','.join(map(str, targets))}]", "-p", f"variant:={variant}",
+           "-p", f"loss:={loss}", "-p", "eps:=0.1", "-p", "iterations:=20"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain)
+    node = rclpy.create_node("bench_attacker_latency", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+    ids = (1, 2, 3)
+    arrived: dict[tuple[int, int], float] = {}
+    durations: list[float] = []
+
+    def on_frame(vid: int, msg: Any) -> None:
+        arrived[(vid, msg.header.stamp.sec)] = time.perf_counter()
+
+    img_pubs = {k: node.create_publisher(Image, f"/vehicle_{k}/camera/image_raw", qos)
+                for k in ids}
+    st_pubs = {k: node.create_publisher(VehicleState, f"/vehicle_{k}/state", qos) for k in ids}
+    for k in ids:
+        node.create_subscription(Image, f"/vehicle_{k}/camera/image_attacked",
+                                 lambda m, k=k: on_frame(k, m), qos)
+    node.create_subscription(AttackReport, "/attacker/report",
+                             lambda m: durations.append(m.duration_ms), qos)
+
+    def spin_until(cond: Callable[[], bool], timeout_s: float) -> bool:
+        end = time.monotonic() + timeout_s
+        while not cond():
+            if time.monotonic() > end:
+                return False
+            ex.spin_once(timeout_sec=0.002)
+        return True
+
+    rng = np.random.default_rng(0)
+    sent: dict[tuple[int, int], float] = {}
+    try:
+        ok = spin_until(lambda: all(p.get_subscription_count() > 0 for p in img_pubs.values())
+                        and all(node.count_publishers(f"/vehicle_{k}/camera/image_attacked")
+                                for k in ids), 60.0)
+        if not ok:
+            print(f"node latency targets={list(targets)}: the attacker did not come up")
+            return
+        warm = 5
+        for sec in range(1, ticks + warm + 1):
+            frames = {}
+            for k in ids:
+                msg = Image(height=80, width=160, encoding="rgb8", step=480)
+                msg.data = rng.integers(0, 256, 80 * 160 * 3, dtype=np.uint8).tobytes()
+                msg.header.stamp.sec = sec
+                frames[k] = msg
+            for k in ids:
+                sent[(k, sec)] = time.perf_counter()
+                img_pubs[k].publish(frames[k])
+            for k in ids:
+                st = VehicleState(vehicle_id=k, tick=sec, velocity_mps=4.0, x_m=5.0 * k)
+                st.header.stamp.sec = sec
+                st_pubs[k].publish(st)
+            spin_until(lambda: all((k, sec) in arrived for k in ids), 2.0)
+            time.sleep(0.02)  # the sim's stepping, roughly
+    finally:
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+        ex.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+    for label, group in (("attacked", targets), ("relayed", tuple(set(ids) - set(targets)))):
+        lat = [(arrived[(k, s)] - sent[(k, s)]) * 1e3 for (k, s) in sent
+               if k in group and s > warm and (k, s) in arrived]
+        if lat:
+            print(f"node targets={str(list(targets)):<9} {label:<8} frame in->out: median "
+                  f"{statistics.median(lat):7.2f} ms  p90 {_pct(lat, 0.9):7.2f} ms  "
+                  f"max {max(lat):7.2f} ms  ({len(lat)} frames)")
+    missing = sum(1 for key in sent if key not in arrived)
+    if durations:
+        print(f"node targets={str(list(targets)):<9} report duration_ms (batch attack): median "
+              f"{statistics.median(durations[warm:] or durations):7.2f} ms; "
+              f"frames lost: {missing}")
 
 
 if __name__ == "__main__":
