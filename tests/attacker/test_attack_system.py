@@ -1,4 +1,4 @@
-"""Full system: sim + 3 agents remapped to image_attacked + the attacker on agent 2 (S1)."""
+"""Full system: sim + 3 agents remapped to image_attacked + the attacker on agent 2 / all (S1)."""
 
 from __future__ import annotations
 
@@ -13,7 +13,8 @@ IDS = (1, 2, 3)
 TICKS = 30
 
 
-def test_attack_on_agent_2_only_perturbs_agent_2(ros_system):
+@pytest.mark.parametrize("targets", [(2,), (1, 2, 3)], ids=["agent2", "all"])
+def test_attack_perturbs_exactly_the_targets(ros_system, targets):
     from rccmarl_msgs.msg import AttackReport, StepInfo, VehicleControl
     from sensor_msgs.msg import Image
 
@@ -25,7 +26,7 @@ def test_attack_on_agent_2_only_perturbs_agent_2(ros_system):
 
     # the paper's attack (eq. 6, eps 0.1, 20 iterations), in the path before anyone ticks
     attacker = ros_system.start("attacker_node", "attacker",
-                                params={"targets": [2], "eps": 0.1, "iterations": 20,
+                                params={"targets": list(targets), "eps": 0.1, "iterations": 20,
                                         "variant": "paper", "loss": "intent"})
     attacker.wait_for_log("attacker.*targets", timeout_s=60)
     agents = {k: ros_system.start("agent_node", "agent", name=f"agent{k}",
@@ -47,26 +48,27 @@ def test_attack_on_agent_2_only_perturbs_agent_2(ros_system):
     assert steps and steps[-1].episode_done
     assert not any(any(m.control_timed_out) for m in steps), "the attacker kept the lockstep"
     stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
-    reps = {stamp(r): r for r in reports.snapshot()}
-    assert reps and all(r.vehicle_id == 2 for r in reps.values())
+    assert {r.vehicle_id for r in reports.snapshot()} == set(targets)
     for k in IDS:
         clean = {stamp(m): bytes(m.data) for m in raw[k].snapshot()}
         seen = {stamp(m): bytes(m.data) for m in att[k].snapshot()}
         assert set(seen) == set(clean) and len(clean) == len(steps), f"vehicle {k}: every frame"
         same = [s for s in clean if seen[s] == clean[s]]
-        if k != 2:
+        if k not in targets:
             assert len(same) == len(clean), f"vehicle {k} sees the clean frames"
             continue
-        for s, r in reps.items():
+        mine = {stamp(r): r for r in reports.snapshot() if r.vehicle_id == k}
+        for s, r in mine.items():
             assert r.outcome in (AttackReport.OUTCOME_ATTACKED, AttackReport.OUTCOME_DELAYED)
             assert seen[s] != clean[s] and r.linf > 0.1 and r.loss_after >= r.loss_before
             delta = np.abs(np.frombuffer(seen[s], np.uint8).astype(int)
                            - np.frombuffer(clean[s], np.uint8).astype(int))
             assert delta.max() / 255 == pytest.approx(r.linf, abs=1e-6)
         # frames without a report are those of a done vehicle (passed on clean)
-        assert all(s not in reps for s in same)
-        assert len(reps) >= len([c for c in ctls[2].snapshot()])
-    assert "camera topic /vehicle_2/camera/image_attacked" in agents[2].log()
+        assert all(s not in mine for s in same)
+        assert len(mine) >= len(ctls[k].snapshot())
+    for k in IDS:
+        assert f"camera topic /vehicle_{k}/camera/image_attacked" in agents[k].log()
     for k in IDS:
         assert ctls[k].snapshot(), f"agent {k} drove"
     ros_system.stop(attacker)
