@@ -53,6 +53,7 @@ __all__ = [
     "EpisodeMetrics",
     "evaluate_checkpoints",
     "metrics_from_episode",
+    "results_from_bags",
     "write_outputs",
     "main",
 ]
@@ -514,9 +515,13 @@ def write_outputs(out: str | os.PathLike[str], results: dict[str, Any]) -> dict[
     return ser
 
 
-def _results_from_bags(bag_groups: list[list[str]], labels: list[str],
-                       conditions: list[str], cfg: EvalConfig) -> dict[str, Any]:
-    """Metrics of recorded episodes; one bag list per method, one condition per list."""
+def results_from_bags(bag_groups: list[list[str]], labels: list[str],
+                      conditions: list[str], cfg: EvalConfig) -> dict[str, Any]:
+    """Metrics of recorded episodes; one bag list per method, one condition per list.
+
+    A label may repeat (one group per condition of a method); the raw results go to
+    :func:`write_outputs` like :func:`evaluate_checkpoints`'.
+    """
     from trainer.dataset import load_episodes
 
     if len(labels) != len(bag_groups):
@@ -577,7 +582,7 @@ def main(argv: list[str] | None = None) -> int:
                      loss=args.loss, conditions=conditions, max_ticks=args.max_ticks)
     if args.bags:
         labels = args.labels or [f"bags{i + 1}" for i in range(len(args.bags))]
-        results = _results_from_bags(args.bags, labels, bag_conds, cfg)
+        results = results_from_bags(args.bags, labels, bag_conds, cfg)
         missing = [(lb, c) for lb, m in results["methods"].items() for c in conditions
                    if c not in m["conditions"]]
         if missing:
