@@ -161,6 +161,10 @@ class AttackerNode(Node):
 
     def on_results(self) -> None:
         """Guard condition: publish finished attacks (executor thread)."""
+        self._drain_results()
+        self.pump()
+
+    def _drain_results(self) -> None:
         while True:
             try:
                 job_id, results, duration_ms, error = self.results.get_nowait()
@@ -171,7 +175,6 @@ class AttackerNode(Node):
                 self.execute(self.book.failed(job_id, error, now))
             else:
                 self.execute(self.book.complete(job_id, results, duration_ms, now))
-        self.pump()
 
     # --- outputs -------------------------------------------------------------------------
     def execute(self, emits: list[Emit]) -> None:
@@ -230,6 +233,7 @@ class AttackerNode(Node):
             self.jobs.put(None)
             self.worker.join(timeout=5.0)
         try:
+            self._drain_results()  # attacks that finished before the worker stopped
             self.execute(self.book.flush(time.monotonic()))
         except Exception as exc:  # the context may be gone already at shutdown
             self.get_logger().warning(f"could not pass on pending frames: {exc}")

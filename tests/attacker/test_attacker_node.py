@@ -75,6 +75,30 @@ def publish_tick(imgs, states, sec: int, skip_state: tuple[int, ...] = ()):
     return sent
 
 
+# Throwaway ticks have stamps 1..99, the tests' own ticks 100 and up: stamps only grow, as
+# sim time does (a newer frame of a vehicle tells the attacker an older one's state is lost).
+FIRST_SEC = 100
+
+
+def prime(imgs, states, collectors, timeout_s: float = 30.0) -> None:
+    """Publish throwaway ticks until each collector got one: every endpoint is matched."""
+    from harness import HarnessError
+
+    deadline = time.monotonic() + timeout_s
+    sec = 1
+    while True:
+        publish_tick(imgs, states, sec)
+        try:
+            for c in collectors:
+                c.wait_for(1, timeout_s=1.0, where=lambda m: m.header.stamp.sec < FIRST_SEC)
+            return
+        except HarnessError:
+            if time.monotonic() > deadline:
+                raise
+            sec += 1
+            assert sec < FIRST_SEC, "no output after 99 priming ticks"
+
+
 def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
     from rccmarl_msgs.msg import AttackReport, EncodedFeatures
 
@@ -83,28 +107,29 @@ def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
     for k in IDS:
         ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_attacked")
     imgs, states = publishers(ros_system)
-    time.sleep(0.3)
+    prime(imgs, states, [out[k] for k in IDS] + [reports])
     sent = {}
-    for sec in range(10, 15):
+    for sec in range(110, 115):
         sent[sec] = publish_tick(imgs, states, sec)
         time.sleep(0.1)  # lockstep-like: one tick at a time
-    bad = _image(2, 20, w=100)  # wrong size: passed on as is
+    bad = _image(2, 120, w=100)  # wrong size: passed on as is
     imgs[2].publish(bad)
     feats = ros_system.publisher("/vehicle_1/features", EncodedFeatures, wait_for=1)
     feats.publish(EncodedFeatures(vehicle_id=1, checkpoint_id="another-model",
                                   features=[0.0] * 64))
 
-    got = {k: out[k].wait_for(5 + (k == 2), timeout_s=20) for k in IDS}
-    reps = reports.wait_for(6, timeout_s=20)
+    mine = lambda m: m.header.stamp.sec >= FIRST_SEC  # noqa: E731
+    got = {k: out[k].wait_for(5 + (k == 2), timeout_s=20, where=mine) for k in IDS}
+    reps = reports.wait_for(6, timeout_s=20, where=mine)
     for k in (1, 3):
-        assert [_bytes(m) for m in got[k]] == [_bytes(sent[s][k]) for s in range(10, 15)]
+        assert [_bytes(m) for m in got[k]] == [_bytes(sent[s][k]) for s in range(110, 115)]
     by_key = {_key(m): m for m in got[2]}
-    assert _bytes(by_key[(20, 500_000_000)]) == _bytes(bad)
+    assert _bytes(by_key[(120, 500_000_000)]) == _bytes(bad)
     rep_by_key = {_key(r): r for r in reps}
-    malformed = rep_by_key.pop((20, 500_000_000))
+    malformed = rep_by_key.pop((120, 500_000_000))
     assert malformed.outcome == AttackReport.OUTCOME_PASSED_MALFORMED and malformed.linf == 0
     assert len(rep_by_key) == 5
-    for sec in range(10, 15):
+    for sec in range(110, 115):
         clean, adv = sent[sec][2], by_key[(sec, 500_000_000)]
         assert (adv.header.frame_id, adv.encoding, adv.width, adv.height, adv.step) == (
             clean.header.frame_id, "rgb8", 160, 80, 480)
@@ -125,7 +150,7 @@ def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
     node.wait_for_log("vehicle 1 runs checkpoint another-model")
     node.wait_for_log("malformed frame passed on unattacked: image is 100x80")
     ros_system.stop(node)
-    assert "attacked 5" in node.log() and "malformed 1" in node.log()
+    assert "malformed 1" in node.log()
 
 
 def test_shadow_mode_publishes_adversarial_only(ros_system):
@@ -134,10 +159,11 @@ def test_shadow_mode_publishes_adversarial_only(ros_system):
     attacked, _ = collect(ros_system, "image_attacked")
     ros_system.wait_for_topic("/vehicle_2/camera/image_adversarial")
     imgs, states = publishers(ros_system)
-    time.sleep(0.3)
-    sent = [publish_tick(imgs, states, sec) for sec in (30, 31, 32)]
-    got = adv[2].wait_for(3, timeout_s=20)
-    reps = reports.wait_for(3, timeout_s=20)
+    prime(imgs, states, [adv[2], reports])
+    sent = [publish_tick(imgs, states, sec) for sec in (130, 131, 132)]
+    mine = lambda m: m.header.stamp.sec >= FIRST_SEC  # noqa: E731
+    got = sorted(adv[2].wait_for(3, timeout_s=20, where=mine), key=_key)
+    reps = reports.wait_for(3, timeout_s=20, where=mine)
     time.sleep(0.5)
     assert ros_system.probe.node.count_publishers("/vehicle_2/camera/image_attacked") == 0
     assert not any(attacked[k].snapshot() for k in IDS)
@@ -155,15 +181,16 @@ def test_late_pass_policy_passes_clean_frames(ros_system):
     out, reports = collect(ros_system, "image_attacked")
     ros_system.wait_for_topic("/vehicle_2/camera/image_attacked")
     imgs, states = publishers(ros_system)
-    time.sleep(0.3)
-    sent = publish_tick(imgs, states, 40, skip_state=(2,))  # no state: cannot be attacked
-    (m,) = out[2].wait_for(1, timeout_s=20)
-    (r,) = reports.wait_for(1, timeout_s=20)
+    prime(imgs, states, [out[2], reports])
+    sent = publish_tick(imgs, states, 140, skip_state=(2,))  # no state: cannot be attacked
+    mine = lambda m: m.header.stamp.sec >= FIRST_SEC  # noqa: E731
+    (m,) = out[2].wait_for(1, timeout_s=20, where=mine)
+    (r,) = reports.wait_for(1, timeout_s=20, where=mine)
     assert _bytes(m) == _bytes(sent[2])
     assert r.outcome == AttackReport.OUTCOME_PASSED_LATE and r.duration_ms >= 50
     node.wait_for_log("state did not arrive within deadline_s=0.05")
     ros_system.stop(node)
-    assert "passed late 1" in node.log()
+    assert "passed late" in node.log()
 
 
 @pytest.mark.parametrize("params, name", [
