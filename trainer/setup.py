@@ -24,6 +24,8 @@ setup(
             "collect = trainer.collector:main",
             "evaluate = trainer.evaluate:main",
             "bag_repair = trainer.convert:main",
+            "live_eval = trainer.live_eval:main",
+            "action_deviation = trainer.action_deviation:main",
         ],
     },
 )

@@ -37,7 +37,8 @@ from typing import Any
 from trainer.errors import TrainerError
 from trainer.evaluate import CONDITIONS, EvalConfig, results_from_bags, write_outputs
 
-__all__ = ["LiveEvalConfig", "NodeGroup", "NodeStartError", "run_live_eval", "main"]
+__all__ = ["LiveEvalConfig", "NodeGroup", "NodeStartError", "run_live_eval", "wait_for_graph",
+           "main"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -229,6 +230,43 @@ def _signal(node: Node, sig: int) -> None:
         pass
 
 
+def wait_for_graph(domain_id: int, needs: Sequence[tuple[str, int, int]], timeout_s: float,
+                   settle_s: float = 1.0, watch: Sequence[Node] = ()) -> None:
+    """Wait until every ``(topic, publishers, subscribers)`` of ``needs`` has at least that
+    many endpoints in the graph of ``domain_id`` (seen by a probe node in this process), then
+    ``settle_s`` more so the endpoints have matched each other; NodeStartError on timeout."""
+    import rclpy
+    from rclpy.context import Context
+
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=domain_id)
+    node = rclpy.create_node("rccmarl_graph_probe", context=ctx)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            short = [(t, node.count_publishers(t), p, node.count_subscribers(t), s)
+                     for t, p, s in needs
+                     if node.count_publishers(t) < p or node.count_subscribers(t) < s]
+            if not short:
+                break
+            for n in watch:
+                if not n.running():
+                    raise NodeStartError(
+                        f"{n.name} exited early (status {n.proc.returncode}); log tail "
+                        f"({n.log_path}):\n{n.tail()}")
+            if time.monotonic() > deadline:
+                text = "; ".join(f"{t}: {hp}/{p} publishers, {hs}/{s} subscribers"
+                                 for t, hp, p, hs, s in short)
+                raise NodeStartError(f"the graph did not come up within {timeout_s:.0f} s: "
+                                     f"{text}")
+            time.sleep(0.1)
+        time.sleep(settle_s)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
+
+
 def agent_nodes(group: NodeGroup, checkpoint: str, prefix: str = "agent",
                 neighbour_timeout_s: float = 5.0) -> list[Node]:
     """Start the three agents with their camera remapped to ``camera/image_attacked``."""
@@ -333,6 +371,10 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                  f"({sim.log_path}):\n{sim.tail()}")
         time.sleep(0.5)  # let the recorder take the last tick's messages
         group.stop_all()
+        timeouts = sum(int(n) for n in re.findall(r"(\d+) control timeouts", sim.log()))
+        if timeouts:
+            _LOG.warning("%s/%s: the sim waited out %d controls (see %s)", label, condition,
+                         timeouts, sim.log_path)
         if rec.proc.returncode != 0 or "recorded" not in rec.log():
             raise NodeStartError(f"the recorder did not close {bag} cleanly (status "
                                  f"{rec.proc.returncode}); log tail:\n{rec.tail()}")
