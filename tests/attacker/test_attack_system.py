@@ -47,23 +47,31 @@ def test_attack_perturbs_exactly_the_targets(ros_system, targets):
     steps = infos.snapshot()
     assert steps and steps[-1].episode_done
     assert not any(any(m.control_timed_out) for m in steps), "the attacker kept the lockstep"
+    ticks = steps[-1].tick + 1
     stamp = lambda m: (m.header.stamp.sec, m.header.stamp.nanosec)  # noqa: E731
     assert {r.vehicle_id for r in reports.snapshot()} == set(targets)
     for k in IDS:
         clean = {stamp(m): bytes(m.data) for m in raw[k].snapshot()}
         seen = {stamp(m): bytes(m.data) for m in att[k].snapshot()}
-        assert set(seen) == set(clean) and len(clean) == len(steps), f"vehicle {k}: every frame"
-        same = [s for s in clean if seen[s] == clean[s]]
+        # the attacker relayed every tick; the probe's own image_raw subscription may match
+        # the sim's publisher a little after tick 0 (discovery), so compare where both exist
+        assert len(seen) == ticks, f"vehicle {k}: a frame on image_attacked every tick"
+        both = set(seen) & set(clean)
+        assert len(both) >= ticks // 2, f"vehicle {k}: probe got too few raw frames"
+        same = [s for s in both if seen[s] == clean[s]]
         if k not in targets:
-            assert len(same) == len(clean), f"vehicle {k} sees the clean frames"
+            assert len(same) == len(both), f"vehicle {k} sees the clean frames"
             continue
         mine = {stamp(r): r for r in reports.snapshot() if r.vehicle_id == k}
+        assert set(mine) <= set(seen)
         for s, r in mine.items():
             assert r.outcome in (AttackReport.OUTCOME_ATTACKED, AttackReport.OUTCOME_DELAYED)
-            assert seen[s] != clean[s] and r.linf > 0.1 and r.loss_after >= r.loss_before
-            delta = np.abs(np.frombuffer(seen[s], np.uint8).astype(int)
-                           - np.frombuffer(clean[s], np.uint8).astype(int))
-            assert delta.max() / 255 == pytest.approx(r.linf, abs=1e-6)
+            assert r.linf > 0.1 and r.loss_after >= r.loss_before
+            if s in both:
+                assert seen[s] != clean[s]
+                delta = np.abs(np.frombuffer(seen[s], np.uint8).astype(int)
+                               - np.frombuffer(clean[s], np.uint8).astype(int))
+                assert delta.max() / 255 == pytest.approx(r.linf, abs=1e-6)
         # frames without a report are those of a done vehicle (passed on clean)
         assert all(s not in mine for s in same)
         assert len(mine) >= len(ctls[k].snapshot())
