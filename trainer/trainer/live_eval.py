@@ -305,6 +305,9 @@ class LiveEvalConfig:
     episode_timeout_s: float = 600.0  # wall time per episode before giving up on the sim
     neighbour_timeout_s: float = 5.0  # agents wait this long for (attacked) neighbours
     control_timeout_s: float = 10.0  # the sim waits this long for a tick's controls
+    #: the sim's wait between seeing every agent and tick 0, in which the recorder subscribes
+    #: to the agents' topics (1.0 s lost whole topics on a loaded 2-core machine)
+    settle_s: float = 3.0
 
     def __post_init__(self) -> None:
         self.eval_config()  # validates conditions, episodes, max_ticks
@@ -335,8 +338,9 @@ def _safe(label: str) -> str:
 
 
 def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: str,
-                  domain_id: int) -> dict[str, float]:
-    """Run one method under one condition through ROS; return its timings (seconds)."""
+                  domain_id: int) -> dict[str, Any]:
+    """Run one method under one condition through ROS; return its timings (seconds) and the
+    ticks of each episode as the sim logged them."""
     bag = cfg.bag_path(label, condition)
     logs = Path(cfg.out) / "logs" / f"{_safe(label)}_{condition}"
     targets = [i + 1 for i in CONDITIONS[condition]]
@@ -348,7 +352,7 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                           params=attacker_params(targets, checkpoint, cfg.eps, cfg.iterations,
                                                  cfg.variant, cfg.loss, cfg.seed))
         sim_params: dict[str, Any] = {"scenario": cfg.scenario, "seed": cfg.seed,
-                                      "episodes": cfg.episodes, "settle_s": 1.0,
+                                      "episodes": cfg.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
                                       "control_timeout_s": cfg.control_timeout_s}
         if cfg.max_ticks is not None:
@@ -371,6 +375,14 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                  f"({sim.log_path}):\n{sim.tail()}")
         time.sleep(0.5)  # let the recorder take the last tick's messages
         group.stop_all()
+        late = [t for t in ["/sim/step_info"] + [f"/vehicle_{k}/{leaf}" for k in AGENT_IDS
+                                                 for leaf in ("state", "control")]
+                if f"recording {t} " not in rec.log()]
+        if late:
+            raise NodeStartError(f"{label}/{condition}: the recorder never subscribed to "
+                                 f"{late} (discovery too slow for the sim's settle time); "
+                                 f"rerun with a larger --settle-s (now {cfg.settle_s:g}); "
+                                 f"recorder log: {rec.log_path}")
         timeouts = sum(int(n) for n in re.findall(r"(\d+) control timeouts", sim.log()))
         if timeouts:
             _LOG.warning("%s/%s: the sim waited out %d controls (see %s)", label, condition,
@@ -381,7 +393,8 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
     wall = time.perf_counter() - t0
     _LOG.info("%s/%s: %d episode(s) in %.1f s (sim running %.1f s), bag %s", label, condition,
               cfg.episodes, wall, sim_s, bag)
-    return {"wall_s": wall, "sim_s": sim_s}
+    ticks = [int(n) for n in re.findall(r"episode \d+ finished after (\d+) ticks", sim.log())]
+    return {"wall_s": wall, "sim_s": sim_s, "sim_ticks": ticks}
 
 
 def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
@@ -424,10 +437,12 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     results["wall_s"] = timing
     for label in cfg.labels:
         for cond in cfg.conditions:
-            got = len(results["methods"][label]["conditions"][cond])
-            if got != cfg.episodes:
-                _LOG.warning("%s/%s: %d episodes read from the bag, %d run", label, cond, got,
-                             cfg.episodes)
+            got = [e.ticks for e in results["methods"][label]["conditions"][cond]]
+            ran = timing[f"{label}/{cond}"]["sim_ticks"]
+            if got != ran:
+                _LOG.warning("%s/%s: the bag holds episodes of %s ticks, the sim ran %s (a "
+                             "recorder that subscribed late misses the first ticks: raise "
+                             "--settle-s)", label, cond, got, ran)
     return write_outputs(cfg.out, results)
 
 
@@ -454,6 +469,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--start-timeout-s", type=float, default=120.0)
     parser.add_argument("--neighbour-timeout-s", type=float, default=5.0)
     parser.add_argument("--control-timeout-s", type=float, default=10.0)
+    parser.add_argument("--settle-s", type=float, default=3.0,
+                        help="the sim's wait between seeing the agents and tick 0")
     parser.add_argument("--out", required=True, help="output directory")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -466,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
             conditions=tuple(c.strip() for c in args.conditions.split(",") if c.strip()),
             max_ticks=args.max_ticks, domain_id=args.domain_id,
             start_timeout_s=args.start_timeout_s, neighbour_timeout_s=args.neighbour_timeout_s,
-            control_timeout_s=args.control_timeout_s)
+            control_timeout_s=args.control_timeout_s, settle_s=args.settle_s)
         ser = run_live_eval(cfg)
     except TrainerError as exc:
         _LOG.error("%s", exc)
