@@ -37,11 +37,30 @@ import pytest
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 _domain_counter = itertools.count()
+_LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "rccmarl_ros_domains"
 
 
-def _next_domain_id() -> int:
-    """A domain per test: spread by pid so concurrent pytest runs rarely share one."""
-    return 1 + (os.getpid() * 7 + next(_domain_counter)) % 100
+def _claim_domain_id() -> tuple[int, Any]:
+    """A domain of its own for one test, held with a file lock for the test's duration.
+
+    Concurrent pytest runs on one machine (two developers' shells, or a run beside CI) thus
+    never share a domain; within a run the counter moves on so consecutive tests do not
+    meet each other's late messages either. Returns ``(domain_id, lock file)``.
+    """
+    import fcntl
+
+    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    start = os.getpid() * 7 + next(_domain_counter)
+    for offset in range(100):
+        domain = 1 + (start + offset) % 100
+        fh = open(_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 - held until release
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            fh.close()
+            continue
+        return domain, fh
+    raise HarnessError(f"all ROS domains 1..100 are held by other test runs ({_LOCK_DIR})")
 
 
 def format_param(value: Any) -> str:
@@ -411,11 +430,13 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
 @pytest.fixture
 def ros_system(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[RosSystem]:
     """A fresh :class:`RosSystem` for one test; everything it started is stopped after it."""
-    system = RosSystem(tmp_path, _next_domain_id())
+    domain, lock = _claim_domain_id()
+    system = RosSystem(tmp_path, domain)
     try:
         yield system
     finally:
         problems = system.shutdown()
+        lock.close()  # releases the domain
         for node in system.processes:
             request.node.add_report_section(
                 "teardown", f"log of {node.name}", f"$ {' '.join(node.cmd)}\n{node.log()}"

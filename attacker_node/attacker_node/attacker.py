@@ -69,9 +69,11 @@ class AttackerNode(Node):
         self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}", QOS)
                            for k in cfg.vehicle_ids}
         self.report_pub = self.create_publisher(AttackReport, "/attacker/report", QOS)
+        # camera subscriptions come later (see AttackerConfig.output_wait_s)
+        self.cameras_subscribed = False
+        self.output_deadline = time.monotonic() + cfg.output_wait_s
+        self.camera_timer = self.create_timer(0.02, self.subscribe_cameras)
         for k in cfg.vehicle_ids:
-            self.create_subscription(Image, f"/vehicle_{k}/camera/image_raw",
-                                     lambda msg, k=k: self.on_image(k, msg), QOS)
             if cfg.targets:
                 self.create_subscription(VehicleState, f"/vehicle_{k}/state",
                                          lambda msg, k=k: self.on_state(k, msg), QOS)
@@ -98,6 +100,24 @@ class AttackerNode(Node):
             f"{self.engine.checkpoint_id} ({self.engine.loaded.method}); out: "
             f"/vehicle_k/{out_topic} [{where}]; deadline {cfg.deadline_s:g} s, late policy "
             f"{cfg.late_policy}; {warm}")
+
+    def subscribe_cameras(self) -> None:
+        """Subscribe to the raw cameras once every output topic has its reader (or timeout)."""
+        if self.cameras_subscribed:
+            return
+        waiting = [k for k, pub in self.image_pubs.items() if pub.get_subscription_count() < 1]
+        if waiting and not self.config.shadow and time.monotonic() < self.output_deadline:
+            return
+        if waiting and not self.config.shadow:
+            self.get_logger().warning(
+                f"no reader on the output topic of vehicle(s) {waiting} after "
+                f"{self.config.output_wait_s:g} s; relaying anyway")
+        for k in self.config.vehicle_ids:
+            self.create_subscription(Image, f"/vehicle_{k}/camera/image_raw",
+                                     lambda msg, k=k: self.on_image(k, msg), QOS)
+        self.cameras_subscribed = True
+        self.camera_timer.cancel()
+        self.get_logger().info("relaying the camera topics")
 
     # --- inputs --------------------------------------------------------------------------
     def on_image(self, vehicle_id: int, msg: Image) -> None:

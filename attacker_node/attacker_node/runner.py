@@ -106,6 +106,10 @@ class AttackerConfig:
             with what it has (missing neighbours masked).
         seed: seed of the random start of the ``kl`` loss.
         torch_threads: intra-op threads of this process (it shares the CPU with the agents).
+        output_wait_s: the attacker subscribes to the raw camera topics only once each
+            vehicle's output topic has a subscriber (the remapped agent), at most this long.
+            The sim starts ticking when the camera topics have subscribers, so no frame is
+            relayed before the agents can receive it. Not applied in shadow mode.
     """
 
     targets: tuple[int, ...] = ()
@@ -123,6 +127,7 @@ class AttackerConfig:
     gather_s: float = 0.02
     seed: int = 0
     torch_threads: int = 1
+    output_wait_s: float = 30.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -163,6 +168,9 @@ class AttackerConfig:
             raise AttackError(f"gather_s must be a finite number >= 0, got {self.gather_s}")
         if self.torch_threads < 1:
             raise AttackError(f"torch_threads must be >= 1, got {self.torch_threads}")
+        if not (math.isfinite(self.output_wait_s) and self.output_wait_s >= 0):
+            raise AttackError(f"output_wait_s must be a finite number >= 0, got "
+                              f"{self.output_wait_s}")
 
     @property
     def vehicle_ids(self) -> tuple[int, ...]:

@@ -37,6 +37,9 @@ class SimNodeConfig:
         exit_when_done: exit (status 0) after the last episode instead of idling.
         start_timeout_s: before the first tick, wait this long for every agent's control
             publisher (0 = start at once).
+        wait_for_cameras: before tick 0 also wait until every camera topic has a subscriber
+            (the agent, or the attacker in front of it); false for camera-less controllers
+            such as ``sim_node driver``.
         settle_s: once every agent is up, wait this long before tick 0, so late endpoints
             (a recorder subscribing to the agents' new topics) are matched.
         max_ticks: time limit of an episode in ticks (dt 0.1 s).
@@ -53,6 +56,7 @@ class SimNodeConfig:
     episodes: int = 1
     exit_when_done: bool = True
     start_timeout_s: float = 30.0
+    wait_for_cameras: bool = True
     settle_s: float = 0.3
     max_ticks: int = 300
     traffic_count: int = 7

@@ -187,11 +187,13 @@ class SimNode(Node):
         if not self.started:
             now = time.monotonic()
             if self.ready_at is None:
-                # every agent is up: its control publisher is in the graph and its state
-                # subscription is matched with our publisher (else tick 0 would be lost); a
-                # camera subscription, where there is one, comes up with it
+                # every agent is up: its control publisher is in the graph, its state
+                # subscription and (unless told otherwise) a camera subscription, the agent's
+                # or the attacker's, are matched with our publishers (else tick 0 is lost)
+                cams = self.config.wait_for_cameras
                 ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
                             and self.state_pubs[k].get_subscription_count() > 0
+                            and (not cams or self.image_pubs[k].get_subscription_count() > 0)
                             for k in self.agent_ids)
                 if ready:
                     self.ready_at = now + self.config.settle_s

@@ -39,8 +39,12 @@ def test_attack_perturbs_exactly_the_targets(ros_system, targets):
         ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_attacked", subscribers=2)
         ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_raw", subscribers=2)
     time.sleep(0.5)
+    # the sim last; its settle time lets the probe match the sim's topics before tick 0
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": TICKS,
-                                                      "seed": 3})
+                                                      "seed": 3, "settle_s": 2.0})
+    ros_system.wait_for_topic("/sim/step_info")
+    for k in IDS:
+        ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_raw")
     assert sim.wait_exit(120) == 0
     time.sleep(0.5)
 
@@ -53,11 +57,10 @@ def test_attack_perturbs_exactly_the_targets(ros_system, targets):
     for k in IDS:
         clean = {stamp(m): bytes(m.data) for m in raw[k].snapshot()}
         seen = {stamp(m): bytes(m.data) for m in att[k].snapshot()}
-        # the attacker relayed every tick; the probe's own image_raw subscription may match
-        # the sim's publisher a little after tick 0 (discovery), so compare where both exist
+        # the attacker relayed every tick, and the probe got every raw frame too
         assert len(seen) == ticks, f"vehicle {k}: a frame on image_attacked every tick"
         both = set(seen) & set(clean)
-        assert len(both) >= ticks // 2, f"vehicle {k}: probe got too few raw frames"
+        assert len(both) == ticks, f"vehicle {k}: probe got {len(both)} of {ticks} raw frames"
         same = [s for s in both if seen[s] == clean[s]]
         if k not in targets:
             assert len(same) == len(both), f"vehicle {k} sees the clean frames"

@@ -9,7 +9,7 @@ import pytest
 
 pytestmark = [pytest.mark.system]
 
-SHORT = {"scenario": "S1", "max_ticks": 40, "seed": 3}
+SHORT = {"scenario": "S1", "max_ticks": 40, "seed": 3, "wait_for_cameras": False}
 
 
 def start_sim(ros_system, **params):

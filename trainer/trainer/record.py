@@ -31,7 +31,8 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from trainer.bagio import TOPIC_CLOCK, BagError, BagWriter, is_rccmarl_topic, typestore
+from trainer.bagio import (TOPIC_CLOCK, BagError, BagWriter, expected_type, is_rccmarl_topic,
+                           typestore, vehicle_topic)
 from trainer.errors import ConfigError
 
 __all__ = ["RecorderConfig", "Recorder", "main"]
@@ -53,6 +54,10 @@ class RecorderConfig:
     flush_period_s: float = 0.25  # close and flush the open chunk this often
     chunk_size_bytes: int = 512 * 1024  # close a chunk once it is this big
     fsync: bool = False  # fsync every flushed chunk (survives power loss, costs I/O)
+    # vehicles whose core topics (camera/image_raw, state, features, control) and the sim's
+    # /clock and /sim/step_info are subscribed at start, before any publisher exists, so the
+    # first tick of a system started after the recorder is never missed; () = graph only
+    expect_vehicles: tuple[int, ...] = (1, 2, 3)
 
     def __post_init__(self) -> None:
         self.validate()
@@ -77,6 +82,8 @@ class RecorderConfig:
                 raise ConfigError(f"{name}={getattr(self, name)} must be > 0")
         if not 1 <= self.qos_depth <= 10000:
             raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
+        if any(v < 1 for v in self.expect_vehicles):
+            raise ConfigError(f"expect_vehicles={list(self.expect_vehicles)} must be ids >= 1")
         if self.chunk_size_bytes < 1024:
             raise ConfigError(f"chunk_size_bytes={self.chunk_size_bytes} must be >= 1024")
 
@@ -85,6 +92,13 @@ class RecorderConfig:
         if not self.topics:
             return topic == TOPIC_CLOCK or is_rccmarl_topic(topic)
         return any(fnmatch.fnmatchcase(topic, p) for p in self.topics)
+
+
+def _core_topics(vehicles: tuple[int, ...]) -> list[str]:
+    """The topics every lockstep system publishes (see docs/architecture.md)."""
+    leaves = ("camera/image_raw", "state", "features", "control")
+    return [TOPIC_CLOCK, "/sim/step_info"] + [vehicle_topic(v, leaf) for v in vehicles
+                                              for leaf in leaves]
 
 
 def _import_msg(type_name: str) -> Any:
@@ -114,6 +128,9 @@ class Recorder:
         self.errors = 0
         self._discovery = node.create_timer(cfg.discovery_period_s, self.poll_graph)
         self._flusher = node.create_timer(cfg.flush_period_s, self._flush)
+        for topic in _core_topics(cfg.expect_vehicles):
+            if cfg.wants(topic):
+                self._subscribe(topic, [str(expected_type(topic))])
         self.poll_graph()
 
     def poll_graph(self) -> None:
@@ -229,6 +246,10 @@ def _declare_config(node: Any) -> RecorderConfig:
                 values["topics"] = ()
             continue
         default: Any = f.default
+        if isinstance(default, tuple):  # an integer list, e.g. expect_vehicles
+            node.declare_parameter(f.name, list(default))
+            values[f.name] = tuple(int(v) for v in node.get_parameter(f.name).value)
+            continue
         # Dynamic typing so `-p duration_s:=5` (an integer) is accepted for a float field.
         node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
         value = node.get_parameter(f.name).value
