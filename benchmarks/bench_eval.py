@@ -2,14 +2,16 @@
 
 Run from the repository root, after ``source ros_ws/env.sh`` (for the ROS part)::
 
-    PYTHONPATH=sim_node:agent_node:attacker_node:trainer python benchmarks/bench_eval.py \\
+    PYTHONPATH=sim_node:agent_node:attacker_node:trainer:$PYTHONPATH \\
+        python benchmarks/bench_eval.py \\
         [--max-ticks 30] [--episodes 3] [--ros-episodes 1] [--iterations 20] [--no-ros]
 
 In-process: :func:`trainer.evaluate.evaluate_checkpoints` (no attack and attack on all).
 Through ROS: :func:`trainer.live_eval.run_live_eval` (recorder, attacker, three agents and the
 sim as ``ros2 run`` processes, metrics from the bags) with the same conditions, episode length,
-seed and attack. For ROS two rates are printed: counting only the sim's run (tick 0 to exit,
-including its settle time) and counting the whole condition (node start-up and shutdown too).
+seed and attack. For ROS two rates are printed: counting only the episodes (the sim's own
+"ran N ticks at R ticks/s" wall time) and counting the whole condition (node start-up, the
+sim's settle time, shutdown, reading the bag).
 """
 
 from __future__ import annotations
@@ -51,11 +53,11 @@ def main() -> None:
     res = evaluate_checkpoints([args.checkpoint], ["bench"], cfg, progress=False)
     lines = [f"evaluation, S1, {args.max_ticks} ticks per episode, BIM-{args.iterations} "
              f"paper eps 0.1, checkpoint {Path(args.checkpoint).name}"]
-    lines.append(f"{'path':<34} {'condition':<6} {'episodes':>8} {'s/episode':>10} "
+    lines.append(f"{'path':<44} {'condition':<9} {'episodes':>8} {'s/episode':>10} "
                  f"{'episodes/min':>13}")
     for cond in CONDITIONS:
         sec = res["seconds_per_episode"][f"bench/{cond}"]
-        lines.append(f"{'in-process (trainer.evaluate)':<34} {cond:<6} {args.episodes:>8} "
+        lines.append(f"{'in-process (trainer.evaluate)':<44} {cond:<9} {args.episodes:>8} "
                      f"{sec:>10.2f} {60.0 / sec:>13.1f}")
     if not args.no_ros:
         if shutil.which("ros2") is None:
@@ -72,9 +74,9 @@ def main() -> None:
             n = args.ros_episodes
             for cond in CONDITIONS:
                 w = ser["wall_s"][f"bench/{cond}"]
-                for what, sec in (("sim run", w["sim_s"] / n), ("with node start-up",
-                                                                 w["wall_s"] / n)):
-                    lines.append(f"{'ROS (trainer.live_eval), ' + what:<34} {cond:<6} {n:>8} "
+                for what, sec in (("episodes", w["episodes_s"] / n),
+                                  ("with node start-up", w["wall_s"] / n)):
+                    lines.append(f"{'ROS (trainer.live_eval), ' + what:<44} {cond:<9} {n:>8} "
                                  f"{sec:>10.2f} {60.0 / sec:>13.1f}")
             lines.append(f"(ROS total {total:.1f} s for {len(CONDITIONS)} conditions, bags "
                          "read and tables written included)")

@@ -305,9 +305,13 @@ def compute(cfg: DeviationConfig) -> dict[str, Any]:
         }
     unmatched = len(clean.controls) - len(rows)
     if unmatched:
+        logs = Path(cfg.out) / "logs"
+        said = [ln.split("]: ", 1)[-1] for k in AGENT_IDS
+                for ln in (logs / f"agent{k}.log").read_text(errors="replace").splitlines()
+                if "stopping:" in ln]
         _LOG.warning("%d clean controls have no attacked counterpart (the agent did not act "
-                     "on that tick; a slower pace, --seconds-per-tick, helps if it fell behind)",
-                     unmatched)
+                     "on that tick; a slower pace, --seconds-per-tick, helps if it fell "
+                     "behind); agents: %s; logs in %s", unmatched, said, logs)
     summary = {"config": asdict(cfg), "checkpoint_id": ck_id, "episode_plotted": episode,
                "episodes": episodes, "rows": len(rows), "unmatched_clean": unmatched,
                "neighbours_timed_out": sum(r[10] for r in rows), "agents": per_agent,

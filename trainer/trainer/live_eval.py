@@ -394,7 +394,10 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
     _LOG.info("%s/%s: %d episode(s) in %.1f s (sim running %.1f s), bag %s", label, condition,
               cfg.episodes, wall, sim_s, bag)
     ticks = [int(n) for n in re.findall(r"episode \d+ finished after (\d+) ticks", sim.log())]
-    return {"wall_s": wall, "sim_s": sim_s, "sim_ticks": ticks}
+    # the episodes' own wall time, from the sim's "ran N ticks at R ticks/s wall time"
+    ran = re.findall(r"ran (\d+) ticks at ([0-9.]+) ticks/s wall time", sim.log())
+    episodes_s = sum((int(n) - 1) / float(r) for n, r in ran if float(r) > 0) if ran else sim_s
+    return {"wall_s": wall, "sim_s": sim_s, "episodes_s": episodes_s, "sim_ticks": ticks}
 
 
 def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
@@ -432,7 +435,7 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
         results["methods"][label].update(info)
     results["seeds"] = cfg.eval_config().episode_seeds()
     results["source"] = "live ROS (bags)"
-    results["seconds_per_episode"] = {key: t["sim_s"] / cfg.episodes
+    results["seconds_per_episode"] = {key: t["episodes_s"] / cfg.episodes
                                       for key, t in timing.items()}
     results["wall_s"] = timing
     for label in cfg.labels:
