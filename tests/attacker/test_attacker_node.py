@@ -36,9 +36,12 @@ def _key(msg) -> tuple[int, int]:
     return msg.header.stamp.sec, msg.header.stamp.nanosec
 
 
-def _bytes(msg) -> bytes:
-    from rclpy.serialization import serialize_message
-    return serialize_message(msg)
+def _bytes(msg) -> tuple:
+    """Every field of an Image, the pixel bytes as bytes. (Not serialize_message: rclpy leaves
+    CDR alignment padding uninitialised, so two equal messages can serialise differently.)"""
+    h = msg.header
+    return (h.stamp.sec, h.stamp.nanosec, h.frame_id, msg.height, msg.width, msg.encoding,
+            msg.is_bigendian, msg.step, bytes(msg.data))
 
 
 def start_attacker(ros_system, **params):
