@@ -43,7 +43,7 @@ pids+=($!)
 wait_log "$logs/record.log" "recording into" 30
 
 ros2 run sim_node sim --ros-args -p scenario:="$SCENARIO" -p seed:="$SEED" -p mode:=lockstep \
-  -p max_ticks:="$MAX_TICKS" -p episodes:=1 -p settle_s:=1.0 > "$logs/sim.log" 2>&1 &
+  -p max_ticks:="$MAX_TICKS" -p episodes:=1 -p settle_s:=1.0 -p step_info_subscribers:=1 > "$logs/sim.log" 2>&1 &
 sim_pid=$!
 wait_log "$logs/record.log" "recording /vehicle_3/camera/image_raw" 30
 
@@ -71,6 +71,6 @@ echo "== agents"
 for k in 1 2 3; do grep -h "stopping:" "$logs/agent$k.log" | sed "s/^.*\]: /  vehicle $k: /"; done
 echo
 echo "== recorder"
-sed -n '/^bag /,$p' "$logs/record.log" | sed 's/^/  /'
+sed -n '/^recorded /,$p' "$logs/record.log" | sed 's/^/  /'
 echo
 echo "bag: $bag"

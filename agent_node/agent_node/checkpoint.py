@@ -17,9 +17,16 @@ so loading a checkpoint never runs pickled code)::
 stored one, so a silently corrupted file is caught. It travels in ``EncodedFeatures`` so an
 agent rejects features encoded by another model.
 
-Make the shipped default checkpoint (seeded initialisation, method "init")::
+The shipped default checkpoint (``data/default.pt``) is a behaviour clone of the simulator's
+rule-based autopilot (method "bc"; on 10 S1 episodes, seeds 100-109, deterministic: success
+0.7 / 0.9 / 0.8 for agents 1-3, team reward 249 +- 145). It was made with::
 
-    python -m agent_node.checkpoint --make-default [--seed 0] [--out PATH]
+    python -m trainer.train --method bc --seed 0 --bc-dagger-rounds 6 --out runs/bc
+
+and saved without the trainer state. A seeded untrained initialisation (method "init"), e.g.
+for tests, comes from::
+
+    python -m agent_node.checkpoint --make-default [--seed 0] --out PATH
 """
 
 from __future__ import annotations
@@ -266,20 +273,18 @@ def default_checkpoint_path() -> Path:
     path = Path(str(resource))
     if not path.is_file():
         raise CheckpointError(
-            f"default checkpoint {path} is not installed; build agent_node with its package "
-            "data or run `python -m agent_node.checkpoint --make-default`"
+            f"default checkpoint {path} is not installed; rebuild the workspace "
+            "(bash ros_ws/setup.sh) so agent_node's package data is installed"
         )
     return path
 
 
-def make_default_checkpoint(
-    path: str | os.PathLike[str] | None = None, *, seed: int = DEFAULT_SEED
-) -> str:
-    """Write a seeded-initialisation checkpoint (method "init"); return its checkpoint_id.
+def make_default_checkpoint(path: str | os.PathLike[str], *, seed: int = DEFAULT_SEED) -> str:
+    """Write a seeded-initialisation checkpoint (method "init") to ``path``; return its id.
 
-    Without ``path`` it writes the package's ``data/default.pt`` in the source tree.
+    (The shipped default checkpoint is a trained behaviour clone; see the module docstring.)
     """
-    target = Path(path) if path is not None else Path(__file__).parent / "data" / "default.pt"
+    target = Path(path)
     generator_state = torch.random.get_rng_state()
     try:
         torch.manual_seed(seed)
@@ -302,10 +307,13 @@ def main(argv: list[str] | None = None) -> int:
     group.add_argument("--make-default", action="store_true", help="write a seeded init")
     group.add_argument("--info", metavar="PATH", help="print facts about a checkpoint")
     parser.add_argument("--seed", type=int, default=DEFAULT_SEED)
-    parser.add_argument("--out", default=None, help="output path (default: package data)")
+    parser.add_argument("--out", default=None, help="output path (required with --make-default)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.make_default:
+        if not args.out:
+            parser.error("--make-default needs --out PATH (it never overwrites the shipped "
+                         "default policy)")
         make_default_checkpoint(args.out, seed=args.seed)
         return 0
     loaded = load_checkpoint(args.info)

@@ -40,6 +40,8 @@ class SimNodeConfig:
         wait_for_cameras: before tick 0 also wait until every camera topic has a subscriber
             (the agent, or the attacker in front of it); false for camera-less controllers
             such as ``sim_node driver``.
+        step_info_subscribers: before tick 0 also wait until ``/sim/step_info`` has this
+            many subscribers (e.g. 1 for a recorder), so they see the whole episode.
         settle_s: once every agent is up, wait this long before tick 0, so late endpoints
             (a recorder subscribing to the agents' new topics) are matched.
         max_ticks: time limit of an episode in ticks (dt 0.1 s).
@@ -57,6 +59,7 @@ class SimNodeConfig:
     exit_when_done: bool = True
     start_timeout_s: float = 30.0
     wait_for_cameras: bool = True
+    step_info_subscribers: int = 0
     settle_s: float = 0.3
     max_ticks: int = 300
     traffic_count: int = 7
@@ -73,6 +76,8 @@ class SimNodeConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise SimError(f"{name}={value} must be a finite number >= 0")
+        if self.step_info_subscribers < 0:
+            raise SimError(f"step_info_subscribers={self.step_info_subscribers} must be >= 0")
         if self.episodes < 0:
             raise SimError(f"episodes={self.episodes} must be >= 0 (0 = until stopped)")
         if self.seed < 0:

@@ -195,6 +195,8 @@ class SimNode(Node):
                             and self.state_pubs[k].get_subscription_count() > 0
                             and (not cams or self.image_pubs[k].get_subscription_count() > 0)
                             for k in self.agent_ids)
+                ready = ready and (self.info_pub.get_subscription_count()
+                                   >= self.config.step_info_subscribers)
                 if ready:
                     self.ready_at = now + self.config.settle_s
                 elif now >= self.start_deadline:

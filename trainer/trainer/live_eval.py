@@ -354,7 +354,9 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         sim_params: dict[str, Any] = {"scenario": cfg.scenario, "seed": cfg.seed,
                                       "episodes": cfg.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
-                                      "control_timeout_s": cfg.control_timeout_s}
+                                      "control_timeout_s": cfg.control_timeout_s,
+                                      # the recorder must see the whole episode
+                                      "step_info_subscribers": 1}
         if cfg.max_ticks is not None:
             sim_params["max_ticks"] = cfg.max_ticks
         # the sim waits for the agents' control publishers before tick 0: start it first, so
