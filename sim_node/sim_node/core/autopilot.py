@@ -112,14 +112,14 @@ class Autopilot:
         route = me.route
         v = me.speed_mps
         # Steering: pure pursuit from the rear axle.
-        look = float(np.clip(2.5 + 0.6 * v, 4.0, 12.0))
+        look = min(max(2.5 + 0.6 * v, 4.0), 12.0)
         tx, ty = route.point_at(me.s_m + look)
         rx = me.x_m - 0.5 * cfg.wheelbase_m * math.cos(me.yaw_rad)
         ry = me.y_m - 0.5 * cfg.wheelbase_m * math.sin(me.yaw_rad)
         alpha = math.atan2(ty - ry, tx - rx) - me.yaw_rad
         dist = max(math.hypot(tx - rx, ty - ry), 1e-3)
         wheel = math.atan2(2.0 * cfg.wheelbase_m * math.sin(alpha), dist)
-        steer = float(np.clip(wheel / cfg.max_steer_rad, -1.0, 1.0))
+        steer = min(max(float(wheel / cfg.max_steer_rad), -1.0), 1.0)
         # Desired speed: cruise, capped so the curve ahead is taken within the lateral limit.
         lo = me.route_index
         hi = min(len(route.s_m), lo + int(LOOK_AHEAD_M / 0.5))
@@ -130,16 +130,19 @@ class Autopilot:
         # Obstacles: leader on the route ahead and, when yielding, the stop line.
         obstacles: list[tuple[float, float]] = []  # (gap m, speed along my route m/s)
         pts = route.points[lo:hi]
-        for o in others:
-            if o.vehicle_id == me.vehicle_id or not len(pts):
-                continue
-            d2 = (pts[:, 0] - o.x_m) ** 2 + (pts[:, 1] - o.y_m) ** 2
-            k = int(np.argmin(d2))
-            if d2[k] < (0.5 * (me.width_m + o.width_m) + 0.4) ** 2 and route.s_m[lo + k] > me.s_m:
-                gap = route.s_m[lo + k] - me.s_m - 0.5 * (me.length_m + o.length_m)
-                v_along = o.speed_mps * math.cos(o.yaw_rad - route.tangent_rad[lo + k])
-                obstacles.append((gap, max(v_along, 0.0)))
-        if any(self.must_yield(me, o) for o in others if o.vehicle_id != me.vehicle_id):
+        rivals = [o for o in others if o.vehicle_id != me.vehicle_id]
+        if rivals and len(pts):
+            oxy = np.array([(o.x_m, o.y_m) for o in rivals])
+            d2 = (pts[None, :, 0] - oxy[:, 0, None]) ** 2 + (pts[None, :, 1] - oxy[:, 1, None]) ** 2
+            ks = np.argmin(d2, axis=1)
+            d2min = d2[np.arange(len(rivals)), ks].tolist()
+            s_route = route.s_m
+            for o, k, dk in zip(rivals, ks.tolist(), d2min):
+                if dk < (0.5 * (me.width_m + o.width_m) + 0.4) ** 2 and s_route[lo + k] > me.s_m:
+                    gap = s_route[lo + k] - me.s_m - 0.5 * (me.length_m + o.length_m)
+                    v_along = o.speed_mps * math.cos(o.yaw_rad - route.tangent_rad[lo + k])
+                    obstacles.append((gap, max(v_along, 0.0)))
+        if any(self.must_yield(me, o) for o in rivals):
             stop_gap = route.entry_s_m - STOP_LINE_BACKOFF_M - (me.s_m + me.length_m / 2)
             obstacles.append((stop_gap + IDM_MIN_GAP_M, 0.0))
         acc = IDM_ACCEL_MPS2 * (1.0 - (v / v0) ** 4)
@@ -158,7 +161,7 @@ def _eta_s(v: DriverView) -> float:
 def accel_to_pedal(accel_mps2: float, cfg: SimConfig) -> float:
     """Inverse of the contract's pedal map: throttle in [0, 1] giving this acceleration."""
     u = accel_mps2 / cfg.max_accel_mps2 if accel_mps2 >= 0 else accel_mps2 / cfg.max_brake_mps2
-    return float(np.clip((u + 1.0) / 2.0, 0.0, 1.0))
+    return min(max(float((u + 1.0) / 2.0), 0.0), 1.0)
 
 
 def _route_conflict(me: Route, other: Route) -> _Conflict | None:

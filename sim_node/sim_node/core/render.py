@@ -93,7 +93,11 @@ class Renderer:
         self._static = _empty_boxes()
         self._static_corners = np.zeros((0, 8, 3))
         self._static_normals = np.zeros((0, 5, 3))
-        self._static_shades = np.empty((0, 5), dtype=object)
+        self._static_shades: list[list[tuple[int, int, int]]] = []
+        self._static_face_centres = np.zeros((0, 5, 3))
+        self._static_centres = np.zeros((0, 3))
+        self._static_reach = np.zeros(0)
+        self._static_height = np.zeros(0)
 
     # ----------------------------------------------------------------- episode set-up
     def build(self, layout: Layout) -> None:
@@ -117,6 +121,12 @@ class Renderer:
         self._static_corners = self._static.corners()
         self._static_normals = self._static.normals()
         self._static_shades = _shades(self._static.colors)
+        # Per-box quantities the per-frame culling needs, fixed for static boxes.
+        sc = self._static_corners
+        self._static_face_centres = sc[:, _FACES].mean(axis=2)
+        self._static_centres = sc.mean(axis=1)
+        self._static_reach = np.linalg.norm(sc[:, 0, :2] - self._static_centres[:, :2], axis=1)
+        self._static_height = sc[:, :, 2].max(axis=1) - sc[:, :, 2].min(axis=1)
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
         """World points (K, 2) -> fixed-point texture pixels for cv2 drawing."""
@@ -198,85 +208,118 @@ class Renderer:
                     vehicles: BoxSet) -> None:
         cfg = self._cfg
         if len(vehicles.yaws):
-            corners = np.concatenate([self._static_corners, vehicles.corners()])
+            v_corners = vehicles.corners()
+            v_centres = v_corners.mean(axis=1)
+            corners = np.concatenate([self._static_corners, v_corners])
             normals = np.concatenate([self._static_normals, vehicles.normals()])
-            shades = np.concatenate([self._static_shades, _shades(vehicles.colors)])
+            face_centres = np.concatenate([self._static_face_centres,
+                                           v_corners[:, _FACES].mean(axis=2)])
+            centres = np.concatenate([self._static_centres, v_centres])
+            reach = np.concatenate([
+                self._static_reach,
+                np.linalg.norm(v_corners[:, 0, :2] - v_centres[:, :2], axis=1)])
+            height = np.concatenate([
+                self._static_height,
+                v_corners[:, :, 2].max(axis=1) - v_corners[:, :, 2].min(axis=1)])
+            shades = self._static_shades + _shades(vehicles.colors)
         else:
-            corners, normals, shades = (self._static_corners, self._static_normals,
-                                        self._static_shades)
+            corners, normals, face_centres = (self._static_corners, self._static_normals,
+                                              self._static_face_centres)
+            centres, reach, height = self._static_centres, self._static_reach, self._static_height
+            shades = self._static_shades
         if not len(corners):
             return
         cam = corners @ rot.T + t  # (M, 8, 3) camera coordinates
         z = cam[..., 2]
         lim = (self._w / 2) / self._f + 0.05
-        visible = (z.max(axis=1) > _NEAR_M) & (z.min(axis=1) < cfg.camera_view_distance_m)
-        # Frustum side culling: every corner in front and outside the same side of the view.
-        in_front = np.all(z > 0, axis=1)
-        zp = np.maximum(z, 1e-6)
-        outside = (np.all(cam[..., 0] < -lim * zp, axis=1)
-                   | np.all(cam[..., 0] > lim * zp, axis=1)) & in_front
+        zmax, zmin = z.max(axis=1), z.min(axis=1)
+        visible = (zmax > _NEAR_M) & (zmin < cfg.camera_view_distance_m)
         # Level of detail: a box whose height spans under a pixel at its nearest possible
         # distance is left out (far kerbs: the ground texture already shows them).
-        centres = corners.mean(axis=1)
-        reach = np.linalg.norm(corners[:, 0, :2] - centres[:, :2], axis=1)
-        nearest = np.maximum(np.linalg.norm(centres - pos, axis=1) - reach, _NEAR_M)
-        height = corners[:, :, 2].max(axis=1) - corners[:, :, 2].min(axis=1)
+        dist = np.linalg.norm(centres - pos, axis=1)
+        nearest = np.maximum(dist - reach, _NEAR_M)
         visible &= height * self._f / nearest >= 1.0
+        # Frustum side culling: every corner in front and outside the same side of the view.
+        in_front = zmin > 0
+        zp = np.maximum(z, 1e-6)
+        x = cam[..., 0]
+        outside = (np.all(x < -lim * zp, axis=1) | np.all(x > lim * zp, axis=1)) & in_front
         idx = np.nonzero(visible & ~outside)[0]
         if not len(idx):
             return
-        centre_dist = np.linalg.norm(centres[idx] - pos, axis=1)
-        order = idx[np.argsort(-centre_dist, kind="stable")]
-        world_faces = corners[order][:, _FACES]  # (V, 5, 4, 3)
-        facing = np.einsum("vfk,vfk->vf", normals[order],
-                           world_faces.mean(axis=2) - pos) < 0
+        order = idx[np.argsort(-dist[idx], kind="stable")]
+        facing = np.einsum("vfk,vfk->vf", normals[order], face_centres[order] - pos) < 0
         polys = cam[order][:, _FACES]  # (V, 5, 4, 3)
-        needs_clip = polys[..., 2].min(axis=-1) < _NEAR_M
+        pz = polys[..., 2]
+        needs_clip = pz.min(axis=-1) < _NEAR_M
         # Project every face at once; faces crossing the near plane are redone below.
-        zc = np.maximum(polys[..., 2], _NEAR_M)
+        zc = np.maximum(pz, _NEAR_M)
         scale = self._f * float(1 << _SUBPIX)
+        cu, cv = (self._w / 2) * (1 << _SUBPIX), (self._h / 2) * (1 << _SUBPIX)
         uv = np.empty(polys.shape[:-1] + (2,))
-        uv[..., 0] = (self._w / 2) * (1 << _SUBPIX) + scale * polys[..., 0] / zc
-        uv[..., 1] = (self._h / 2) * (1 << _SUBPIX) + scale * polys[..., 1] / zc
+        uv[..., 0] = cu + scale * polys[..., 0] / zc
+        uv[..., 1] = cv + scale * polys[..., 1] / zc
         pts = np.clip(uv, -1e6, 1e6).astype(np.int32)
-        colours = shades[order]  # (V, 5) of RGB tuples
-        for row, fi in np.argwhere(facing).tolist():  # row-major keeps painter's order
-            if needs_clip[row, fi]:
-                poly = _clip_near(polys[row, fi])
-                if len(poly) < 3:
+        # Faces entirely off the image (with a margin of 2 pixels) draw nothing: skip them.
+        lo, hi = pts.min(axis=2), pts.max(axis=2)  # (V, 5, 2)
+        m = 2 << _SUBPIX
+        onscreen = ((hi[..., 0] >= -m) & (lo[..., 0] <= (self._w << _SUBPIX) + m)
+                    & (hi[..., 1] >= -m) & (lo[..., 1] <= (self._h << _SUBPIX) + m))
+        draw = facing & (onscreen | needs_clip)
+        clipped: dict[tuple[int, int], np.ndarray] = {}
+        clip_rows, clip_faces = np.nonzero(draw & needs_clip)
+        if len(clip_rows):
+            for (r, fi), face in zip(zip(clip_rows.tolist(), clip_faces.tolist()),
+                                     _clip_project(polys[clip_rows, clip_faces], scale, cu,
+                                                   cv)):
+                clipped[(r, fi)] = face
+        rows, faces = np.nonzero(draw)  # row-major keeps painter's order
+        order_l = order.tolist()
+        fill = cv2.fillPoly
+        for r, fi in zip(rows.tolist(), faces.tolist()):
+            if (r, fi) in clipped:
+                face = clipped[(r, fi)]
+                if face is None:
                     continue
-                q = np.column_stack([(self._w / 2) * (1 << _SUBPIX) + scale * poly[:, 0]
-                                     / poly[:, 2], (self._h / 2) * (1 << _SUBPIX)
-                                     + scale * poly[:, 1] / poly[:, 2]])
-                face = np.clip(q, -1e6, 1e6).astype(np.int32)
             else:
-                face = pts[row, fi]
-            cv2.fillPoly(img, [face], colours[row, fi], lineType=cv2.LINE_8, shift=_SUBPIX)
+                face = pts[r, fi]
+            fill(img, [face], shades[order_l[r]][fi], lineType=cv2.LINE_8, shift=_SUBPIX)
 
 
-def _shades(colors: np.ndarray) -> np.ndarray:
-    """(M, 5) object array of per-face RGB tuples: the base colour shaded per orientation."""
-    out = np.empty((len(colors), 5), dtype=object)
+def _shades(colors: np.ndarray) -> list[list[tuple[int, int, int]]]:
+    """Per box, the 5 per-face RGB tuples: the base colour shaded per orientation."""
     shaded = np.clip(colors[:, None, :].astype(np.float64) * _FACE_SHADE[None, :, None], 0, 255)
-    for m, row in enumerate(shaded.astype(int).tolist()):
-        for fi in range(5):
-            out[m, fi] = tuple(row[fi])
+    return [[tuple(face) for face in row] for row in shaded.astype(int).tolist()]
+
+
+def _clip_project(quads: np.ndarray, scale: float, cu: float, cv: float
+                  ) -> list[np.ndarray | None]:
+    """Sutherland-Hodgman clip of camera-space quads (F, 4, 3) against z >= near, projected to
+    fixed-point pixels; None where less than a triangle is left."""
+    a = quads
+    b = np.roll(quads, -1, axis=1)
+    az, bz = a[..., 2], b[..., 2]
+    ina, inb = az >= _NEAR_M, bz >= _NEAR_M
+    cross = ina != inb
+    denom = np.where(cross, bz - az, 1.0)
+    s = (_NEAR_M - az) / denom
+    inter = a + s[..., None] * (b - a)
+    # Candidates per edge i: the edge's start corner (if inside), then the crossing point.
+    cand = np.stack([a, inter], axis=2).reshape(len(quads), 8, 3)
+    keep = np.stack([ina, cross], axis=2).reshape(len(quads), 8)
+    q = np.empty(cand.shape[:-1] + (2,))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q[..., 0] = cu + scale * cand[..., 0] / cand[..., 2]
+        q[..., 1] = cv + scale * cand[..., 1] / cand[..., 2]
+    q = np.clip(q, -1e6, 1e6)
+    out: list[np.ndarray | None] = []
+    for f in range(len(quads)):
+        k = keep[f]
+        if np.count_nonzero(k) < 3:
+            out.append(None)
+        else:
+            out.append(q[f][k].astype(np.int32))
     return out
-
-
-def _clip_near(poly: np.ndarray) -> np.ndarray:
-    """Sutherland-Hodgman clip of a camera-space polygon against z >= near."""
-    out = []
-    n = len(poly)
-    for i in range(n):
-        a, b = poly[i], poly[(i + 1) % n]
-        ina, inb = a[2] >= _NEAR_M, b[2] >= _NEAR_M
-        if ina:
-            out.append(a)
-        if ina != inb:
-            s = (_NEAR_M - a[2]) / (b[2] - a[2])
-            out.append(a + s * (b - a))
-    return np.array(out) if out else np.zeros((0, 3))
 
 
 def vehicle_boxes(xy: np.ndarray, yaw: np.ndarray, length_m: float, width_m: float,
