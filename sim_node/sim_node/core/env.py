@@ -435,12 +435,12 @@ class IntersectionEnv:
         colors = np.array([v.color for v in live], np.uint8)
         boxes = vehicle_boxes(xy, yaw, cfg.vehicle_length_m, cfg.vehicle_width_m,
                               cfg.vehicle_height_m, colors)
+        boxes.derived(cache=True)  # corners etc. once per tick, shared by the cameras
+        everyone = np.arange(len(live))
         for k, v in enumerate(live):
             if not v.is_agent:
                 continue
-            mask = np.arange(len(live)) != k
-            others = type(boxes)(boxes.centers[mask], boxes.yaws[mask],
-                                 boxes.half_extents[mask], boxes.colors[mask])
+            others = boxes.take(everyone[everyone != k])
             v.image = self._renderer.render((v.state.x_m, v.state.y_m), v.state.yaw_rad, others)
 
     def _observations(self) -> dict[int, AgentObservation]:

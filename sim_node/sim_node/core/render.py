@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -69,6 +70,35 @@ class BoxSet:
         return n
 
 
+    def derived(self, cache: bool = False) -> tuple[Any, ...]:
+        """Per-box arrays the renderer needs: corners (M,8,3), normals (M,5,3), face centres
+        (M,5,3), centres (M,3), reach (M,), height (M,), and the per-face shades (M lists of 5
+        RGB tuples). With ``cache`` they are kept (and passed on by ``take``): only for a set
+        whose arrays are not modified afterwards."""
+        cached = self.__dict__.get("_derived")
+        if cached is None:
+            corners = self.corners()
+            centres = corners.mean(axis=1)
+            cached = (corners, self.normals(), corners[:, _FACES].mean(axis=2), centres,
+                      np.linalg.norm(corners[:, 0, :2] - centres[:, :2], axis=1),
+                      corners[:, :, 2].max(axis=1) - corners[:, :, 2].min(axis=1),
+                      _shades(self.colors))
+            if cache:
+                self.__dict__["_derived"] = cached
+        return cached
+
+    def take(self, index: np.ndarray) -> "BoxSet":
+        """The boxes at ``index`` (integer array), sharing this set's cached derived arrays."""
+        out = BoxSet(self.centers[index], self.yaws[index], self.half_extents[index],
+                     self.colors[index])
+        cached = self.__dict__.get("_derived")
+        if cached is not None:
+            idx = index.tolist()
+            out.__dict__["_derived"] = tuple(a[index] for a in cached[:6]) + (
+                [cached[6][i] for i in idx],)
+        return out
+
+
 def _empty_boxes() -> BoxSet:
     return BoxSet(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
 
@@ -118,15 +148,9 @@ class Renderer:
             np.array([b.yaw_rad for b in boxes], float),
             np.array([b.half_extents for b in boxes], float).reshape(-1, 3),
             np.array([b.color for b in boxes], np.uint8).reshape(-1, 3))
-        self._static_corners = self._static.corners()
-        self._static_normals = self._static.normals()
-        self._static_shades = _shades(self._static.colors)
-        # Per-box quantities the per-frame culling needs, fixed for static boxes.
-        sc = self._static_corners
-        self._static_face_centres = sc[:, _FACES].mean(axis=2)
-        self._static_centres = sc.mean(axis=1)
-        self._static_reach = np.linalg.norm(sc[:, 0, :2] - self._static_centres[:, :2], axis=1)
-        self._static_height = sc[:, :, 2].max(axis=1) - sc[:, :, 2].min(axis=1)
+        (self._static_corners, self._static_normals, self._static_face_centres,
+         self._static_centres, self._static_reach, self._static_height,
+         self._static_shades) = self._static.derived(cache=True)
 
     def _px(self, pts: np.ndarray) -> np.ndarray:
         """World points (K, 2) -> fixed-point texture pixels for cv2 drawing."""
@@ -189,10 +213,12 @@ class Renderer:
         cp, sp = math.cos(pitch), math.sin(pitch)
         pos = np.array([cam_xy[0] + cfg.camera_forward_m * cy,
                         cam_xy[1] + cfg.camera_forward_m * sy, cfg.camera_height_m])
-        fwd = np.array([cy * cp, sy * cp, -sp])
-        right = np.array([sy, -cy, 0.0])
-        down = np.cross(fwd, right)
-        rot = np.stack([right, down, fwd])  # world -> camera (x right, y down, z forward)
+        f0, f1, f2 = cy * cp, sy * cp, -sp
+        r0, r1, r2 = sy, -cy, 0.0
+        # down = fwd x right, in the same operations as np.cross
+        rot = np.array([[r0, r1, r2],
+                        [f1 * r2 - f2 * r1, f2 * r0 - f0 * r2, f0 * r1 - f1 * r0],
+                        [f0, f1, f2]])  # world -> camera (x right, y down, z forward)
         t = -rot @ pos
         h_ground = self._k @ np.column_stack([rot[:, 0], rot[:, 1], t])
         # Destination pixel -> texture pixel, so OpenCV need not invert anything.
@@ -200,7 +226,7 @@ class Renderer:
         img = cv2.warpPerspective(self._texture, m, (self._w, self._h),
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                   borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
-        img[: self._sky_rows] = SKY
+        img[: self._sky_rows] = self._sky[: self._sky_rows]
         self._draw_boxes(img, pos, rot, t, vehicles)
         return img
 
@@ -208,20 +234,15 @@ class Renderer:
                     vehicles: BoxSet) -> None:
         cfg = self._cfg
         if len(vehicles.yaws):
-            v_corners = vehicles.corners()
-            v_centres = v_corners.mean(axis=1)
+            v_corners, v_normals, v_fc, v_centres, v_reach, v_height, v_shades = (
+                vehicles.derived())
             corners = np.concatenate([self._static_corners, v_corners])
-            normals = np.concatenate([self._static_normals, vehicles.normals()])
-            face_centres = np.concatenate([self._static_face_centres,
-                                           v_corners[:, _FACES].mean(axis=2)])
+            normals = np.concatenate([self._static_normals, v_normals])
+            face_centres = np.concatenate([self._static_face_centres, v_fc])
             centres = np.concatenate([self._static_centres, v_centres])
-            reach = np.concatenate([
-                self._static_reach,
-                np.linalg.norm(v_corners[:, 0, :2] - v_centres[:, :2], axis=1)])
-            height = np.concatenate([
-                self._static_height,
-                v_corners[:, :, 2].max(axis=1) - v_corners[:, :, 2].min(axis=1)])
-            shades = self._static_shades + _shades(vehicles.colors)
+            reach = np.concatenate([self._static_reach, v_reach])
+            height = np.concatenate([self._static_height, v_height])
+            shades = self._static_shades + v_shades
         else:
             corners, normals, face_centres = (self._static_corners, self._static_normals,
                                               self._static_face_centres)
@@ -311,15 +332,9 @@ def _clip_project(quads: np.ndarray, scale: float, cu: float, cv: float
     with np.errstate(divide="ignore", invalid="ignore"):
         q[..., 0] = cu + scale * cand[..., 0] / cand[..., 2]
         q[..., 1] = cv + scale * cand[..., 1] / cand[..., 2]
-    q = np.clip(q, -1e6, 1e6)
-    out: list[np.ndarray | None] = []
-    for f in range(len(quads)):
-        k = keep[f]
-        if np.count_nonzero(k) < 3:
-            out.append(None)
-        else:
-            out.append(q[f][k].astype(np.int32))
-    return out
+    qi = np.clip(q, -1e6, 1e6).astype(np.int32)
+    counts = keep.sum(axis=1).tolist()
+    return [qi[f][keep[f]] if counts[f] >= 3 else None for f in range(len(quads))]
 
 
 def vehicle_boxes(xy: np.ndarray, yaw: np.ndarray, length_m: float, width_m: float,
