@@ -99,19 +99,23 @@ class CollisionWorld:
         hit_vehicle: dict[int, set[int]] = {i: set() for i in ids}
         hit_other: set[int] = set()
         xy = np.array([poses[i] for i in ids], dtype=np.float64).reshape(-1, 2)
-        for a_idx, a in enumerate(ids):
-            ra = self._vehicle_radius[a]
-            body_a = self._vehicle_body[a]
-            for b_idx in range(a_idx + 1, len(ids)):
-                b = ids[b_idx]
-                if np.hypot(*(xy[a_idx] - xy[b_idx])) < ra + self._vehicle_radius[b]:
-                    if self._touch(body_a, self._vehicle_body[b]):
-                        hit_vehicle[a].add(b)
-                        hit_vehicle[b].add(a)
-            if len(self._static_ids):
-                d = np.hypot(*(self._static_xy - xy[a_idx]).T)
-                for k in np.nonzero(d < ra + self._static_radius)[0]:
-                    if self._touch(body_a, self._static_ids[int(k)]):
-                        hit_other.add(a)
+        radius = np.array([self._vehicle_radius[i] for i in ids], dtype=np.float64)
+        bodies = [self._vehicle_body[i] for i in ids]
+        # Bounding-circle candidates, all pairs at once (the same element-wise hypot).
+        diff = xy[:, None, :] - xy[None, :, :]
+        near_v = np.hypot(diff[..., 0], diff[..., 1]) < radius[:, None] + radius[None, :]
+        for a_idx, b_idx in zip(*(k.tolist() for k in np.nonzero(np.triu(near_v, 1)))):
+            if self._touch(bodies[a_idx], bodies[b_idx]):
+                a, b = ids[a_idx], ids[b_idx]
+                hit_vehicle[a].add(b)
+                hit_vehicle[b].add(a)
+        if len(self._static_ids) and len(ids):
+            sd = self._static_xy[None, :, :] - xy[:, None, :]
+            near_s = (np.hypot(sd[..., 0], sd[..., 1])
+                      < radius[:, None] + self._static_radius[None, :])
+            for a_idx in np.nonzero(near_s.any(axis=1))[0].tolist():
+                for k in np.nonzero(near_s[a_idx])[0].tolist():
+                    if self._touch(bodies[a_idx], self._static_ids[k]):
+                        hit_other.add(ids[a_idx])
                         break
         return hit_vehicle, hit_other
