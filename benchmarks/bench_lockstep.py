@@ -39,13 +39,14 @@ def main() -> int:
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
-    from rccmarl_msgs.msg import VehicleControl
+    from rccmarl_msgs.msg import VehicleControl, VehicleState
 
     rclpy.init()
     node = rclpy.create_node("bench_probe")
     qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
     frames: dict[tuple[int, int], float] = {}
     controls: dict[tuple[int, int], float] = {}
+    live: set[tuple[int, int]] = set()  # (vehicle, stamp) of ticks the vehicle had to act on
     lock = threading.Lock()
 
     def stamp(msg: object) -> int:
@@ -58,7 +59,14 @@ def main() -> int:
         node.create_subscription(
             VehicleControl, f"/vehicle_{k}/control",
             lambda m, k=k: controls.setdefault((k, stamp(m)), time.perf_counter()), qos)
-    spin = threading.Thread(target=lambda: rclpy.spin(node), daemon=True)
+        node.create_subscription(
+            VehicleState, f"/vehicle_{k}/state",
+            lambda m, k=k: live.add((k, stamp(m))) if not m.done else None, qos)
+    from rclpy.executors import SingleThreadedExecutor
+
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
 
     logdir = tempfile.mkdtemp(prefix="bench_lockstep_")
@@ -87,6 +95,9 @@ def main() -> int:
                 os.killpg(p.pid, signal.SIGTERM)
         for p in procs:
             p.wait(timeout=20)
+        executor.shutdown(timeout_sec=2.0)
+        spin.join(timeout=5.0)
+        node.destroy_node()
         rclpy.shutdown()
 
     sim_log = open(os.path.join(logdir, "sim.log")).read()
@@ -106,9 +117,9 @@ def main() -> int:
               f"p50 {np.percentile(ms, 50):.2f} ms  p99 {np.percentile(ms, 99):.2f} ms")
     all_ms = np.asarray(allv)
     print(f"  all: p50 {np.percentile(all_ms, 50):.2f} ms  p99 {np.percentile(all_ms, 99):.2f} ms")
-    # a done vehicle's last frame needs no control; anything else unanswered is a drop
-    print(f"  frames without a control: {sum(framed.values()) - sum(answered.values())} "
-          "(includes each vehicle's final done frame)")
+    # a done vehicle needs no control; a live tick without one is a dropped message
+    dropped = sum(1 for key in live if key not in controls)
+    print(f"  live ticks {len(live)}, live ticks without a control (drops): {dropped}")
     print("  " + (rate_line[0].split("]: ")[-1] if rate_line else "no rate line in sim log"))
     timeouts = [ln for ln in sim_log.splitlines() if "no control from" in ln]
     print(f"  sim control timeouts: {len(timeouts)}")
