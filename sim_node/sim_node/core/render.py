@@ -38,6 +38,7 @@ _FACES = np.array([[4, 5, 7, 6], [0, 2, 3, 1], [2, 6, 7, 3], [0, 1, 5, 4], [1, 3
 _FACE_NORMALS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], float)
 _FACE_SHADE = np.array([0.85, 0.7, 0.95, 0.6, 1.0])
 _NEAR_M = 0.15
+_NEXT_CORNER = [1, 2, 3, 0]
 _SUBPIX = 4  # fillPoly fixed-point bits: sub-pixel accurate edges
 
 
@@ -128,10 +129,35 @@ class Renderer:
         self._static_centres = np.zeros((0, 3))
         self._static_reach = np.zeros(0)
         self._static_height = np.zeros(0)
+        self._built: dict[int, tuple[Layout, tuple[Any, ...], tuple[Any, ...]]] = {}
 
     # ----------------------------------------------------------------- episode set-up
     def build(self, layout: Layout) -> None:
-        """Draw the ground texture and store the static boxes of a new episode."""
+        """Draw the ground texture and store the static boxes of a new episode.
+
+        What is built is kept per layout object (layouts are not modified once built), so
+        switching back to a layout seen before costs nothing.
+        """
+        key = tuple(layout.boxes)
+        cached = self._built.get(id(layout))
+        if cached is not None and cached[0] is layout and cached[1] == key:
+            self._set_state(cached[2])
+            return
+        self._build(layout)
+        self._built[id(layout)] = (layout, key, self._get_state())
+
+    _STATE = ("_texture", "_world_to_tex", "_static", "_static_corners", "_static_normals",
+              "_static_face_centres", "_static_centres", "_static_reach", "_static_height",
+              "_static_shades")
+
+    def _get_state(self) -> tuple[Any, ...]:
+        return tuple(getattr(self, name) for name in self._STATE)
+
+    def _set_state(self, state: tuple[Any, ...]) -> None:
+        for name, value in zip(self._STATE, state):
+            setattr(self, name, value)
+
+    def _build(self, layout: Layout) -> None:
         res = self._cfg.ground_resolution_m_per_px
         xmin, xmax, ymin, ymax = layout.bounds_m()
         cols, rows = int(math.ceil((xmax - xmin) / res)), int(math.ceil((ymax - ymin) / res))
@@ -318,20 +344,20 @@ def _clip_project(quads: np.ndarray, scale: float, cu: float, cv: float
     """Sutherland-Hodgman clip of camera-space quads (F, 4, 3) against z >= near, projected to
     fixed-point pixels; None where less than a triangle is left."""
     a = quads
-    b = np.roll(quads, -1, axis=1)
+    b = quads[:, _NEXT_CORNER]
     az, bz = a[..., 2], b[..., 2]
-    ina, inb = az >= _NEAR_M, bz >= _NEAR_M
-    cross = ina != inb
-    denom = np.where(cross, bz - az, 1.0)
-    s = (_NEAR_M - az) / denom
+    ina = az >= _NEAR_M
+    cross = ina != (bz >= _NEAR_M)
+    s = (_NEAR_M - az) / np.where(cross, bz - az, 1.0)
     inter = a + s[..., None] * (b - a)
     # Candidates per edge i: the edge's start corner (if inside), then the crossing point.
-    cand = np.stack([a, inter], axis=2).reshape(len(quads), 8, 3)
-    keep = np.stack([ina, cross], axis=2).reshape(len(quads), 8)
-    q = np.empty(cand.shape[:-1] + (2,))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q[..., 0] = cu + scale * cand[..., 0] / cand[..., 2]
-        q[..., 1] = cv + scale * cand[..., 1] / cand[..., 2]
+    n = len(quads)
+    cand = np.stack([a, inter], axis=2).reshape(n, 8, 3)
+    keep = np.stack([ina, cross], axis=2).reshape(n, 8)
+    cz = np.where(keep, cand[..., 2], 1.0)  # dropped candidates: any non-zero depth
+    q = np.empty((n, 8, 2))
+    q[..., 0] = cu + scale * cand[..., 0] / cz
+    q[..., 1] = cv + scale * cand[..., 1] / cz
     qi = np.clip(q, -1e6, 1e6).astype(np.int32)
     counts = keep.sum(axis=1).tolist()
     return [qi[f][keep[f]] if counts[f] >= 3 else None for f in range(len(quads))]

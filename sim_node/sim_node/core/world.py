@@ -30,6 +30,10 @@ class CollisionWorld:
         self._static_radius = np.zeros(0)
         self._vehicle_body: dict[int, int] = {}
         self._vehicle_radius: dict[int, float] = {}
+        self._vehicle_dims: dict[int, tuple[float, float, float]] = {}
+        # Parked vehicle bodies kept from the previous episode, by (id, dimensions).
+        self._pool: dict[tuple[int, tuple[float, float, float]], int] = {}
+        self._built_key: tuple[Box, ...] | None = None
 
     def close(self) -> None:
         """Disconnect the pybullet client (idempotent)."""
@@ -41,11 +45,30 @@ class CollisionWorld:
             self._client = None  # type: ignore[assignment]
 
     def build(self, boxes: list[Box]) -> None:
-        """Forget everything and create the static boxes of a new episode."""
+        """Forget everything and create the static boxes of a new episode.
+
+        When the boxes equal the previous build's, the pybullet bodies are kept (the static
+        ones as they are, the vehicles' parked and reused by ``add_vehicle``): a reset then
+        costs no body creation. The world is the same either way.
+        """
+        key = tuple(boxes)
+        if key == self._built_key:
+            for (vid, body), dims in zip(self._vehicle_body.items(),
+                                         self._vehicle_dims.values()):
+                self._client.resetBasePositionAndOrientation(
+                    body, self._park_position(vid), (0, 0, 0, 1))
+                self._pool[(vid, dims)] = body
+            self._vehicle_body.clear()
+            self._vehicle_radius.clear()
+            self._vehicle_dims.clear()
+            return
         c = self._client
         c.resetSimulation()
+        self._built_key = key
+        self._pool.clear()
         self._vehicle_body.clear()
         self._vehicle_radius.clear()
+        self._vehicle_dims.clear()
         self._static_ids = []
         xy, radius = [], []
         for box in boxes:
@@ -62,12 +85,16 @@ class CollisionWorld:
     def add_vehicle(self, vehicle_id: int, length_m: float, width_m: float,
                     height_m: float) -> None:
         """Create a vehicle's box (parked until placed)."""
-        c = self._client
-        shape = c.createCollisionShape(pybullet.GEOM_BOX,
-                                       halfExtents=(length_m / 2, width_m / 2, height_m / 2))
-        body = c.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
-                                 basePosition=self._park_position(vehicle_id))
+        dims = (float(length_m), float(width_m), float(height_m))
+        body = self._pool.pop((vehicle_id, dims), None)
+        if body is None:
+            c = self._client
+            shape = c.createCollisionShape(pybullet.GEOM_BOX,
+                                           halfExtents=(length_m / 2, width_m / 2, height_m / 2))
+            body = c.createMultiBody(baseMass=0.0, baseCollisionShapeIndex=shape,
+                                     basePosition=self._park_position(vehicle_id))
         self._vehicle_body[vehicle_id] = body
+        self._vehicle_dims[vehicle_id] = dims
         self._vehicle_radius[vehicle_id] = 0.5 * math.hypot(length_m, width_m)
         self._half_height = height_m / 2
 
