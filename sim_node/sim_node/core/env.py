@@ -460,7 +460,7 @@ class IntersectionEnv:
                 length_m=cfg.vehicle_length_m, width_m=cfg.vehicle_width_m,
                 speed_mps=st.speed_mps, goal_x_m=float(gx), goal_y_m=float(gy),
                 distance_to_goal_m=max(v.goal_s_m - v.s_m, 0.0),
-                route_progress=float(np.clip((v.s_m - v.start_s_m) / span, 0.0, 1.0)),
+                route_progress=min(max(float((v.s_m - v.start_s_m) / span), 0.0), 1.0),
                 status=int(v.status), done=v.done)
         return out
 

@@ -333,10 +333,22 @@ class Renderer:
             fill(img, [face], shades[order_l[r]][fi], lineType=cv2.LINE_8, shift=_SUBPIX)
 
 
+_SHADE_CACHE: dict[tuple[int, ...], list[tuple[int, int, int]]] = {}
+
+
 def _shades(colors: np.ndarray) -> list[list[tuple[int, int, int]]]:
     """Per box, the 5 per-face RGB tuples: the base colour shaded per orientation."""
-    shaded = np.clip(colors[:, None, :].astype(np.float64) * _FACE_SHADE[None, :, None], 0, 255)
-    return [[tuple(face) for face in row] for row in shaded.astype(int).tolist()]
+    out = []
+    for rgb in np.asarray(colors).reshape(-1, 3).tolist():
+        key = tuple(rgb)
+        faces = _SHADE_CACHE.get(key)
+        if faces is None:
+            shaded = np.clip(np.array(rgb, np.uint8).astype(np.float64)[None, :]
+                             * _FACE_SHADE[:, None], 0, 255)
+            faces = [tuple(face) for face in shaded.astype(int).tolist()]
+            _SHADE_CACHE[key] = faces
+        out.append(faces)
+    return out
 
 
 def _clip_project(quads: np.ndarray, scale: float, cu: float, cv: float
