@@ -16,7 +16,9 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
-    description="rccmarl: agent node running the universal shared policy, and the policy model itself",
+    description=(
+        "rccmarl: agent node running the universal shared policy, and the policy model itself"
+    ),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

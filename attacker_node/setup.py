@@ -1,4 +1,4 @@
-"""Build script of the attacker_node ament_python package (colcon builds it into ros_ws/install)."""
+"""Build script of the attacker_node ament_python package (colcon builds it into ros_ws)."""
 
 from setuptools import find_packages, setup
 

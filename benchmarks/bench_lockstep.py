@@ -103,8 +103,8 @@ def main() -> int:
     sim_log = open(os.path.join(logdir, "sim.log")).read()
     rate_line = [ln for ln in sim_log.splitlines() if "ticks/s wall time" in ln]
     with lock:
-        lat = {k: [controls[key] - t for key, t in frames.items() if key[0] == k and key in controls]
-               for k in (1, 2, 3)}
+        lat = {k: [controls[key] - t for key, t in frames.items()
+                   if key[0] == k and key in controls] for k in (1, 2, 3)}
         answered = {k: sum(1 for key in controls if key[0] == k) for k in (1, 2, 3)}
         framed = {k: sum(1 for key in frames if key[0] == k) for k in (1, 2, 3)}
     print(f"lockstep {args.scenario}, {args.ticks} ticks, sim + 3 agents on "

@@ -14,7 +14,9 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
-    description="rccmarl: bag recorder and player, dataset, in-process collector, trainers and evaluation",
+    description=(
+        "rccmarl: bag recorder and player, dataset, in-process collector, trainers and evaluation"
+    ),
     license="Apache-2.0",
     entry_points={
         "console_scripts": [

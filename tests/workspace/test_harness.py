@@ -6,7 +6,6 @@ import os
 import textwrap
 import time
 
-import pytest
 
 pytest_plugins = ["pytester"]
 

@@ -242,7 +242,7 @@ class Collector:
             rows.setdefault("alive", []).append(alive)
             rows.setdefault("p_tot", []).append(p_tot)
             rows.setdefault("credit", []).append(credit)
-            rows.setdefault("p_tot_system", []).append(np.float32(p_sys))
+            rows.setdefault("p_tot_system", []).append(np.asarray(p_sys, np.float32))
             rows.setdefault("status", []).append(
                 np.array([int(next_obs[v].status) for v in vids], np.uint8)
             )

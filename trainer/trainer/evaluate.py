@@ -257,11 +257,11 @@ class _Runner:
 
 def _load_models(paths: list[str]) -> list[Any]:
     """Load every checkpoint; all must share the first one's network shape."""
-    from agent_node.checkpoint import CheckpointError, load_checkpoint
+    from agent_node.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
 
     if not paths:
         raise TrainerError("no checkpoints given; pass --checkpoints A.pt [B.pt ...]")
-    loaded = []
+    loaded: list[LoadedCheckpoint] = []
     for path in paths:
         if not Path(path).is_file():
             raise TrainerError(f"checkpoint {path} does not exist")

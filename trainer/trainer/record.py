@@ -31,7 +31,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from trainer.bagio import (TOPIC_CLOCK, BagError, BagWriter, expected_type, is_rccmarl_topic,
+from trainer.bagio import (TOPIC_CLOCK, BagWriter, expected_type, is_rccmarl_topic,
                            typestore, vehicle_topic)
 from trainer.errors import ConfigError
 
