@@ -63,3 +63,19 @@ def test_trainer_learns_from_a_live_bag(ros_system, tmp_path):
     assert train_main(["--method", "mappo", "--data", str(bag), "--iterations", "1",
                        "--out", str(out), "--no-progress", "--threads", "1"]) == 0
     assert (out / "ckpt_last.pt").is_file()
+
+
+def test_collector_live_mode_records_training_data(tmp_path):
+    """`collector --live --adversarial` runs the nodes and records clean + shadow frames."""
+    from trainer.collector import main as collect_main
+    from trainer.dataset import load_episodes
+
+    bag = tmp_path / "live"
+    assert collect_main(["--live", "--adversarial", "--attack-iterations", "2", "--episodes",
+                         "1", "--max-ticks", str(TICKS), "--out", str(bag)]) == 0
+    result = load_episodes([bag], require_adversarial=True)
+    (ep,) = result.episodes
+    assert ep.num_ticks == TICKS and ep.adv_images is not None
+    live = ep.alive
+    assert (ep.adv_images[live] != ep.images[live]).any(), "shadow frames are perturbed"
+    assert not (ep.raw_actions[live] == 0.5).all(), "agents sampled their actions"

@@ -377,8 +377,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--deterministic", action="store_true", help="act with the Beta mean")
     parser.add_argument("--out", required=True, help="output bag directory")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--live", action="store_true",
+                        help="collect from the live ROS system instead (ros2 run sim, 3 agents "
+                        "acting stochastically, the recorder; --adversarial adds the attacker "
+                        "in shadow mode); needs `source ros_ws/env.sh`")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    if args.live:
+        from trainer.live_collect import collect_live
+
+        checkpoint = str(args.checkpoint or default_checkpoint_path())
+        collect_live(args.out, checkpoint=checkpoint, episodes=args.episodes,
+                     scenario=args.scenario, seed=args.seed, max_ticks=args.max_ticks,
+                     adversarial=args.adversarial, attack_iterations=args.attack_iterations)
+        return 0
     torch.set_num_threads(args.threads)
     loaded = load_checkpoint(args.checkpoint or default_checkpoint_path())
     cfg = TrainConfig(

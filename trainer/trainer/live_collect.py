@@ -1,0 +1,82 @@
+"""Collect training episodes from the live ROS system into a bag (``collector --live``).
+
+The in-process collector (:mod:`trainer.collector`) runs the sim core and the model without
+ROS; this runs the real nodes instead, as a user would start them, and records them:
+
+* ``ros2 run trainer record`` into the output bag,
+* ``ros2 run sim_node sim`` for N episodes (lockstep),
+* three ``ros2 run agent_node agent`` acting stochastically (sampled Beta actions, seeded),
+* with ``adversarial``: ``ros2 run attacker_node attacker -p shadow:=true`` on every vehicle,
+  so the bag holds the BIM adversarial frame beside each clean one (Algorithm 1, line 7),
+  while the agents act on the clean frames.
+
+The bag has the same topics and types as the in-process collector's, so
+``python -m trainer.train --data BAG`` learns from either.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from trainer.errors import TrainerError
+from trainer.live_eval import (
+    AGENT_IDS,
+    READY_AGENT,
+    READY_ATTACKER,
+    READY_RECORDER,
+    NodeGroup,
+    NodeStartError,
+    attacker_params,
+    default_domain_id,
+)
+
+_LOG = logging.getLogger(__name__)
+
+
+def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: str, seed: int,
+                 max_ticks: int | None, adversarial: bool, attack_iterations: int,
+                 settle_s: float = 3.0, start_timeout_s: float = 60.0,
+                 episode_timeout_s: float = 600.0) -> Path:
+    """Run ``episodes`` live episodes and record them into the bag ``out``; return its path."""
+    bag = Path(out)
+    if bag.exists():
+        raise TrainerError(f"output bag {bag} exists already; choose a new name")
+    if episodes < 1:
+        raise TrainerError(f"episodes must be >= 1, got {episodes}")
+    logs = bag.parent / f"{bag.name}_logs"
+    with NodeGroup(logs, default_domain_id()) as group:
+        rec = group.start("record", "trainer", "record",
+                          params={"output": str(bag), "discovery_period_s": 0.1})
+        ready = [(rec, READY_RECORDER)]
+        if adversarial:
+            att = group.start("attacker", "attacker_node", "attacker", params={
+                **attacker_params(AGENT_IDS, checkpoint, 0.1, attack_iterations, "paper",
+                                  "intent", seed), "shadow": True})
+            ready.append((att, READY_ATTACKER))
+        sim_params: dict[str, Any] = {"scenario": scenario, "seed": seed,
+                                      "episodes": episodes, "settle_s": settle_s,
+                                      "start_timeout_s": start_timeout_s,
+                                      "step_info_subscribers": 1}
+        if max_ticks is not None:
+            sim_params["max_ticks"] = max_ticks
+        sim = group.start("sim", "sim_node", "sim", params=sim_params)
+        group.wait_ready(ready, start_timeout_s)
+        agents = [group.start(f"agent{k}", "agent_node", "agent", namespace=f"/vehicle_{k}",
+                              params={"vehicle_id": k, "checkpoint": checkpoint,
+                                      "deterministic": False, "seed": seed * 10 + k})
+                  for k in AGENT_IDS]
+        group.wait_ready([(a, READY_AGENT) for a in agents], start_timeout_s)
+        t0 = time.perf_counter()
+        rc = group.wait_exit(sim, episode_timeout_s * episodes, watch=[rec, *agents])
+        if rc != 0:
+            raise NodeStartError(f"sim failed (exit status {rc}); log tail:\n{sim.tail()}")
+        time.sleep(0.5)  # let the recorder take the last tick's messages
+        group.stop_all()
+        if "recorded" not in rec.log():
+            raise NodeStartError(f"the recorder did not close {bag}; log tail:\n{rec.tail()}")
+    _LOG.info("recorded %d live episode(s) in %.1f s into %s (node logs in %s)", episodes,
+              time.perf_counter() - t0, bag, logs)
+    return bag
