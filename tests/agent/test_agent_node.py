@@ -157,3 +157,29 @@ def test_bad_parameters_stop_the_agent(ros_system, tmp_path):
                                                            "checkpoint": str(junk)})
     assert bad2.wait_exit(60) == 2 and "junk.pt" in bad2.log()
     bad2.stop_requested = True
+
+
+def test_setting_the_checkpoint_parameter_reloads(ros_system, tmp_path):
+    from agent_node.checkpoint import make_default_checkpoint
+    from rclpy.parameter import Parameter
+    from rclpy.parameter_client import AsyncParameterClient
+
+    other = tmp_path / "other.pt"
+    other_id = make_default_checkpoint(other, seed=9)
+    agent = start_agents(ros_system, ids=(1,))[1]
+    client = AsyncParameterClient(ros_system.probe.node, "/vehicle_1/agent")
+    assert client.wait_for_services(timeout_sec=30)
+
+    def set_param(name, value):
+        fut = client.set_parameters([Parameter(name, value=value)])
+        deadline = time.monotonic() + 30
+        while not fut.done() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        return fut.result().results[0]
+
+    assert set_param("checkpoint", str(other)).successful
+    agent.wait_for_log(f"loaded checkpoint {other_id}")
+    refused = set_param("checkpoint", str(tmp_path / "missing.pt"))
+    assert not refused.successful and "missing.pt" in refused.reason
+    fixed = set_param("vehicle_id", 2)
+    assert not fixed.successful and "only be set at start" in fixed.reason
