@@ -290,7 +290,7 @@ class Renderer:
         in_front = zmin > 0
         zp = np.maximum(z, 1e-6)
         x = cam[..., 0]
-        outside = (np.all(x < -lim * zp, axis=1) | np.all(x > lim * zp, axis=1)) & in_front
+        outside = ((x < -lim * zp).all(axis=1) | (x > lim * zp).all(axis=1)) & in_front
         idx = np.nonzero(visible & ~outside)[0]
         if not len(idx):
             return
@@ -307,30 +307,21 @@ class Renderer:
         uv[..., 0] = cu + scale * polys[..., 0] / zc
         uv[..., 1] = cv + scale * polys[..., 1] / zc
         pts = np.clip(uv, -1e6, 1e6).astype(np.int32)
-        # Faces entirely off the image (with a margin of 2 pixels) draw nothing: skip them.
-        lo, hi = pts.min(axis=2), pts.max(axis=2)  # (V, 5, 2)
-        m = 2 << _SUBPIX
-        onscreen = ((hi[..., 0] >= -m) & (lo[..., 0] <= (self._w << _SUBPIX) + m)
-                    & (hi[..., 1] >= -m) & (lo[..., 1] <= (self._h << _SUBPIX) + m))
-        draw = facing & (onscreen | needs_clip)
-        clipped: dict[tuple[int, int], np.ndarray] = {}
-        clip_rows, clip_faces = np.nonzero(draw & needs_clip)
-        if len(clip_rows):
-            for (r, fi), face in zip(zip(clip_rows.tolist(), clip_faces.tolist()),
-                                     _clip_project(polys[clip_rows, clip_faces], scale, cu,
-                                                   cv)):
-                clipped[(r, fi)] = face
+        # Faces entirely behind the near plane clip to nothing: leave them out at once.
+        draw = facing & ~(needs_clip & (pz.max(axis=-1) < _NEAR_M))
         rows, faces = np.nonzero(draw)  # row-major keeps painter's order
-        order_l = order.tolist()
+        face_list: list[np.ndarray | None] = list(pts[rows, faces])
+        clip_at = np.nonzero(needs_clip[rows, faces])[0]
+        if len(clip_at):
+            for k, face in zip(clip_at.tolist(),
+                               _clip_project(polys[rows[clip_at], faces[clip_at]], scale, cu,
+                                             cv)):
+                face_list[k] = face
+        colours = [shades[o][fi] for o, fi in zip(order[rows].tolist(), faces.tolist())]
         fill = cv2.fillPoly
-        for r, fi in zip(rows.tolist(), faces.tolist()):
-            if (r, fi) in clipped:
-                face = clipped[(r, fi)]
-                if face is None:
-                    continue
-            else:
-                face = pts[r, fi]
-            fill(img, [face], shades[order_l[r]][fi], lineType=cv2.LINE_8, shift=_SUBPIX)
+        for face, colour in zip(face_list, colours):
+            if face is not None:
+                fill(img, [face], colour, cv2.LINE_8, _SUBPIX)
 
 
 _SHADE_CACHE: dict[tuple[int, ...], list[tuple[int, int, int]]] = {}
@@ -370,9 +361,13 @@ def _clip_project(quads: np.ndarray, scale: float, cu: float, cv: float
     q = np.empty((n, 8, 2))
     q[..., 0] = cu + scale * cand[..., 0] / cz
     q[..., 1] = cv + scale * cand[..., 1] / cz
-    qi = np.clip(q, -1e6, 1e6).astype(np.int32)
-    counts = keep.sum(axis=1).tolist()
-    return [qi[f][keep[f]] if counts[f] >= 3 else None for f in range(len(quads))]
+    flat = np.clip(q, -1e6, 1e6).astype(np.int32)[keep]  # kept corners, face after face
+    out: list[np.ndarray | None] = []
+    start = 0
+    for count in keep.sum(axis=1).tolist():
+        out.append(flat[start:start + count] if count >= 3 else None)
+        start += count
+    return out
 
 
 def vehicle_boxes(xy: np.ndarray, yaw: np.ndarray, length_m: float, width_m: float,
