@@ -133,7 +133,9 @@ class Autopilot:
         rivals = [o for o in others if o.vehicle_id != me.vehicle_id]
         if rivals and len(pts):
             oxy = np.array([(o.x_m, o.y_m) for o in rivals])
-            d2 = (pts[None, :, 0] - oxy[:, 0, None]) ** 2 + (pts[None, :, 1] - oxy[:, 1, None]) ** 2
+            dx = pts[None, :, 0] - oxy[:, 0, None]
+            dy = pts[None, :, 1] - oxy[:, 1, None]
+            d2 = dx ** 2 + dy ** 2
             ks = np.argmin(d2, axis=1)
             d2min = d2[np.arange(len(rivals)), ks].tolist()
             s_route = route.s_m

@@ -89,14 +89,17 @@ class BoxSet:
         return cached
 
     def take(self, index: np.ndarray) -> "BoxSet":
-        """The boxes at ``index`` (integer array), sharing this set's cached derived arrays."""
+        """The boxes at ``index`` (integer array). If this set's derived arrays are cached and
+        ``index`` is increasing, the subset shares them: the renderer then draws it from this
+        set's arrays, leaving the other rows out."""
+        index = np.asarray(index, dtype=np.intp)
         out = BoxSet(self.centers[index], self.yaws[index], self.half_extents[index],
                      self.colors[index])
-        cached = self.__dict__.get("_derived")
-        if cached is not None:
-            idx = index.tolist()
-            out.__dict__["_derived"] = tuple(a[index] for a in cached[:6]) + (
-                [cached[6][i] for i in idx],)
+        increasing = len(index) < 2 or bool((index[1:] > index[:-1]).all())
+        if "_derived" in self.__dict__ and increasing:
+            left_out = np.ones(len(self.yaws), bool)
+            left_out[index] = False
+            out.__dict__["_source"] = (self, index, np.nonzero(left_out)[0])
         return out
 
 
@@ -259,7 +262,23 @@ class Renderer:
     def _draw_boxes(self, img: np.ndarray, pos: np.ndarray, rot: np.ndarray, t: np.ndarray,
                     vehicles: BoxSet) -> None:
         cfg = self._cfg
-        if len(vehicles.yaws):
+        left_out = None
+        src = vehicles.__dict__.get("_source")
+        if src is not None:
+            # Taken from a larger set: draw from the static + whole set arrays (built once for
+            # all cameras), leaving the rows not in ``vehicles`` out.
+            parent = src[0]
+            scene = parent.__dict__.get("_scene")
+            if scene is None or scene[0] is not self._static:
+                pd = parent.__dict__["_derived"]
+                arrays = tuple(np.concatenate([a, b]) for a, b in zip(
+                    (self._static_corners, self._static_normals, self._static_face_centres,
+                     self._static_centres, self._static_reach, self._static_height), pd[:6]))
+                scene = (self._static, arrays + (self._static_shades + pd[6],))
+                parent.__dict__["_scene"] = scene
+            corners, normals, face_centres, centres, reach, height, shades = scene[1]
+            left_out = src[2] + len(self._static_centres)
+        elif len(vehicles.yaws):
             v_corners, v_normals, v_fc, v_centres, v_reach, v_height, v_shades = (
                 vehicles.derived())
             corners = np.concatenate([self._static_corners, v_corners])
@@ -286,6 +305,8 @@ class Renderer:
         dist = np.linalg.norm(centres - pos, axis=1)
         nearest = np.maximum(dist - reach, _NEAR_M)
         visible &= height * self._f / nearest >= 1.0
+        if left_out is not None:
+            visible[left_out] = False
         # Frustum side culling: every corner in front and outside the same side of the view.
         in_front = zmin > 0
         zp = np.maximum(z, 1e-6)
