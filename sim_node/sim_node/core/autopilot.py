@@ -144,7 +144,8 @@ class Autopilot:
                     gap = s_route[lo + k] - me.s_m - 0.5 * (me.length_m + o.length_m)
                     v_along = o.speed_mps * math.cos(o.yaw_rad - route.tangent_rad[lo + k])
                     obstacles.append((gap, max(v_along, 0.0)))
-        if any(self.must_yield(me, o) for o in rivals):
+        # must_yield is False for every other vehicle once ``me`` is committed.
+        if not self._committed(me) and any(self.must_yield(me, o) for o in rivals):
             stop_gap = route.entry_s_m - STOP_LINE_BACKOFF_M - (me.s_m + me.length_m / 2)
             obstacles.append((stop_gap + IDM_MIN_GAP_M, 0.0))
         acc = IDM_ACCEL_MPS2 * (1.0 - (v / v0) ** 4)

@@ -295,7 +295,8 @@ class Renderer:
             shades = self._static_shades
         if not len(corners):
             return
-        cam = corners @ rot.T + t  # (M, 8, 3) camera coordinates
+        # (M, 8, 3) camera coordinates, as one (8M, 3) product
+        cam = (corners.reshape(-1, 3) @ rot.T).reshape(corners.shape) + t
         z = cam[..., 2]
         lim = (self._w / 2) / self._f + 0.05
         zmax, zmin = z.max(axis=1), z.min(axis=1)
