@@ -436,11 +436,10 @@ class IntersectionEnv:
         boxes = vehicle_boxes(xy, yaw, cfg.vehicle_length_m, cfg.vehicle_width_m,
                               cfg.vehicle_height_m, colors)
         boxes.derived(cache=True)  # corners etc. once per tick, shared by the cameras
-        everyone = np.arange(len(live))
         for k, v in enumerate(live):
             if not v.is_agent:
                 continue
-            others = boxes.take(everyone[everyone != k])
+            others = boxes.without(k)
             v.image = self._renderer.render((v.state.x_m, v.state.y_m), v.state.yaw_rad, others)
 
     def _observations(self) -> dict[int, AgentObservation]:

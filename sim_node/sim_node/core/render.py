@@ -102,6 +102,17 @@ class BoxSet:
             out.__dict__["_source"] = (self, index, np.nonzero(left_out)[0])
         return out
 
+    def without(self, k: int) -> "BoxSet":
+        """All boxes but box ``k`` (what ``take`` gives for the other indices, in order)."""
+        index = np.arange(len(self.yaws))
+        index = index[index != k]
+        out = BoxSet(self.centers[index], self.yaws[index], self.half_extents[index],
+                     self.colors[index])
+        if "_derived" in self.__dict__:
+            left_out = np.array([k], dtype=np.intp) if 0 <= k < len(self.yaws) else index[:0]
+            out.__dict__["_source"] = (self, index, left_out)
+        return out
+
 
 def _empty_boxes() -> BoxSet:
     return BoxSet(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3), np.uint8))
