@@ -33,6 +33,8 @@ from typing import Any
 
 import pytest
 
+from rccmarl_ros.node_util import format_param, ros2_run_command  # noqa: F401 (re-exported)
+
 # The network rule: this process (the probe) and every child stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
@@ -61,20 +63,6 @@ def _claim_domain_id() -> tuple[int, Any]:
             continue
         return domain, fh
     raise HarnessError(f"all ROS domains 1..100 are held by other test runs ({_LOCK_DIR})")
-
-
-def format_param(value: Any) -> str:
-    """Format a Python value as a ``-p name:=value`` argument the way rcl parses YAML."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(format_param(v) for v in value) + "]"
-    if isinstance(value, str):
-        # quote strings that YAML would otherwise read as numbers/bools/empty
-        if value == "" or re.fullmatch(r"[-+]?[0-9.eE]+|true|false|null|~", value):
-            return f"'{value}'"
-        return value
-    return repr(value)
 
 
 class HarnessError(AssertionError):
@@ -252,16 +240,8 @@ class RosSystem:
         env: Mapping[str, str] | None = None,
     ) -> NodeProcess:
         """Start ``ros2 run package executable [args] --ros-args -p ... -r ...``."""
-        cmd = ["ros2", "run", package, executable, *args]
-        ros_args: list[str] = []
-        for key, value in (params or {}).items():
-            ros_args += ["-p", f"{key}:={format_param(value)}"]
-        for src, dst in (remaps or {}).items():
-            ros_args += ["-r", f"{src}:={dst}"]
-        if namespace:
-            ros_args += ["-r", f"__ns:={namespace}"]
-        if ros_args:
-            cmd += ["--ros-args", *ros_args]
+        cmd = ros2_run_command(package, executable, params=params, remaps=remaps,
+                               namespace=namespace, args=args)
         return self.start_command(cmd, name=name or f"{package}_{executable}", env=env)
 
     def start_command(

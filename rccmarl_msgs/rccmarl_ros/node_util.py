@@ -11,10 +11,11 @@ parameter exits with status 2 and a one-line reason.
 from __future__ import annotations
 
 import dataclasses
+import re
 import signal
 import sys
 import typing
-from collections.abc import Callable
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
 
 C = TypeVar("C")
@@ -91,6 +92,40 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
     except Exception as exc:
         # each package's config raises its own error root; surface it as a parameter error
         raise ParameterError(str(exc)) from exc
+
+
+def format_param(value: Any) -> str:
+    """A Python value as the text of ``-p name:=value`` (rcl reads it as YAML)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (list, tuple)):
+        return "[" + ",".join(format_param(v) for v in value) + "]"
+    if isinstance(value, float):
+        text = repr(value)
+        return f"{value:.9f}".rstrip("0") if "e" in text else text
+    if isinstance(value, str):
+        # quote strings that YAML would otherwise read as numbers/bools/empty
+        if value == "" or re.fullmatch(r"[-+]?[0-9.eE]+|true|false|null|~", value):
+            return f"'{value}'"
+        return value
+    return str(value)
+
+
+def ros2_run_command(package: str, executable: str, *,
+                     params: Mapping[str, Any] | None = None,
+                     remaps: Mapping[str, str] | None = None,
+                     namespace: str | None = None, args: Sequence[str] = ()) -> list[str]:
+    """The ``ros2 run package executable [args] --ros-args -p ... -r ...`` command line a user
+    would type (used by the test harness and the scripted experiments)."""
+    cmd = ["ros2", "run", package, executable, *args]
+    ros_args: list[str] = []
+    for key, value in (params or {}).items():
+        ros_args += ["-p", f"{key}:={format_param(value)}"]
+    for src, dst in (remaps or {}).items():
+        ros_args += ["-r", f"{src}:={dst}"]
+    if namespace:
+        ros_args += ["-r", f"__ns:={namespace}"]
+    return cmd + (["--ros-args", *ros_args] if ros_args else [])
 
 
 def _raise_interrupt(signum: int, frame: Any) -> None:

@@ -53,22 +53,6 @@ class NodeStartError(TrainerError):
     """A node did not start, or stopped while it was needed (names it, with its log tail)."""
 
 
-def format_param(value: Any) -> str:
-    """A Python value as the text of ``-p name:=value`` (rcl reads it as YAML)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (list, tuple)):
-        return "[" + ",".join(format_param(v) for v in value) + "]"
-    if isinstance(value, float):
-        text = repr(value)
-        return f"{value:.9f}".rstrip("0") if "e" in text else text
-    if isinstance(value, str):
-        if value == "" or re.fullmatch(r"[-+]?[0-9.eE]+|true|false|null|~", value):
-            return f"'{value}'"
-        return value
-    return str(value)
-
-
 def default_domain_id(offset: int = 0) -> int:
     """A domain per run and offset, spread by pid (10..99, as the demo's)."""
     return 10 + (os.getpid() * 11 + offset) % 90
@@ -135,16 +119,10 @@ class NodeGroup:
               params: Mapping[str, Any] | None = None, remaps: Mapping[str, str] | None = None,
               namespace: str | None = None) -> Node:
         """Start ``ros2 run package executable --ros-args -p ... -r ...``; log to a file."""
-        cmd = ["ros2", "run", package, executable]
-        ros_args: list[str] = []
-        for key, value in (params or {}).items():
-            ros_args += ["-p", f"{key}:={format_param(value)}"]
-        for src, dst in (remaps or {}).items():
-            ros_args += ["-r", f"{src}:={dst}"]
-        if namespace:
-            ros_args += ["-r", f"__ns:={namespace}"]
-        if ros_args:
-            cmd += ["--ros-args", *ros_args]
+        from rccmarl_ros.node_util import ros2_run_command
+
+        cmd = ros2_run_command(package, executable, params=params, remaps=remaps,
+                               namespace=namespace)
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "wb") as fh:
             proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
