@@ -58,6 +58,7 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
     element type so ``-p targets:=[2]`` is accepted. Raises :class:`ParameterError` (with the
     config's own message for invalid values).
     """
+    from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.parameter import Parameter
 
     hints = typing.get_type_hints(cls)
@@ -80,6 +81,11 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
                 raw = param.value if param.value is not None else []
                 if param.type_ == Parameter.Type.NOT_SET:
                     raw = list(default)
+            elif kind is float:
+                # dynamic typing: `-p eps:=1` (an integer literal) is fine for a float field;
+                # _coerce below still rejects non-numbers with the field's name
+                raw = node.declare_parameter(
+                    f.name, default, ParameterDescriptor(dynamic_typing=True)).value
             else:
                 raw = node.declare_parameter(f.name, default).value
         except Exception as exc:  # rclpy raises its own types for mismatched overrides

@@ -121,9 +121,19 @@ def test_reset_service_starts_the_requested_episode(ros_system):
     ({"mode": "fast"}, "mode='fast' is unknown"),
     ({"control_timeout_s": -1.0}, "control_timeout_s=-1.0 must be"),
     ({"seed": "abc"}, "parameter 'seed'"),
+    ({"control_timeout_s": "slow"}, "parameter 'control_timeout_s' must be a number"),
 ])
 def test_bad_parameters_stop_the_node_with_a_message(ros_system, params, message):
     sim = ros_system.start("sim_node", "sim", params=params)
     assert sim.wait_exit(30) == 2
     assert message in sim.log()
     sim.stop_requested = True  # exiting with 2 is what this test expects
+
+
+def test_integer_literal_is_accepted_for_a_float_parameter(ros_system):
+    """`-p control_timeout_s:=1` (YAML reads an int) must not stop the node."""
+    infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **{**SHORT, "control_timeout_s": 1, "max_ticks": 5})
+    ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    assert sim.wait_exit(60) == 0
+    assert infos.snapshot()[-1].episode_done
