@@ -27,7 +27,7 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -230,41 +230,14 @@ class Recorder:
         return "\n".join(lines)
 
 
-def _declare_config(node: Any) -> RecorderConfig:
-    """Declare the ROS parameters from RecorderConfig's fields and build the config."""
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterUninitializedException
-    from rclpy.parameter import Parameter
-
-    values: dict[str, Any] = {}
-    for f in fields(RecorderConfig):
-        if f.name == "topics":
-            node.declare_parameter("topics", Parameter.Type.STRING_ARRAY)
-            try:
-                values["topics"] = tuple(node.get_parameter("topics").value or ())
-            except ParameterUninitializedException:
-                values["topics"] = ()
-            continue
-        default: Any = f.default
-        if isinstance(default, tuple):  # an integer list, e.g. expect_vehicles
-            node.declare_parameter(f.name, list(default))
-            values[f.name] = tuple(int(v) for v in node.get_parameter(f.name).value)
-            continue
-        # Dynamic typing so `-p duration_s:=5` (an integer) is accepted for a float field.
-        node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
-        value = node.get_parameter(f.name).value
-        if isinstance(default, bool) and not isinstance(value, bool):
-            raise ConfigError(f"{f.name}={value!r} must be true or false")
-        values[f.name] = type(default)(value)
-    return RecorderConfig(**values)
-
-
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.node import Node
     from rclpy.signals import SignalHandlerOptions
+
+    from rccmarl_ros.node_util import declare_config
 
     # Own signal handling: SIGINT and SIGTERM both mean "close the bag properly and stop".
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
@@ -280,7 +253,7 @@ def main(args: list[str] | None = None) -> int:
     node = Node("recorder")
     try:
         try:
-            cfg = _declare_config(node)
+            cfg = declare_config(node, RecorderConfig)
             recorder = Recorder(node, cfg)
         except Exception as exc:  # noqa: BLE001 - any bad parameter stops the node at start
             node.get_logger().fatal(f"bad parameter: {exc}")
