@@ -374,6 +374,22 @@ class RosSystem:
                 )
             time.sleep(0.05)
 
+    def wait_future(self, future: Any, timeout_s: float = 30.0) -> Any:
+        """Wait for an rclpy future (service call, parameter client) spun by the probe."""
+        deadline = time.monotonic() + timeout_s
+        while not future.done():
+            if time.monotonic() > deadline:
+                raise HarnessError(f"no answer within {timeout_s:.0f} s")
+            time.sleep(0.02)
+        return future.result()
+
+    def call(self, srv_type: Any, name: str, request: Any, timeout_s: float = 30.0) -> Any:
+        """Call service ``name`` from the probe once it is available; return the response."""
+        client = self.probe.node.create_client(srv_type, name)
+        if not client.wait_for_service(timeout_sec=timeout_s):
+            raise HarnessError(f"service {name} not available within {timeout_s:.0f} s")
+        return self.wait_future(client.call_async(request), timeout_s)
+
     def collect(self, topic: str, msg_type: Any, depth: int = 1000) -> Collector:
         """Subscribe the probe to ``topic`` (reliable, deep history) and collect messages."""
         from rclpy.qos import QoSProfile, ReliabilityPolicy

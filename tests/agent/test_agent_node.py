@@ -129,15 +129,9 @@ def test_reload_checkpoint_service(ros_system, tmp_path):
     other_id = make_default_checkpoint(other, seed=5)
     agent = start_agents(ros_system, ids=(1,))[1]
     agent.wait_for_log("checkpoint [0-9a-f]{16}")
-    client = ros_system.probe.node.create_client(ReloadCheckpoint, "/vehicle_1/reload_checkpoint")
-    assert client.wait_for_service(timeout_sec=30)
-
     def call(path):
-        fut = client.call_async(ReloadCheckpoint.Request(path=path))
-        deadline = time.monotonic() + 30
-        while not fut.done() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        return fut.result()
+        return ros_system.call(ReloadCheckpoint, "/vehicle_1/reload_checkpoint",
+                               ReloadCheckpoint.Request(path=path))
 
     resp = call(str(other))
     assert resp.success and resp.checkpoint_id == other_id
@@ -172,10 +166,7 @@ def test_setting_the_checkpoint_parameter_reloads(ros_system, tmp_path):
 
     def set_param(name, value):
         fut = client.set_parameters([Parameter(name, value=value)])
-        deadline = time.monotonic() + 30
-        while not fut.done() and time.monotonic() < deadline:
-            time.sleep(0.02)
-        return fut.result().results[0]
+        return ros_system.wait_future(fut).results[0]
 
     assert set_param("checkpoint", str(other)).successful
     agent.wait_for_log(f"loaded checkpoint {other_id}")

@@ -99,21 +99,14 @@ def test_reset_service_starts_the_requested_episode(ros_system):
     start_sim(ros_system, **SHORT, episodes=0)
     ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
     infos.wait_for(3, timeout_s=60)
-    client = ros_system.probe.node.create_client(ResetEpisode, "/sim/reset_episode")
-    assert client.wait_for_service(timeout_sec=30)
-    future = client.call_async(ResetEpisode.Request(scenario="S2", seed=5))
-    deadline = time.monotonic() + 30
-    while not future.done() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    resp = future.result()
+    resp = ros_system.call(ResetEpisode, "/sim/reset_episode",
+                           ResetEpisode.Request(scenario="S2", seed=5))
     assert resp.success, resp.message
     after = infos.wait_for(1, timeout_s=30, where=lambda m: m.scenario == "S2")
     assert after[0].seed == 5 and after[0].tick == 0
-    bad = client.call_async(ResetEpisode.Request(scenario="S9", seed=1))
-    deadline = time.monotonic() + 30
-    while not bad.done() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    assert not bad.result().success and "unknown scenario 'S9'" in bad.result().message
+    bad = ros_system.call(ResetEpisode, "/sim/reset_episode",
+                          ResetEpisode.Request(scenario="S9", seed=1))
+    assert not bad.success and "unknown scenario 'S9'" in bad.message
 
 
 @pytest.mark.parametrize("params, message", [

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -48,12 +47,7 @@ def test_reset_service_across_processes(ros_system):
     script = Path(__file__).with_name("msg_samples.py")
     pub = ros_system.start_command([sys.executable, str(script)], name="sample_publisher")
     pub.wait_for_log("publishing samples")
-    client = ros_system.probe.node.create_client(ResetEpisode, "/samples/reset")
-    assert client.wait_for_service(timeout_sec=30)
-    future = client.call_async(ResetEpisode.Request(scenario="S2", seed=42))
-    deadline = time.monotonic() + 20
-    while not future.done() and time.monotonic() < deadline:
-        time.sleep(0.02)
-    resp = future.result()
+    resp = ros_system.call(ResetEpisode, "/samples/reset",
+                           ResetEpisode.Request(scenario="S2", seed=42))
     assert resp.success and resp.episode == 9 and resp.seed == 42
     assert resp.message == "reset to S2 seed 42"
