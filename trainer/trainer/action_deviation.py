@@ -239,27 +239,13 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
 
 def write_figure(path: Path, rows: list[list[Any]], episode: int, title: str) -> None:
     """Fig. 8: steer and throttle deviation per agent over one episode."""
-    import matplotlib
+    from trainer.evaluate import plot_action_deviation
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for j, k in enumerate(AGENT_IDS):
+    series = {}
+    for k in AGENT_IDS:
         mine = [r for r in rows if r[0] == episode and r[2] == k]
-        ticks = [r[1] for r in mine]
-        for a, (col, name) in enumerate(((6, "steering"), (9, "throttle"))):
-            axes[a].plot(ticks, [r[col] for r in mine], color=("tab:blue", "tab:red",
-                                                                "tab:green")[j],
-                         label=f"Agent {k}")
-    for a, name in enumerate(("steering", "throttle")):
-        axes[a].set_title(f"{title}: {name} deviation (all attacked)")
-        axes[a].set_xlabel("time step")
-        axes[a].set_ylabel(f"|{name} attacked - clean|")
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+        series[k] = ([r[1] for r in mine], [r[6] for r in mine], [r[9] for r in mine])
+    plot_action_deviation(path, title, series)
 
 
 def compute(cfg: DeviationConfig) -> dict[str, Any]:

@@ -463,20 +463,10 @@ def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> l
             dev = m["conditions"]["all"][0].deviation
             if dev is None:  # from bags: no clean counterfactual action
                 continue
-            fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-            for a in range(dev.shape[1]):
-                for k, name in enumerate(("steering", "throttle")):
-                    axes[k].plot(dev[:, a, k], color=("tab:blue", "tab:red", "tab:green")[a % 3],
-                                 label=f"Agent {a + 1}")
-            for k, name in enumerate(("steering", "throttle")):
-                axes[k].set_title(f"{label}: {name} deviation (all attacked)")
-                axes[k].set_xlabel("time step")
-                axes[k].set_ylabel(f"|{name} attacked - clean|")
-            axes[0].legend(fontsize=8)
-            fig.tight_layout()
             name = f"fig_action_deviation_{_safe(label)}.png"
-            fig.savefig(out / name, dpi=100)
-            plt.close(fig)
+            series = {a + 1: (np.arange(dev.shape[0]), dev[:, a, 0], dev[:, a, 1])
+                      for a in range(dev.shape[1])}
+            plot_action_deviation(out / name, label, series)
             written.append(name)
     # Fig. 9: team risk per method, no attack vs all attacked.
     shown = [c for c in ("none", "all") if c in conds]
@@ -499,6 +489,32 @@ def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> l
 
 def _safe(label: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
+
+
+def plot_action_deviation(path: Path, title: str,
+                          series: dict[int, tuple[Any, Any, Any]]) -> None:
+    """Fig. 8: |attacked - clean| steer and throttle per agent over one episode.
+
+    ``series`` maps agent id -> (ticks, steer deviations, throttle deviations).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = ("tab:blue", "tab:red", "tab:green")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for j, (agent, (ticks, steer, throttle)) in enumerate(sorted(series.items())):
+        for a, values in enumerate((steer, throttle)):
+            axes[a].plot(ticks, values, color=colours[j % 3], label=f"Agent {agent}")
+    for a, name in enumerate(("steering", "throttle")):
+        axes[a].set_title(f"{title}: {name} deviation (all attacked)")
+        axes[a].set_xlabel("time step")
+        axes[a].set_ylabel(f"|{name} attacked - clean|")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def write_outputs(out: str | os.PathLike[str], results: dict[str, Any]) -> dict[str, Any]:
