@@ -88,6 +88,7 @@ class SimNode(Node):
         seed, scenario = self.next_seed, self.next_scenario
         self.next_seed += 1
         self._obs = self.env.reset(seed=seed, scenario=scenario)
+        self.latest.clear()  # realtime: a command of the last episode must not drive this one
         self.summary = EpisodeSummary(self.agent_ids)
         self.timed_out_last = [False] * len(self.agent_ids)
         info = self.env.last_info
