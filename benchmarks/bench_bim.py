@@ -32,7 +32,7 @@ from typing import Any
 import torch
 
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
-from attacker_node.bim import AttackConfig, bim_attack
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS, AttackConfig, bim_attack
 
 
 def _time(fn: Callable[[], object], repeats: int, sync: Callable[[], None]) -> tuple[float, float]:
@@ -56,7 +56,7 @@ def main() -> int:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
-    parser.add_argument("--variant", default="paper", choices=("paper", "projected"))
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=VARIANTS)
     parser.add_argument("--loss", default="intent")
     parser.add_argument(
         "--channels-last", action="store_true", help="NHWC images (weights always are)"

@@ -50,6 +50,7 @@ from attacker_node.errors import AttackError
 
 __all__ = [
     "LOSSES",
+    "DEFAULT_VARIANT",
     "VARIANTS",
     "AttackConfig",
     "AttackLoss",
@@ -68,6 +69,9 @@ _LOG = logging.getLogger(__name__)
 AttackLoss = Callable[[PolicyOutput, PolicyOutput], torch.Tensor]
 
 VARIANTS: tuple[str, ...] = ("paper", "projected")
+#: The default everywhere (attacker node, training, evaluation): the bounded, standard BIM. The
+#: printed eq. 6 (``"paper"``) destroys the frame (L-inf 0.92 after 20 steps, docs/attacks.md).
+DEFAULT_VARIANT = "projected"
 _KL_RANDOM_START = 1e-3
 
 
@@ -122,7 +126,7 @@ class AttackConfig:
 
     eps: float = 0.1
     iterations: int = 20
-    variant: str = "paper"
+    variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     step_size: float | None = None
     random_start: float | None = None

@@ -45,7 +45,14 @@ import torch
 
 from agent_node.checkpoint import LoadedCheckpoint, default_checkpoint_path, load_checkpoint
 from agent_node.model import images_to_tensor, order_neighbours
-from attacker_node.bim import LOSSES, VARIANTS, AttackConfig, bim_attack, quantize_to_uint8
+from attacker_node.bim import (
+    DEFAULT_VARIANT,
+    LOSSES,
+    VARIANTS,
+    AttackConfig,
+    bim_attack,
+    quantize_to_uint8,
+)
 from attacker_node.errors import AttackError
 
 __all__ = [
@@ -116,7 +123,7 @@ class AttackerConfig:
     num_agents: int = 3
     eps: float = 0.1
     iterations: int = 20
-    variant: str = "paper"
+    variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     step_size: float = 0.0
     checkpoint: str = ""

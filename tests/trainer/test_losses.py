@@ -61,25 +61,129 @@ def test_gae_terminal_last_row_is_valid_without_bootstrap() -> None:
     torch.testing.assert_close(res.returns, _t([5.5, 5.0]))
 
 
+def test_safety_signal_hand_case() -> None:
+    # gamma = 0.9: (1 - 0.9) * (1 - P + sign * credit): P = 0.2, credit = 0.1
+    #   penalise: 0.1 * (1 - 0.2 - 0.1) = 0.07;  as printed: 0.1 * (1 - 0.2 + 0.1) = 0.09
+    sig = losses.safety_signal(_t([0.2]), _t([0.1]), gamma=0.9, credit_sign=-1.0)
+    assert float(sig) == pytest.approx(0.07)
+    sig = losses.safety_signal(_t([0.2]), _t([0.1]), gamma=0.9, credit_sign=1.0)
+    assert float(sig) == pytest.approx(0.09)
+
+
 def test_safety_to_go_hand_case() -> None:
-    # reward = 1 - P_tot = (0.8, 0.5, 1.0), terminal at t=2, gamma = 0.5, lam = 1 (Monte Carlo):
-    #   S2 = 1.0;  S1 = 0.5 + 0.5*1.0 = 1.0;  S0 = 0.8 + 0.5*0.5 + 0.25*1.0 = 1.3
-    p_tot = _t([0.2, 0.5, 0.0])
-    safety = _t([1.0, 1.0, 1.0])
+    # gamma = 0.5, lam = 1 (Monte Carlo). Signal = (1 - gamma)(1 - P) = 0.5 * (0.8, 0.5, 1.0)
+    # = (0.4, 0.25, 0.5); terminal (goal, absorbing safety 1) at t=2 adds gamma * 1 = 0.5:
+    #   S2 = 0.5 + 0.5 = 1.0;  S1 = 0.25 + 0.5*1.0 = 0.75;  S0 = 0.4 + 0.5*0.75 = 0.775
+    gamma = 0.5
+    signal = losses.safety_signal(_t([0.2, 0.5, 0.0]), torch.zeros(3), gamma)
+    safety = _t([0.5, 0.5, 0.5])
     res = losses.safety_to_go(
-        p_tot, safety, _t([False, False, True], torch.bool), torch.ones(3, dtype=torch.bool),
-        gamma=0.5, lam=1.0,
+        signal, safety, _t([False, False, True], torch.bool), torch.ones(3, dtype=torch.bool),
+        gamma=gamma, lam=1.0, terminal_safety=_t([0.0, 0.0, 1.0]),
     )
-    torch.testing.assert_close(res.returns, _t([1.3, 1.0, 1.0]))
-    torch.testing.assert_close(res.advantages, _t([0.3, 0.0, 0.0]))
+    torch.testing.assert_close(res.returns, _t([0.775, 0.75, 1.0]))
+    torch.testing.assert_close(res.advantages, _t([0.275, 0.25, 0.5]))
 
 
-def test_risk_advantage_and_credit_hand_case() -> None:
-    adv, s_adv, credit = _t([1.0, -1.0]), _t([0.5, 0.2]), _t([0.1, 0.3])
-    torch.testing.assert_close(losses.risk_advantage(adv, s_adv, credit), _t([1.6, -0.5]))
-    torch.testing.assert_close(
-        losses.risk_advantage(adv, s_adv, credit, credit_sign=-1.0), _t([1.4, -1.1])
-    )
+def _episode_safety(ticks: int, absorbing: float, gamma: float = 0.99) -> float:
+    """S_0 of a risk-free episode of ``ticks`` rows ending in a state worth ``absorbing``."""
+    signal = losses.safety_signal(torch.zeros(ticks), torch.zeros(ticks), gamma)
+    term = torch.zeros(ticks, dtype=torch.bool)
+    term[-1] = True
+    absorbing_t = torch.zeros(ticks)
+    absorbing_t[-1] = absorbing
+    res = losses.safety_to_go(signal, torch.zeros(ticks), term, torch.ones(ticks, dtype=bool),
+                              gamma, 1.0, terminal_safety=absorbing_t)
+    return float(res.returns[0])
+
+
+def test_reaching_the_goal_sooner_costs_no_safety() -> None:
+    # Risk-free drive to the goal: sum_{t<T} gamma^t (1 - gamma) + gamma^T * 1 = 1 for any T,
+    # so a 50-tick and a 200-tick drive are equally safe (the old target paid ~55 for dawdling).
+    assert _episode_safety(50, absorbing=1.0) == pytest.approx(1.0, abs=1e-5)
+    assert _episode_safety(200, absorbing=1.0) == pytest.approx(1.0, abs=1e-5)
+    # A collision after T ticks is worth 1 - gamma^T: strictly less safe than the goal.
+    assert _episode_safety(50, absorbing=0.0) == pytest.approx(1.0 - 0.99**50, abs=1e-5)
+    assert _episode_safety(50, absorbing=0.0) < _episode_safety(50, absorbing=1.0)
+
+
+def test_risk_advantage_hand_case() -> None:
+    adv, s_adv = _t([1.0, -1.0]), _t([0.5, 0.2])
+    torch.testing.assert_close(losses.risk_advantage(adv, s_adv), _t([1.5, -0.8]))
+    torch.testing.assert_close(losses.risk_advantage(adv, s_adv, risk_coef=0.5), _t([1.25, -0.9]))
+
+
+def _policy_step(adv_fn: object, lr: float = 0.05) -> tuple[float, float]:
+    """One policy-gradient step on a two-action (Bernoulli) policy; returns P(risky) before/after.
+
+    ``adv_fn(actions) -> advantages`` for a batch where action 1 is "risky", action 0 not.
+    """
+    logit = torch.zeros((), requires_grad=True)
+    actions = torch.tensor([1, 0, 1, 0, 1, 0])
+    dist = torch.distributions.Bernoulli(logits=logit.expand(6))
+    old = dist.log_prob(actions.float()).detach()
+    adv = adv_fn(actions)  # type: ignore[operator]
+    pg = losses.ppo_clip_loss(dist.log_prob(actions.float()), old, adv, clip_coef=0.2)
+    pg.loss.backward()
+    before = float(torch.sigmoid(logit.detach()))
+    with torch.no_grad():
+        logit -= lr * logit.grad  # type: ignore[operator]
+    return before, float(torch.sigmoid(logit.detach()))
+
+
+def test_policy_gradient_moves_away_from_the_action_that_raises_credit() -> None:
+    # Two actions with the same reward and the same P_tot afterwards (0.3); the risky one (1)
+    # leads to a state where the agent itself adds credit 0.3 to the system risk, the other to
+    # one where the risk is someone else's (credit 0). Each row ends in a goal-like absorbing
+    # state (safety 1), so only the post-action credit tells the actions apart.
+    gamma = 0.99
+
+    def adv_fn_for(sign: float) -> object:
+        def adv_fn(actions: torch.Tensor) -> torch.Tensor:
+            credit_next = torch.where(actions == 1, 0.3, 0.0)
+            signal = losses.safety_signal(torch.full((6,), 0.3), credit_next, gamma,
+                                          credit_sign=sign)
+            ones = torch.ones(6, dtype=torch.bool)
+            saf = losses.safety_to_go(signal[None], torch.zeros(1, 6), ones[None], ones[None],
+                                      gamma, 0.95, terminal_safety=torch.ones(1, 6))
+            reward_adv = torch.zeros(6)  # equal rewards
+            return losses.risk_advantage(
+                reward_adv, losses.normalise(saf.advantages[0], ones), risk_coef=0.5)
+        return adv_fn
+
+    before, after = _policy_step(adv_fn_for(-1.0))  # penalise (default)
+    assert after < before
+    before, after = _policy_step(adv_fn_for(1.0))  # as printed: rewards the risky action
+    assert after > before
+
+
+def test_cbf_signal_hand_case() -> None:
+    # h falls 0.9 -> 0.5 in dt = 0.1 s: dh/dt = -4; omega (h - eps) = 1.0 * (0.9 - 0.1) = 0.8
+    c2 = losses.cbf_signal(_t([0.9, 0.5]), _t([0.5, 0.55]), dt_s=0.1, omega=1.0, eps_safe=0.1)
+    torch.testing.assert_close(c2, _t([-4.0 + 0.8, 0.5 + 0.4]))
+    assert float(c2[0]) < 0.0 <= float(c2[1])
+
+
+def test_constrained_advantage_steers_the_actor_toward_c2() -> None:
+    # Equal objective advantages; action 1 violates the CBF (C2 = -3), action 0 satisfies it.
+    def adv_fn(actions: torch.Tensor) -> torch.Tensor:
+        c2 = torch.where(actions == 1, -3.0, 1.0)
+        ones = torch.ones(6, dtype=torch.bool)
+        return losses.constrained_advantage(torch.zeros(6), losses.normalise(c2, ones), 1.0)
+
+    before, after = _policy_step(adv_fn)
+    assert after < before
+    # Hand case: (A + beta A_c) / (1 + beta) with beta = 3: (1 + 3 * 2) / 4 = 1.75
+    out = losses.constrained_advantage(_t([1.0]), _t([2.0]), 3.0)
+    assert float(out) == pytest.approx(1.75)
+
+
+def test_masked_mean_ignores_inf_in_unselected_rows() -> None:
+    x = torch.tensor([1.0, 3.0, float("inf")], requires_grad=True)
+    m = losses.masked_mean(x, _t([True, True, False], torch.bool))
+    m.backward()
+    assert float(m) == 2.0
+    assert torch.isfinite(x.grad).all()  # type: ignore[union-attr]
 
 
 def test_safety_loss_masks_rows() -> None:
@@ -142,46 +246,15 @@ def test_regulariser_zero_for_identical_inputs_with_finite_gradient() -> None:
     assert float(reg2.detach()) == pytest.approx(expect, rel=1e-5)
 
 
-def test_perturbation_constraint_rms_and_l2() -> None:
-    clean = torch.zeros(2, 3, 4, 5)
-    adv = clean + 0.1
-    c1 = losses.perturbation_constraint(adv, clean, mu=0.001)
-    torch.testing.assert_close(c1, torch.full((2,), 0.001 - 0.1))
-    c1_l2 = losses.perturbation_constraint(adv, clean, mu=0.001, scale="l2")
-    torch.testing.assert_close(c1_l2, torch.full((2,), 0.001 - 0.1 * math.sqrt(60.0)))
-
-
-def test_cbf_constraint_sign_hand_case() -> None:
-    # h(s) = 2 * s0 + s1 (linear), so grad h = (2, 1). Moving along +s0 raises h -> C2 > 0.
-    s_t = torch.tensor([[0.0, 0.0], [0.0, 0.0]], requires_grad=True)
-    s_next = torch.tensor([[0.1, 0.0], [-0.1, 0.0]])  # sample 0 moves up h, sample 1 down
-    h = 2.0 * s_t[:, 0] + s_t[:, 1]
-    (grad,) = losses.state_gradient(h, (s_t,))
-    torch.testing.assert_close(grad.detach(), torch.tensor([[2.0, 1.0], [2.0, 1.0]]))
-    c2 = losses.cbf_constraint(
-        h, (grad,), (s_t,), (s_next,), dt_s=0.1, omega=0.5, eps_safe=0.1
-    )
-    # dot = grad . ds / dt = +-2; omega (h - eps) = 0.5 * (0 - 0.1) = -0.05
-    torch.testing.assert_close(c2.detach(), torch.tensor([2.0 - 0.05, -2.0 - 0.05]))
-    assert float(c2[0].detach()) >= 0.0 > float(c2[1].detach())
-
-
 def test_dual_ascent_projected_and_directional() -> None:
-    assert losses.dual_ascent(0.01, -0.5, lr=0.01) == pytest.approx(0.015)  # violated: up
-    assert losses.dual_ascent(0.01, 0.5, lr=0.01) == pytest.approx(0.005)  # satisfied: down
-    assert losses.dual_ascent(0.01, 2.0, lr=0.01) == 0.0  # never negative
+    assert losses.dual_ascent(0.01, -0.5, 0.01, 10.0) == pytest.approx(0.015)  # violated: up
+    assert losses.dual_ascent(0.01, 0.5, 0.01, 10.0) == pytest.approx(0.005)  # satisfied: down
+    assert losses.dual_ascent(0.01, 2.0, 0.01, 10.0) == 0.0  # never negative
+    assert losses.dual_ascent(9.99, -5.0, 0.01, 10.0) == 10.0  # never above the cap
     m = 0.0
     for _ in range(10):
-        m = losses.dual_ascent(m, 3.0, lr=0.1)
+        m = losses.dual_ascent(m, 3.0, 0.1, 10.0)
         assert m >= 0.0
-
-
-def test_lagrangian_signs() -> None:
-    # A violated constraint (C < 0) with a positive multiplier must raise the loss.
-    base = losses.lagrangian_policy_loss(_t([1.0]), _t([0.5]), _t([0.0]), _t([0.0]), 1.0, 1.0)
-    worse = losses.lagrangian_policy_loss(_t([1.0]), _t([0.5]), _t([-1.0]), _t([-2.0]), 1.0, 1.0)
-    assert float(base) == pytest.approx(1.5)
-    assert float(worse) == pytest.approx(4.5)
 
 
 def test_explained_variance() -> None:

@@ -7,10 +7,11 @@ import pytest
 import torch
 
 from agent_node.model import ModelConfig, UniversalPolicy
-from trainer import ppo
+from attacker_node.bim import intent_loss
+from trainer import losses, ppo
 from trainer.config import METHODS, TrainConfig
-from trainer.errors import ConfigError, DataError
-from trainer.methods import get_method
+from trainer.errors import ConfigError
+from trainer.methods import get_method, pgd_images
 from trainer.schema import EpisodeData
 
 TINY_MODEL = ModelConfig(
@@ -53,7 +54,8 @@ def fake_episode(seed: int, ticks: int = 5, agents: int = 3, adv: bool = True) -
 def tiny_config(method: str, **kw: object) -> TrainConfig:
     base: dict[str, object] = dict(
         method=method, update_epochs=1, num_minibatches=2, ernie_steps=1, model=TINY_MODEL,
-        num_threads=1,
+        num_threads=1, target_kl=None,  # the fake log-probs are not the tiny model's
+        critic_warmup_iters=0,
     )
     base.update(kw)
     return TrainConfig(**base)  # type: ignore[arg-type]
@@ -72,12 +74,30 @@ def test_neighbour_slots_nearest_first_and_masked() -> None:
 
 def test_build_batch_masks_and_bootstrap_only_rows() -> None:
     cfg = tiny_config("mappo")
-    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg, get_method("mappo"))
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
     assert batch.num_frames == 10
     # agent 0: terminal row 3 valid, dead row 4 invalid; agents 1-2: cut row 4 invalid.
     assert batch.valid[:5, 0].tolist() == [True, True, True, True, False]
     assert batch.valid[:5, 1].tolist() == [True, True, True, True, False]
-    assert batch.next_frame[4] == -1 and batch.next_frame[5] == 6
+    # C2 needs the next safety value: the terminal row has it (absorbing), the cut row not.
+    assert batch.cbf_valid[:5, 0].tolist() == [True, True, True, True, False]
+    assert batch.cbf_valid[:5, 1].tolist() == [True, True, True, True, False]
+    # A dead row's stored action (zeros) is replaced by an interior point: finite log-prob.
+    assert batch.actions[4, 0].tolist() == [0.5, 0.5]
+
+
+def test_terminal_row_cbf_uses_the_absorbing_safety() -> None:
+    cfg = tiny_config("rccmarl")
+    ep = fake_episode(0)
+    batch = ppo.build_batch([ep], cfg)
+    # Agent 0 collides in row 3: h_next = 0 (unsafe absorbing state).
+    h = float(ep.safety[3, 0])
+    expect = (0.0 - h) / cfg.dt_s + cfg.omega * (h - cfg.eps_safe)
+    assert float(batch.cbf[3, 0]) == pytest.approx(expect, rel=1e-5)
+    ep.status[3, 0] = ppo.STATUS_GOAL
+    batch = ppo.build_batch([ep], cfg)
+    expect = (1.0 - h) / cfg.dt_s + cfg.omega * (h - cfg.eps_safe)
+    assert float(batch.cbf[3, 0]) == pytest.approx(expect, rel=1e-5)
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -86,7 +106,7 @@ def test_every_method_updates_with_finite_terms(method: str) -> None:
     cfg = tiny_config(method)
     model = UniversalPolicy(TINY_MODEL)
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
-    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg, get_method(method))
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
     mult = ppo.Multipliers(cfg.alpha_init, cfg.beta_init)
     before = [p.detach().clone() for p in model.parameters()]
     stats = ppo.ppo_update(model, opt, batch, cfg, mult, torch.Generator().manual_seed(0))
@@ -95,20 +115,84 @@ def test_every_method_updates_with_finite_terms(method: str) -> None:
     if method in ("risk_only", "rccmarl"):
         assert np.isfinite(stats["safety_loss"])
     if method == "rccmarl":
-        for key in ("reg", "c1", "c2", "alpha", "beta"):
+        for key in ("reg", "c1", "c_pi", "c2", "alpha", "beta", "attack_linf"):
             assert np.isfinite(stats[key]), key
-        assert stats["c1"] < 0  # noise of ~0.06 rms exceeds mu = 0.001: violated
-        assert mult.alpha > cfg.alpha_init and mult.beta >= 0.0
+        # The fresh attack used its budget, and projection kept it inside (C1 >= 0).
+        assert 0.5 * cfg.attack_eps < stats["attack_linf"] <= cfg.attack_eps + 1e-6
+        assert stats["c1"] >= -1e-6
+        assert stats["reg"] > 0.0
+        assert 0.0 <= mult.alpha <= cfg.multiplier_max
+        assert 0.0 <= mult.beta <= cfg.multiplier_max
     if method == "ernie":
         assert stats["ernie_reg"] >= 0.0
     changed = any(not torch.equal(a, b) for a, b in zip(before, model.parameters()))
     assert changed
 
 
-def test_rccmarl_without_adversarial_images_is_a_clear_error() -> None:
+def test_multipliers_stay_in_their_box() -> None:
+    cfg = tiny_config("rccmarl", lagrange_lr=1e3, mu_pi=0.0, multiplier_max=2.0)
+    model = UniversalPolicy(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
+    mult = ppo.Multipliers(0.01, 0.01)
+    ppo.ppo_update(model, opt, batch, cfg, mult, torch.Generator().manual_seed(0))
+    # mu_pi = 0: any divergence violates C_pi, and the huge step would overshoot without the cap.
+    assert mult.alpha == 2.0
+    assert 0.0 <= mult.beta <= 2.0
+
+
+def test_critic_warmup_moves_only_the_critic_and_safety_heads() -> None:
     cfg = tiny_config("rccmarl")
-    with pytest.raises(DataError, match="adversarial images"):
-        ppo.build_batch([fake_episode(0, adv=False)], cfg, get_method("rccmarl"))
+    model = UniversalPolicy(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    mult = ppo.Multipliers(0.01, 0.01)
+    stats = ppo.ppo_update(model, opt, batch, cfg, mult, torch.Generator().manual_seed(0),
+                           critic_only=True)
+    moved = {n for n, p in model.named_parameters() if not torch.equal(before[n], p)}
+    assert moved and all(n.startswith(("critic.", "safety_net.")) for n in moved), moved
+    assert {n for n in before if n.startswith("critic.")} <= moved
+    assert "policy_loss" not in stats and mult.alpha == 0.01 and mult.beta == 0.01
+
+
+def test_target_kl_stops_the_epochs_early() -> None:
+    cfg = tiny_config("mappo", update_epochs=20, num_minibatches=2, target_kl=1e-4)
+    model = UniversalPolicy(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
+    stats = ppo.ppo_update(model, opt, batch, cfg, ppo.Multipliers(0, 0),
+                           torch.Generator().manual_seed(0))
+    assert stats["kl_stop"] == 1.0
+    assert stats["minibatch_steps"] < 40
+    assert np.isfinite(stats["approx_kl"])
+
+
+def test_perturbation_constraint_has_a_gradient_on_the_actor() -> None:
+    """The KL term on fresh adversarial states reaches the actor head (C1 as printed did not)."""
+    torch.manual_seed(0)
+    cfg = tiny_config("rccmarl")
+    model = UniversalPolicy(TINY_MODEL)
+    # A non-trivial actor so the policy depends on the image.
+    for p in model.actor.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    batch = ppo.build_batch([fake_episode(0)], cfg)
+    x = torch.from_numpy(batch.images[:2].reshape(-1, 80, 160, 3)).permute(0, 3, 1, 2) / 255.0
+    num = batch.numeric[:2].reshape(-1, 5)
+    idx, mask = batch.neigh_idx[:2], batch.neigh_mask[:2]
+
+    def policy_fn(img: torch.Tensor) -> ppo.PolicyOutput:
+        return ppo.forward_frames(model, img, num, idx, mask)[0]
+
+    clean = policy_fn(x)
+    adv = pgd_images(policy_fn, x, clean, intent_loss, 0.1, 2, None,
+                     torch.Generator().manual_seed(0))
+    assert float((adv - x).abs().max()) <= 0.1 + 1e-6
+    out_adv = policy_fn(adv)
+    d = losses.kl_regulariser(clean.alpha, clean.beta, out_adv.alpha, out_adv.beta).mean()
+    d.backward()
+    grad = sum(float(p.grad.abs().sum()) for p in model.actor.parameters())
+    assert grad > 0.0
 
 
 def test_unknown_method_lists_valid_ones() -> None:

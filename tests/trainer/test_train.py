@@ -84,22 +84,27 @@ def test_cli_unknown_method_exits_with_message(capsys: pytest.CaptureFixture[str
 def test_in_process_two_iterations(tmp_path: Path, method: str) -> None:
     pytest.importorskip("pybullet")
     cfg = tiny_config(method, iterations=2, episodes_per_iter=1, max_ticks=4,
-                      attack_iterations=1)
+                      critic_warmup_iters=1)
     history = Trainer(cfg, tmp_path, progress=False).train()
     assert len(history) == 2
-    for stats in history:
-        for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "mean_return"):
-            assert np.isfinite(stats[key]), (key, stats)
+    # Iteration 1 is the critic warm-up (no policy step), iteration 2 trains everything.
+    assert history[0]["critic_only"] == 1.0 and "policy_loss" not in history[0]
+    for key in ("policy_loss", "value_loss", "entropy", "approx_kl", "mean_return",
+                "mean_risk"):
+        assert np.isfinite(history[1][key]), (key, history[1])
     if method == "rccmarl":
-        assert {"c1", "c2", "alpha", "beta", "reg"} <= set(history[-1])
+        assert {"c1", "c_pi", "c2", "alpha", "beta", "reg", "attack_linf"} <= set(history[-1])
     assert load_checkpoint(tmp_path / "ckpt_last.pt").method == method
+    rows = (tmp_path / "curves.csv").read_text().splitlines()
+    assert rows[0].startswith("iteration,mean_return,success_rate,mean_risk")
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2"]
 
 
 @pytest.mark.slow
 def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
     pytest.importorskip("pybullet")
-    cfg = tiny_config("rccmarl", iterations=2, episodes_per_iter=1, max_ticks=3,
-                      attack_iterations=1)
+    cfg = tiny_config("rccmarl", iterations=3, episodes_per_iter=1, max_ticks=3,
+                      critic_warmup_iters=1)
     full = Trainer(cfg, tmp_path / "full", progress=False)
     full.train()
     part = Trainer(cfg, tmp_path / "part", progress=False)
@@ -110,6 +115,8 @@ def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
     for x, y in zip(_weights(full.model), _weights(rest.model)):
         assert torch.equal(x, y)
     assert full.history[-1]["mean_return"] == rest.history[-1]["mean_return"]
+    assert (tmp_path / "full" / "curves.csv").read_text().splitlines()[-1].split(",")[:3] == (
+        tmp_path / "part" / "curves.csv").read_text().splitlines()[-1].split(",")[:3]
 
 
 @pytest.mark.slow

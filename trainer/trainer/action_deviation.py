@@ -39,6 +39,8 @@ from typing import Any
 
 import numpy as np
 
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+
 from trainer.bagio import BagError, open_bag, stamp_to_ns
 from trainer.errors import TrainerError
 from trainer.live_eval import (
@@ -73,7 +75,7 @@ class DeviationConfig:
     out: str
     eps: float = 0.1
     iterations: int = 20
-    variant: str = "paper"
+    variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     seed: int = 0
     seconds_per_tick: float = 1.0  # replay pace (wall seconds per recorded tick)
@@ -321,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", required=True, help="the policy the bag was run with")
     parser.add_argument("--eps", type=float, default=0.1)
     parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--variant", default="paper", choices=["paper", "projected"])
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
     parser.add_argument("--loss", default="intent")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--seconds-per-tick", type=float, default=1.0,

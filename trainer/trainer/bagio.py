@@ -45,7 +45,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from trainer.errors import TrainerError
-from trainer.schema import IMAGE_SHAPE, EpisodeData
+from trainer.schema import IMAGE_SHAPE, EpisodeData, pre_action_risk
 
 __all__ = [
     "BagError",
@@ -434,11 +434,13 @@ def write_episodes(path: str | os.PathLike[str], episodes: Sequence[EpisodeData]
 
     Field values: ``state`` from ``numeric``, ``positions``, status ``status[t-1]`` (ACTIVE at
     tick 0), ``done = not alive[t]``; ``control`` from ``raw_actions`` (steer = 2 raw0 - 1,
-    throttle = raw1), ``log_probs``, ``values``, ``safety``; ``step_info`` from ``p_tot``,
-    ``credit``, ``p_tot_system`` of tick ``t`` and ``rewards``/``dones``/``status`` of row
-    ``t - 1``. Action fields of rows with ``alive = False`` are not written (they read back as
-    zeros). Optional extras written when present in ``episode.extra``: ``features`` (T, N, F)
-    float32 (else the EncodedFeatures carry an empty vector, and the bag's custom data says
+    throttle = raw1), ``log_probs``, ``values``, ``safety``; ``step_info`` from
+    ``rewards``/``dones``/``status`` and the post-action ``p_tot``, ``credit``,
+    ``p_tot_system`` of row ``t - 1`` (tick 0: the episode's initial-risk extras), so each
+    step info carries the risk of the state at its own tick, as the live sim's does. Action
+    fields of rows with ``alive = False`` are not written (they read back as zeros).
+    Optional extras written when present in ``episode.extra``: ``features`` (T, N, F) float32
+    (else the EncodedFeatures carry an empty vector, and the bag's custom data says
     ``rccmarl.features: empty``), ``yaw_rad`` (T, N), ``pairwise_risk`` (T, N, N). Fields the
     schema does not hold (goal, length, route progress) are written as zeros.
     Log time of every message = its header stamp (sim time); the live recorder uses receive
@@ -473,6 +475,11 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
         raise BagError(f"episode {ep.episode}: extra['features'] has shape {feat_arr.shape}, "
                        f"expected ({t_rows}, {n}, F)")
     yaw = _extra(ep, "yaw_rad", (t_rows, n), np.float64)
+    # Risk of the state at each tick 0..T: the initial extras, then each row's post-action risk.
+    pre_p, pre_credit, pre_sys = pre_action_risk(ep)
+    risk_p = np.concatenate([pre_p, ep.p_tot[-1:]], axis=0) if t_rows else pre_p
+    risk_credit = np.concatenate([pre_credit, ep.credit[-1:]], axis=0) if t_rows else pre_credit
+    risk_sys = np.concatenate([pre_sys, ep.p_tot_system[-1:]]) if t_rows else pre_sys
     pairwise = _extra(ep, "pairwise_risk", (t_rows, n, n), np.float32)
     types = store.types
     # done[t] per vehicle as the sim reports it at tick t (it stays done until the episode ends)
@@ -512,11 +519,11 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
             reward=(ep.rewards[prev] if tick else np.zeros(n)).astype(np.float32),
             done=done_at[tick].copy(),
             status=(ep.status[prev] if tick else np.zeros(n)).astype(np.uint8),
-            p_tot=(np.zeros(n) if last else ep.p_tot[tick]).astype(np.float32),
-            credit=(np.zeros(n) if last else ep.credit[tick]).astype(np.float32),
+            p_tot=risk_p[tick].astype(np.float32),
+            credit=risk_credit[tick].astype(np.float32),
             pairwise_risk=(np.zeros((n, n)) if last else pairwise[tick]).astype(
                 np.float32).reshape(-1),
-            p_tot_system=float(0.0 if last else ep.p_tot_system[tick]),
+            p_tot_system=float(risk_sys[tick]),
             control_timed_out=np.zeros(n, dtype=bool), episode_done=last)
         bag.write(TOPIC_STEP_INFO, info, stamp)
         if last:

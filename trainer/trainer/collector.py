@@ -1,10 +1,13 @@
 """In-process experience collector: IntersectionEnv + the policy model, no ROS, many episodes.
 
 Algorithm 1 lines 4-9: every agent acts on its *clean* observation (and its neighbours' clean
-features), the action is a seeded Beta sample (or the Beta mean), and, when the method needs
-it, the adversarial state of every agent is generated with ``attacker_node.bim`` and stored
-beside the clean one (``EpisodeData.adv_images``); ``adv_every_k_ticks`` > 1 generates it on
-every k-th tick only (``extra["adv_mask"]`` says which ticks have one) to save time.
+features), the action is a seeded Beta sample (or the Beta mean), and the risk and credit of
+the state the actions led to (line 8: s_{t+1}, r_t, P_tot,t come from executing a_t) are
+stored with the row. Training regenerates adversarial states against the current policy during
+the update (:mod:`trainer.ppo`), so none are made here by default; ``generate_adv`` (the CLI's
+``--adversarial``) stores BIM adversarial frames of every agent beside the clean ones
+(``EpisodeData.adv_images``) for bags, every ``adv_every_k_ticks``-th tick
+(``extra["adv_mask"]`` says which ticks have one).
 
 The live path (the ROS graph: sim node, agent nodes, recorder) produces the same
 :class:`~trainer.schema.EpisodeData` through a recorded bag and :mod:`trainer.dataset`; the
@@ -32,9 +35,8 @@ import torch
 
 from agent_node.model import UniversalPolicy, images_to_tensor, raw_to_command
 from trainer.config import TrainConfig
-from trainer.methods import get_method
-from trainer.ppo import neighbour_slots
-from trainer.schema import EpisodeData
+from trainer.ppo import STATUS_TIME_LIMIT, neighbour_slots
+from trainer.schema import EpisodeData, initial_risk_extra
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
 
@@ -67,7 +69,7 @@ class Collector:
     Args:
         model: the policy (used under ``torch.no_grad``; its mode is restored afterwards).
         cfg: training configuration (scenario, max_ticks, seed, attack and action settings).
-        generate_adv: store adversarial states; default: whether ``cfg.method`` needs them.
+        generate_adv: store BIM adversarial frames beside the clean ones (for bags).
         sim_overrides: extra ``SimConfig`` fields (e.g. ``{"traffic_count": 0}``).
     """
 
@@ -75,7 +77,7 @@ class Collector:
         self,
         model: UniversalPolicy,
         cfg: TrainConfig,
-        generate_adv: bool | None = None,
+        generate_adv: bool = False,
         sim_overrides: dict[str, Any] | None = None,
     ) -> None:
         # Imported here so the rest of the trainer (offline learning from bags) does not
@@ -85,9 +87,7 @@ class Collector:
 
         self.model = model
         self.cfg = cfg
-        self.generate_adv = (
-            get_method(cfg.method).needs_adv_images if generate_adv is None else generate_adv
-        )
+        self.generate_adv = generate_adv
         sim_kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
         if cfg.max_ticks is not None:
             sim_kwargs["max_ticks"] = cfg.max_ticks
@@ -180,8 +180,8 @@ class Collector:
         cfg = self.cfg
         seed = int(self.seed_rng.integers(0, 2**31 - 1))
         obs = self.env.reset(seed=seed)
-        info = self.env.last_info if hasattr(self.env, "last_info") else None
         vids = sorted(obs)
+        p0, credit0, p_sys0 = _risk_of(self.env.last_info, vids)
         rows: dict[str, list[npt.NDArray[Any]]] = {}
         adv_rows: list[npt.NDArray[np.uint8]] = []
         adv_mask: list[bool] = []
@@ -217,9 +217,9 @@ class Collector:
                 for i, v in enumerate(vids)
                 if alive[i]
             }
-            p_tot, credit, p_sys = _risk_of(info, vids)
             res = self.env.step(commands)
             next_obs = res.observations
+            p_tot, credit, p_sys = _risk_of(res.info, vids)  # of s_{t+1}: depends on a_t
             rows.setdefault("images", []).append(images)
             rows.setdefault("numeric", []).append(numeric)
             rows.setdefault("positions", []).append(positions)
@@ -248,14 +248,13 @@ class Collector:
             )
             samples += int(alive.sum())
             tick += 1
-            info = res.info
             obs = final_obs = next_obs
             all_done = bool(getattr(res.info, "episode_done", False)) or all(
                 next_obs[v].done for v in vids
             )
             if all_done:
                 # A time-limit end is a truncation (bootstrapped), not a terminal state.
-                truncated = any(int(next_obs[v].status) == 5 for v in vids)
+                truncated = any(int(next_obs[v].status) == STATUS_TIME_LIMIT for v in vids)
                 break
             if budget is not None and samples >= budget:
                 truncated = True
@@ -268,12 +267,13 @@ class Collector:
         f_images = np.stack([final_obs[v].image for v in vids])
         f_numeric = np.stack([final_obs[v].features for v in vids]).astype(np.float32)
         f_pos = np.array([[final_obs[v].x_m, final_obs[v].y_m] for v in vids], np.float32)
-        f_alive = np.array([not final_obs[v].done or int(final_obs[v].status) == 5
+        f_alive = np.array([not final_obs[v].done or int(final_obs[v].status) == STATUS_TIME_LIMIT
                             for v in vids], bool)
         f_out = self._policy(f_images, f_numeric, f_pos, f_alive)[0]
         extra: dict[str, npt.NDArray[Any]] = {
             "bootstrap_values": f_out.value.numpy().astype(np.float32),
             "bootstrap_safety": f_out.safety.numpy().astype(np.float32),
+            **initial_risk_extra(p0, credit0, p_sys0),
         }
         if self.generate_adv:
             extra["adv_mask"] = np.array(adv_mask, dtype=bool)
@@ -316,10 +316,7 @@ class Collector:
 def _risk_of(
     info: Any, vids: list[int]
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], float]:
-    """P_tot, credit (N,) and system P_tot at the current tick from a StepInfoData."""
-    if info is None:
-        zeros = np.zeros(len(vids), np.float32)
-        return zeros, zeros.copy(), 0.0
+    """P_tot, credit (N,) and system P_tot of the state a StepInfoData describes."""
     order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
     p_tot = np.asarray(info.p_tot, dtype=np.float32)[order]
     credit = np.asarray(info.credit, dtype=np.float32)[order]

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, field, fields
 from typing import Any
 
 from agent_node.model import ModelConfig
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 
 from trainer.errors import ConfigError
 
@@ -20,9 +21,7 @@ __all__ = ["METHODS", "TrainConfig"]
 
 #: PPO-family training methods (``--method``); "bc" (behaviour cloning) is separate.
 METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
-CREDIT_SIGNS: tuple[str, ...] = ("as_printed", "penalise")
-C1_SCALES: tuple[str, ...] = ("rms", "l2")
-ATTACK_VARIANTS: tuple[str, ...] = ("paper", "projected")
+CREDIT_SIGNS: tuple[str, ...] = ("penalise", "as_printed")
 
 
 @dataclass(frozen=True)
@@ -33,11 +32,15 @@ class TrainConfig:
     ``lr_start`` to ``lr_end`` over ``iterations``); Lagrange learning rate ``lagrange_lr``
     1e-2 (Table 1 gives 1e-2 .. 1e-4; kept constant); ``alpha_init`` = ``beta_init`` = 0.01;
     memory size ``memory_size`` 5000 (samples per iteration, a sample = one alive agent-tick);
-    clip ratio ``clip_coef`` 0.2; constraint thresholds ``mu`` 0.001 and ``eps_safe`` 0.1.
+    clip ratio ``clip_coef`` 0.2; safe-set threshold ``eps_safe`` 0.1. Table 1's ``mu`` = 0.001
+    bounds the attacker's image change (C1), which here is the attack budget ``attack_eps``
+    enforced by projection; the constraint on the policy is ``mu_pi`` (docs/training.md).
 
-    Our choices: ``gae_lambda`` 0.95, ``update_epochs`` 4, ``num_minibatches`` 4, ``ent_coef``
-    0.001, ``vf_coef`` 0.5, ``safety_coef`` 0.5, ``max_grad_norm`` 0.5, ``omega`` 1.0 (CBF
-    class-K gain, 1/s), ``reg_coef`` 1.0 (the paper's weight of L_reg), ERNIE budget and steps.
+    Our choices (each explained in docs/training.md): ``gae_lambda`` 0.95, ``update_epochs``
+    4, ``num_minibatches`` 4, ``ent_coef`` 0.001, ``vf_coef`` 0.5, ``safety_coef`` 0.5,
+    ``max_grad_norm`` 0.5, ``target_kl`` 0.02, ``reward_scale`` 0.01, ``critic_warmup_iters``
+    2, ``risk_coef`` 0.5, ``omega`` 1.0 (CBF class-K gain, 1/s), ``reg_coef`` 1.0, ``mu_pi``
+    0.05, ``multiplier_max`` 10, the training attack (PGD, 2 steps, random start) and ERNIE's.
     """
 
     method: str = "rccmarl"
@@ -45,7 +48,7 @@ class TrainConfig:
     scenario: str = "S1"
     # -- schedule ---------------------------------------------------------------------------
     iterations: int = 100  # total PPO iterations of the run (resume continues up to this)
-    episodes_per_iter: int = 4  # episodes collected per iteration (fewer if memory is full)
+    episodes_per_iter: int = 8  # episodes collected per iteration (fewer if memory is full)
     memory_size: int = 5000  # Table 1: cap on samples (alive agent-ticks) per iteration
     max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
     # -- PPO --------------------------------------------------------------------------------
@@ -64,28 +67,31 @@ class TrainConfig:
     safety_coef: float = 0.5  # weight of the eq. 13 MSE (risk_only, rccmarl)
     max_grad_norm: float = 0.5
     adam_eps: float = 1e-5
-    target_kl: float | None = None  # stop the epochs early above this approx-KL
+    target_kl: float | None = 0.02  # stop the epoch's minibatches once approx-KL exceeds this
+    reward_scale: float = 0.01  # rewards x this for the critic (returns of +-100 -> +-1)
+    critic_warmup_iters: int = 2  # first iterations fit the critic/safety heads only
     # -- risk (eq. 12-15) -------------------------------------------------------------------
-    credit_sign: str = "as_printed"  # "as_printed": A + Credit (eq. 14); "penalise": A - Credit
+    credit_sign: str = "penalise"  # "penalise": the risk agent i adds is a cost; "as_printed"
     credit_coef: float = 1.0
+    risk_coef: float = 0.5  # weight of the normalised safety advantage beside the reward one
     # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
-    reg_coef: float = 1.0
+    reg_coef: float = 1.0  # fixed weight of L_reg (eq. 21); alpha adds to it
     reg_eps: float = 1e-6  # inside the sqrt of eq. 21, for a finite gradient at KL = 0
-    mu: float = 0.001  # Table 1: perturbation bound of C1
-    c1_scale: str = "rms"  # C1's L2 norm: "rms" (L2 / sqrt(pixels)) or plain "l2"
-    eps_safe: float = 0.1  # Table 1: safe-set threshold of C2
+    mu_pi: float = 0.05  # bound on D = sqrt(0.5 KL(pi(s) || pi(s_A))): C_pi = mu_pi - D >= 0
+    eps_safe: float = 0.1  # Table 1: safe-set threshold of C2 (S in [0, 1])
     omega: float = 1.0  # CBF gain (1/s)
     dt_s: float = 0.1  # tick length for the state derivative (10 Hz)
     lagrange_lr: float = 1e-2  # Table 1
     alpha_init: float = 0.01  # Table 1
     beta_init: float = 0.01  # Table 1
-    # -- adversarial states for rccmarl (Algorithm 1 line 7, attacker_node.bim) -------------
-    attack_eps: float = 0.1  # paper: eps 0.1, 20 iterations
-    attack_iterations: int = 20
-    attack_variant: str = "paper"
-    adv_every_k_ticks: int = 1  # generate adversarial states every k ticks (1 = all)
+    multiplier_max: float = 10.0  # alpha, beta are projected onto [0, this]
+    # -- attack budget: the evaluation's BIM (attacker_node.bim) and the training attacks -----
+    attack_eps: float = 0.1  # L-inf budget (paper: eps 0.1); R-CCMARL and ERNIE train to it
+    attack_iterations: int = 20  # BIM iterations of stored adversarial frames (collector)
+    attack_variant: str = DEFAULT_VARIANT
+    adv_every_k_ticks: int = 1  # stored adversarial frames every k ticks (collector --adversarial)
+    train_attack_steps: int = 2  # R-CCMARL: PGD steps (random start) per minibatch, fresh s_A
     # -- ERNIE (adversarial regularisation of the policy's smoothness) -----------------------
-    ernie_eps: float = 0.1  # L-inf budget on images in [0, 1] (same as the attack budget)
     ernie_steps: int = 3  # projected gradient steps to find the worst perturbation
     ernie_step_size: float | None = None  # None: 2.5 * eps / steps (PGD rule)
     ernie_coef: float = 1.0  # lambda of the regulariser
@@ -105,14 +111,14 @@ class TrainConfig:
                 "(behaviour cloning is `python -m trainer.train --method bc`)"
             )
         _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
-        _choice("c1_scale", self.c1_scale, C1_SCALES)
-        _choice("attack_variant", self.attack_variant, ATTACK_VARIANTS)
+        _choice("attack_variant", self.attack_variant, VARIANTS)
         for name in (
             "iterations", "episodes_per_iter", "memory_size", "update_epochs",
             "num_minibatches", "adv_every_k_ticks", "num_threads",
         ):
             _positive_int(name, getattr(self, name))
-        for name in ("attack_iterations", "ernie_steps"):
+        for name in ("attack_iterations", "ernie_steps", "train_attack_steps",
+                     "critic_warmup_iters"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"TrainConfig.{name} must be an int >= 0, got {value!r}")
@@ -124,7 +130,8 @@ class TrainConfig:
             value = getattr(self, name)
             if not (_finite(value) and 0.0 <= value <= 1.0):
                 raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got {value!r}")
-        for name in ("lr_start", "lr_end", "clip_coef", "max_grad_norm", "adam_eps", "dt_s"):
+        for name in ("lr_start", "lr_end", "clip_coef", "max_grad_norm", "adam_eps", "dt_s",
+                     "reward_scale"):
             value = getattr(self, name)
             if not (_finite(value) and value > 0.0):
                 raise ConfigError(f"TrainConfig.{name} must be > 0, got {value!r}")
@@ -133,9 +140,9 @@ class TrainConfig:
                 f"TrainConfig.lr_end ({self.lr_end}) must be <= lr_start ({self.lr_start})"
             )
         for name in (
-            "ent_coef", "vf_coef", "safety_coef", "credit_coef", "reg_coef", "reg_eps", "mu",
-            "omega", "lagrange_lr", "alpha_init", "beta_init", "attack_eps", "ernie_eps",
-            "ernie_coef",
+            "ent_coef", "vf_coef", "safety_coef", "credit_coef", "risk_coef", "reg_coef",
+            "reg_eps", "mu_pi", "omega", "lagrange_lr", "alpha_init", "beta_init",
+            "multiplier_max", "attack_eps", "ernie_coef",
         ):
             value = getattr(self, name)
             if not (_finite(value) and value >= 0.0):
@@ -154,7 +161,7 @@ class TrainConfig:
 
     @property
     def credit_sign_value(self) -> float:
-        """+1 for the printed eq. 14, -1 to penalise the agent's risk contribution."""
+        """-1 to penalise the agent's risk contribution (default), +1 for eq. 14 as printed."""
         return 1.0 if self.credit_sign == "as_printed" else -1.0
 
     def learning_rate(self, iteration: int) -> float:

@@ -45,7 +45,7 @@ from trainer.bagio import (
     typestore,
     vehicle_topic,
 )
-from trainer.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData
+from trainer.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData, initial_risk_extra
 
 __all__ = ["DatasetReport", "DatasetResult", "load_episodes"]
 
@@ -343,9 +343,10 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
         si, nxt = t.step[(ep, tick)], t.step[(ep, tick + 1)]
         idx, idx_next = _index_of(si.vehicle_ids, vids), _index_of(nxt.vehicle_ids, vids)
         stamps[i] = stamp_to_ns(si.header.stamp)
-        p_tot[i] = np.asarray(si.p_tot, np.float32)[idx]
-        credit[i] = np.asarray(si.credit, np.float32)[idx]
-        p_tot_system[i] = si.p_tot_system
+        # Risk of the state the action led to (schema: row t holds that of s_{t+1}).
+        p_tot[i] = np.asarray(nxt.p_tot, np.float32)[idx_next]
+        credit[i] = np.asarray(nxt.credit, np.float32)[idx_next]
+        p_tot_system[i] = nxt.p_tot_system
         m = len(si.vehicle_ids)
         pr = np.asarray(si.pairwise_risk, np.float32)
         if pr.size == m * m:
@@ -384,6 +385,10 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
         "ticks": np.asarray(list(ticks), np.int64), "stamps_ns": stamps, "yaw_rad": yaw,
         "pairwise_risk": pairwise, "control_timed_out": ctrl_timeout,
         "neighbours_timed_out": neigh_timeout, "geometry": np.asarray(int(first.geometry)),
+        **initial_risk_extra(
+            np.asarray(first.p_tot, np.float32)[_index_of(first.vehicle_ids, vids)],
+            np.asarray(first.credit, np.float32)[_index_of(first.vehicle_ids, vids)],
+            float(first.p_tot_system)),
     }
     if feat_rows:
         dims = {v.shape[0] for v in feat_rows.values()}

@@ -44,8 +44,11 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+
 from trainer.errors import TrainerError
 from trainer.ppo import neighbour_slots
+from trainer.schema import pre_action_risk
 
 __all__ = [
     "CONDITIONS",
@@ -88,7 +91,7 @@ class EvalConfig:
     seed: int = 0
     eps: float = 0.1
     iterations: int = 20
-    variant: str = "paper"
+    variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     conditions: tuple[str, ...] = tuple(CONDITIONS)
     max_ticks: int | None = None
@@ -132,7 +135,9 @@ def metrics_from_episode(ep: Any) -> EpisodeMetrics:
     """Metrics of a :class:`trainer.schema.EpisodeData` (e.g. read from a bag)."""
     alive = np.asarray(ep.alive, bool)
     rewards = np.where(alive, np.asarray(ep.rewards, np.float64), 0.0)
-    p_tot = np.where(alive, np.asarray(ep.p_tot, np.float64), 0.0)
+    # The risk of each state a vehicle acted in, as the in-process runner sums it.
+    pre_p, _, pre_sys = pre_action_risk(ep)
+    p_tot = np.where(alive, pre_p.astype(np.float64), 0.0)
     final = np.asarray(ep.status)[-1]
     returns = rewards.sum(axis=0)
     return EpisodeMetrics(
@@ -141,7 +146,7 @@ def metrics_from_episode(ep: Any) -> EpisodeMetrics:
         returns=[float(r) for r in returns],
         risks=[float(-r) for r in p_tot.sum(axis=0)],
         team_reward=float(returns.sum()),
-        team_risk=float(-np.asarray(ep.p_tot_system, np.float64).sum()),
+        team_risk=float(-pre_sys.astype(np.float64).sum()),
         ticks=int(alive.shape[0]),
         statuses=[int(s) for s in final],
     )
@@ -575,7 +580,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--eps", type=float, default=0.1)
     parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--variant", default="paper", choices=["paper", "projected"])
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
     parser.add_argument("--loss", default="intent")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--conditions", default=",".join(CONDITIONS))

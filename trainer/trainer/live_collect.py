@@ -21,6 +21,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from attacker_node.bim import DEFAULT_VARIANT
+
 from trainer.errors import TrainerError
 from trainer.live_eval import (
     AGENT_IDS,
@@ -53,7 +55,7 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
         ready = [(rec, READY_RECORDER)]
         if adversarial:
             att = group.start("attacker", "attacker_node", "attacker", params={
-                **attacker_params(AGENT_IDS, checkpoint, 0.1, attack_iterations, "paper",
+                **attacker_params(AGENT_IDS, checkpoint, 0.1, attack_iterations, DEFAULT_VARIANT,
                                   "intent", seed), "shadow": True})
             ready.append((att, READY_ATTACKER))
         sim_params: dict[str, Any] = {"scenario": scenario, "seed": seed,

@@ -34,6 +34,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+
 from trainer.errors import TrainerError
 from trainer.evaluate import CONDITIONS, EvalConfig, results_from_bags, write_outputs
 
@@ -274,7 +276,7 @@ class LiveEvalConfig:
     seed: int = 0
     eps: float = 0.1
     iterations: int = 20
-    variant: str = "paper"
+    variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     conditions: tuple[str, ...] = ("none", "all")
     max_ticks: int | None = None
@@ -444,7 +446,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eps", type=float, default=0.1)
     parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--variant", default="paper", choices=["paper", "projected"])
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
     parser.add_argument("--loss", default="intent")
     parser.add_argument("--max-ticks", type=int, default=None)
     parser.add_argument("--domain-id", type=int, default=None,

@@ -23,20 +23,20 @@ __all__ = [
     "GAEResult",
     "PPOClipResult",
     "beta_kl",
-    "cbf_constraint",
+    "cbf_signal",
+    "constrained_advantage",
     "dual_ascent",
     "entropy_mean",
     "explained_variance",
     "gae",
     "kl_regulariser",
-    "lagrangian_policy_loss",
     "masked_mean",
-    "perturbation_constraint",
+    "normalise",
     "ppo_clip_loss",
     "risk_advantage",
     "safety_loss",
+    "safety_signal",
     "safety_to_go",
-    "state_gradient",
     "value_loss",
 ]
 
@@ -50,8 +50,24 @@ def masked_mean(x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tens
     """
     if mask is None:
         return x.mean()
-    m = mask.to(x.dtype)
-    return (x * m).sum() / m.sum().clamp_min(1.0)
+    # where(), not x * mask: an inf in an unselected row (a done vehicle's log-prob) would
+    # turn into NaN as inf * 0.
+    selected = torch.where(mask, x, torch.zeros((), dtype=x.dtype, device=x.device))
+    return selected.sum() / mask.to(x.dtype).sum().clamp_min(1.0)
+
+
+def normalise(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """``(x - mean) / std`` over the selected entries (unselected ones are left meaningless).
+
+    Per-minibatch advantage normalisation as in CleanRL; fewer than two selected entries give
+    a shift only (no std to divide by).
+    """
+    sel = x[mask]
+    if sel.numel() == 0:
+        return x
+    if sel.numel() == 1:
+        return x - sel.mean()
+    return (x - sel.mean()) / (sel.std(unbiased=False) + 1e-8)
 
 
 # --------------------------------------------------------------------------- advantages
@@ -137,42 +153,99 @@ def gae(
     return GAEResult(advantages=advantages, returns=returns, valid=valid)
 
 
+def safety_signal(
+    p_tot_next: torch.Tensor,
+    credit_next: torch.Tensor,
+    gamma: float,
+    credit_sign: float = -1.0,
+    credit_coef: float = 1.0,
+) -> torch.Tensor:
+    """Per-step safety reward of eq. 12 on the post-action state, scaled so S lies in [0, 1].
+
+    ``c_t = (1 - gamma) * (1 - P_tot(s_{t+1}) + credit_sign * credit_coef * Credit(s_{t+1}))``.
+    Both risk terms are those of the state the action led to (Algorithm 1 line 8), so the
+    signal depends on the action. ``credit_sign = -1`` (default) penalises the risk agent i adds
+    (eq. 15 is >= 0 and grows with it); ``+1`` is eq. 14 as printed. The ``(1 - gamma)`` factor
+    makes a state that is safe forever worth exactly 1 (``sum_t gamma^t (1 - gamma) = 1``), so
+    ``eps_safe`` of C2 is a threshold on a [0, 1] scale.
+    """
+    return (1.0 - gamma) * (1.0 - p_tot_next + credit_sign * credit_coef * credit_next)
+
+
 def safety_to_go(
-    p_tot: torch.Tensor,
+    signal: torch.Tensor,
     safety: torch.Tensor,
     terminals: torch.Tensor,
     alive: torch.Tensor,
     gamma: float,
     lam: float,
+    terminal_safety: torch.Tensor | None = None,
     bootstrap_safety: torch.Tensor | None = None,
 ) -> GAEResult:
-    """Safety-to-go S_t of eq. 12: GAE with ``1 - P_tot(s_t)`` as reward, S_theta as values.
+    """Safety-to-go S_t of eq. 12: GAE over the safety signal with S_theta as values.
+
+    ``signal`` is :func:`safety_signal` of each row. A terminal row ends in an *absorbing*
+    state whose safety-to-go is ``terminal_safety`` (1 at the goal: safe for ever after; 0 after
+    a collision or leaving the route), added as ``gamma * terminal_safety`` to that row's signal.
+    This is what removes the survival bonus: with every per-step signal at its safe value
+    ``1 - gamma``, reaching the goal after any number of ticks gives S = 1, the same as never
+    ending, so finishing costs no future safety (tests/trainer/test_losses.py works one out).
 
     Eq. 12 as printed, ``sum_j (gamma lam)^j ((1 - P_tot) + gamma S_theta(s_{t+1}))``, lacks the
-    ``- S_theta(s_t)`` of a TD residual and would grow like ``1 / (1 - gamma lam)`` times the
-    value scale; its stated intent ("GAE ... similar to the critic network") is the GAE target,
-    which is what this computes: ``returns`` = S_t (the MSE target of eq. 13) and
+    ``- S_theta(s_t)`` of a TD residual; its stated intent ("GAE ... similar to the critic
+    network") is the GAE target computed here: ``returns`` = S_t (the eq. 13 MSE target) and
     ``advantages`` = ``S_t - S_theta`` (the risk advantage term of eq. 14).
     """
-    return gae(1.0 - p_tot, safety, terminals, alive, gamma, lam, bootstrap_safety)
+    rewards = signal
+    if terminal_safety is not None:
+        term = terminals.to(torch.bool) & alive.to(torch.bool)
+        rewards = signal + gamma * torch.where(
+            term, terminal_safety.to(signal.dtype), torch.zeros_like(signal)
+        )
+    return gae(rewards, safety, terminals, alive, gamma, lam, bootstrap_safety)
 
 
 def risk_advantage(
-    advantages: torch.Tensor,
-    safety_advantages: torch.Tensor,
-    credit: torch.Tensor,
-    credit_sign: float = 1.0,
-    credit_coef: float = 1.0,
+    advantages: torch.Tensor, safety_advantages: torch.Tensor, risk_coef: float = 1.0
 ) -> torch.Tensor:
-    """Eq. 14: ``A_f = A + (S_t - S_theta) + credit_sign * credit_coef * Credit``.
+    """Eq. 14: ``A_f = A + risk_coef * (S_t - S_theta)``.
 
-    ``credit`` is the recorded eq. 15 value of the agent at tick ``t``. As printed, eq. 15 is
-    ``prod_{j != i}(1 - P_j) - prod_j(1 - P_j) >= 0``, larger the more risk agent ``i`` adds,
-    so adding it (``credit_sign = +1``, the default, as printed) *rewards* risky agents; the
-    text says risky contributions should be penalised, which is ``credit_sign = -1``
-    (TrainConfig.credit_sign = "penalise"). See docs/training.md.
+    The credit of eq. 15 is inside ``S_t`` (:func:`safety_signal`), on the post-action state:
+    added here as a separate per-row term, as eq. 14 prints it, it would be a function of the
+    state before the action only, which changes no policy gradient in expectation. Callers
+    normalise ``A`` and ``S_t - S_theta`` separately first (their scales differ by orders of
+    magnitude), so ``risk_coef`` is the relative weight of safety against reward.
     """
-    return advantages + safety_advantages + credit_sign * credit_coef * credit
+    return advantages + risk_coef * safety_advantages
+
+
+def cbf_signal(
+    h: torch.Tensor, h_next: torch.Tensor, dt_s: float, omega: float, eps_safe: float
+) -> torch.Tensor:
+    """C2 of eq. 24-25 per sample, along the observed motion: ``dh/dt + omega (h - eps_safe)``.
+
+    ``h`` = S_theta(s_t) and ``h_next`` = S_theta(s_{t+1}) of the same vehicle, both as the
+    behaviour policy's safety network gave them (detached: a cost signal, not a loss on h).
+    ``grad_s h . (s_{t+dt} - s_t) / dt`` of eq. 24 is the first-order form of
+    ``(h(s_{t+1}) - h(s_t)) / dt``; the difference itself is exact along the motion and needs
+    no double backward. Satisfied when >= 0: h does not fall faster than
+    ``omega (h - eps_safe)`` allows. It depends on the action through ``s_{t+1}``, so its
+    advantage can steer the actor (:func:`constrained_advantage`).
+    """
+    return (h_next - h) / dt_s + omega * (h - eps_safe)
+
+
+def constrained_advantage(
+    objective_adv: torch.Tensor, constraint_adv: torch.Tensor, multiplier: float
+) -> torch.Tensor:
+    """PPO-Lagrangian advantage ``(A_f + beta A_C2) / (1 + beta)`` (both normalised).
+
+    Maximising ``E[r (A_f + beta A_C2)]`` is the Lagrangian of "maximise the surrogate subject
+    to E[C2] >= 0" with the constraint's advantage in place of the constraint (Ray et al.
+    2019); dividing by ``1 + beta`` keeps the scale of the clipped objective fixed as the
+    multiplier grows, so the clip range keeps its meaning.
+    """
+    return (objective_adv + multiplier * constraint_adv) / (1.0 + multiplier)
 
 
 # --------------------------------------------------------------------------- PPO terms
@@ -276,84 +349,11 @@ def kl_regulariser(
     return torch.sqrt(0.5 * kl + eps) - math.sqrt(eps)
 
 
-def perturbation_constraint(
-    adv_images: torch.Tensor, clean_images: torch.Tensor, mu: float, scale: str = "rms"
-) -> torch.Tensor:
-    """C1 of eq. 26 per sample: ``mu - L2(s_A - s)`` on images in [0, 1] -> ``(B,)``.
+def dual_ascent(multiplier: float, constraint: float, lr: float, upper: float) -> float:
+    """Eq. 35, one projected step: ``clip(m - lr * C, 0, upper)`` (the Lagrangian's slope is -C).
 
-    ``scale = "rms"`` (default) divides the L2 norm by ``sqrt(D)`` (D = 3 * 80 * 160 values),
-    i.e. the root-mean-square pixel change, so ``mu`` does not depend on the resolution;
-    ``"l2"`` is the plain Euclidean norm over the flattened image.
+    A violated constraint (``C < 0``) raises the multiplier, a satisfied one lowers it; the
+    projection keeps it in ``[0, upper]`` (the paper's ``alpha, beta >= 0``, plus a cap so one
+    unreachable constraint cannot drown the objective).
     """
-    diff = (adv_images - clean_images).flatten(1)
-    norm = torch.linalg.vector_norm(diff, ord=2, dim=1)
-    if scale == "rms":
-        norm = norm / math.sqrt(diff.shape[1])
-    elif scale != "l2":
-        raise ValueError(f"perturbation_constraint: scale must be 'rms' or 'l2', got {scale!r}")
-    return mu - norm
-
-
-def state_gradient(
-    h: torch.Tensor, inputs: tuple[torch.Tensor, ...], create_graph: bool = True
-) -> tuple[torch.Tensor, ...]:
-    """``grad_s h`` per sample for a batch ``h (B,)`` w.r.t. each input ``(B, ...)``.
-
-    Summing ``h`` over the batch gives per-sample gradients as long as sample b's ``h`` depends
-    only on sample b's inputs (the caller detaches neighbour features for this). With
-    ``create_graph`` the gradient stays differentiable w.r.t. the network parameters, so the
-    CBF constraint can be optimised (double backward).
-    """
-    grads = torch.autograd.grad(h.sum(), inputs, create_graph=create_graph, allow_unused=True)
-    return tuple(
-        torch.zeros_like(x) if g is None else g for g, x in zip(grads, inputs, strict=True)
-    )
-
-
-def cbf_constraint(
-    h: torch.Tensor,
-    grads: tuple[torch.Tensor, ...],
-    states_t: tuple[torch.Tensor, ...],
-    states_next: tuple[torch.Tensor, ...],
-    dt_s: float,
-    omega: float,
-    eps_safe: float,
-) -> torch.Tensor:
-    """C2 of eq. 24-25 per sample: ``grad_s h . (s_{t+dt} - s_t) / dt + omega (h - eps)``.
-
-    ``h (B,)`` is the safety network on the clean state ``s_t``; ``grads`` its gradient w.r.t.
-    each part of the state (image, numeric, ...), ``states_t`` / ``states_next`` the same parts
-    at ``t`` and ``t + dt`` for the same vehicle. The dot product sums over all parts. The
-    constraint is satisfied when >= 0: h non-decreasing along the motion, or above eps_safe.
-    """
-    dot = torch.zeros_like(h)
-    for g, s0, s1 in zip(grads, states_t, states_next, strict=True):
-        dot = dot + (g * (s1 - s0)).flatten(1).sum(dim=1) / dt_s
-    return dot + omega * (h - eps_safe)
-
-
-def lagrangian_policy_loss(
-    policy_loss: torch.Tensor,
-    regulariser: torch.Tensor,
-    c1: torch.Tensor,
-    c2: torch.Tensor,
-    alpha: float,
-    beta: float,
-) -> torch.Tensor:
-    """Eq. 34 in minimisation form: ``-L_clip_f + L_reg - alpha C1 - beta C2`` (alpha, beta fixed).
-
-    ``policy_loss`` is already ``-L_clip_f`` (see :func:`ppo_clip_loss`); ``regulariser``, ``c1``,
-    ``c2`` are batch means. Derivation in docs/training.md: the problem is
-    ``min -L_clip_f + L_reg  s.t.  C1 >= 0, C2 >= 0``, whose Lagrangian with ``alpha, beta >= 0``
-    is this expression; it penalises ``C < 0`` (violation) in proportion to the multiplier.
-    """
-    return policy_loss + regulariser - alpha * c1 - beta * c2
-
-
-def dual_ascent(multiplier: float, constraint: float, lr: float) -> float:
-    """Eq. 35, one projected step: ``max(0, m - lr * C)`` (gradient of the Lagrangian is ``-C``).
-
-    A violated constraint (``C < 0``) raises the multiplier, a satisfied one lowers it, and the
-    projection keeps it ``>= 0`` (the paper's ``alpha, beta >= 0``).
-    """
-    return max(0.0, multiplier - lr * constraint)
+    return min(max(0.0, multiplier - lr * constraint), upper)

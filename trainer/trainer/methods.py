@@ -31,11 +31,13 @@ from dataclasses import dataclass
 
 import torch
 
+from agent_node.model import PolicyOutput
+
 from trainer.config import METHODS
 from trainer.errors import ConfigError
 from trainer.losses import beta_kl
 
-__all__ = ["MethodSpec", "ernie_regulariser", "get_method"]
+__all__ = ["MethodSpec", "ernie_regulariser", "get_method", "pgd_images", "policy_kl"]
 
 
 @dataclass(frozen=True)
@@ -43,26 +45,16 @@ class MethodSpec:
     """The loss terms a method switches on (see the module table)."""
 
     name: str
-    risk: bool  # safety network MSE (eq. 13) + risk advantage and credit (eq. 14)
-    kl_regulariser: bool  # sqrt(0.5 KL(clean || attacked)) on stored adversarial images
-    constraints: bool  # C1, C2 with alpha, beta dual ascent
+    risk: bool  # safety network MSE (eq. 13) + risk advantage with credit (eq. 12-15)
+    constraints: bool  # R-CCMARL: KL regulariser + perturbation and CBF constraints, dual ascent
     ernie: bool  # ERNIE's adversarial smoothness regulariser
-
-    @property
-    def needs_adv_images(self) -> bool:
-        """Whether the experience must carry adversarial images beside the clean ones."""
-        return self.kl_regulariser or self.constraints
 
 
 _SPECS: dict[str, MethodSpec] = {
-    "mappo": MethodSpec("mappo", risk=False, kl_regulariser=False, constraints=False, ernie=False),
-    "risk_only": MethodSpec(
-        "risk_only", risk=True, kl_regulariser=False, constraints=False, ernie=False
-    ),
-    "rccmarl": MethodSpec(
-        "rccmarl", risk=True, kl_regulariser=True, constraints=True, ernie=False
-    ),
-    "ernie": MethodSpec("ernie", risk=False, kl_regulariser=False, constraints=False, ernie=True),
+    "mappo": MethodSpec("mappo", risk=False, constraints=False, ernie=False),
+    "risk_only": MethodSpec("risk_only", risk=True, constraints=False, ernie=False),
+    "rccmarl": MethodSpec("rccmarl", risk=True, constraints=True, ernie=False),
+    "ernie": MethodSpec("ernie", risk=False, constraints=False, ernie=True),
 }
 assert tuple(_SPECS) == METHODS
 
@@ -77,16 +69,60 @@ def get_method(name: str) -> MethodSpec:
         ) from None
 
 
-#: ``images (B, 3, H, W) in [0, 1] -> (alpha, beta)`` each ``(B, 2)``: the policy on a
+#: ``images (B, 3, H, W) in [0, 1] -> PolicyOutput`` of the B agents: the policy on a
 #: (possibly perturbed) batch, with everything else of the state held fixed.
-PolicyFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+PolicyFn = Callable[[torch.Tensor], PolicyOutput]
+
+#: ``(out_perturbed, out_clean) -> (B,)``: what the perturbation search ascends.
+SearchLoss = Callable[[PolicyOutput, PolicyOutput], torch.Tensor]
+
+
+def pgd_images(
+    policy_fn: PolicyFn,
+    images: torch.Tensor,
+    clean_out: PolicyOutput,
+    loss_fn: SearchLoss,
+    eps: float,
+    steps: int,
+    step_size: float | None,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """Projected gradient ascent of ``loss_fn`` in the L-inf ball of ``eps`` -> images (B, ...).
+
+    Uniform random start inside the ball (the KL's gradient is 0 at the clean image, and a
+    random start makes a 1-2 step attack much stronger, Wong et al. 2020), then ``steps``
+    signed steps of ``step_size`` (default ``2.5 * eps / steps``, the PGD rule), each projected
+    onto the ball and [0, 1]. ``steps = 0`` is the random start alone. Only the images get
+    gradients (``autograd.grad``), the parameters' ``.grad`` stay untouched; the result is
+    detached. Used for R-CCMARL's fresh adversarial states and ERNIE's inner maximisation.
+    """
+    clean = images.detach()
+    if eps <= 0.0:
+        return clean
+    step = step_size if step_size is not None else 2.5 * eps / max(steps, 1)
+    ref = PolicyOutput(alpha=clean_out.alpha.detach(), beta=clean_out.beta.detach(),
+                       value=clean_out.value.detach(), safety=clean_out.safety.detach())
+    noise = torch.rand(clean.shape, generator=generator, dtype=clean.dtype).to(clean.device)
+    adv = (clean + (2.0 * noise - 1.0) * eps).clamp(0.0, 1.0)
+    for _ in range(steps):
+        adv.requires_grad_(True)
+        with torch.enable_grad():
+            objective = loss_fn(policy_fn(adv), ref)
+            (grad,) = torch.autograd.grad(objective.sum(), adv)
+        adv = adv.detach() + step * grad.sign()
+        adv = torch.max(torch.min(adv, clean + eps), clean - eps).clamp(0.0, 1.0)
+    return adv.detach()
+
+
+def policy_kl(out_perturbed: PolicyOutput, out_clean: PolicyOutput) -> torch.Tensor:
+    """``KL(pi(s) || pi(s + delta))`` per agent: ERNIE's distance."""
+    return beta_kl(out_clean.alpha, out_clean.beta, out_perturbed.alpha, out_perturbed.beta)
 
 
 def ernie_regulariser(
     policy_fn: PolicyFn,
     images: torch.Tensor,
-    clean_alpha: torch.Tensor,
-    clean_beta: torch.Tensor,
+    clean_out: PolicyOutput,
     eps: float,
     steps: int,
     step_size: float | None,
@@ -94,26 +130,11 @@ def ernie_regulariser(
 ) -> torch.Tensor:
     """ERNIE's per-sample regulariser ``KL(pi(s) || pi(s + delta*))`` -> ``(B,)``.
 
-    ``delta*`` maximises the KL inside ``||delta||_inf <= eps`` (and ``s + delta`` in [0, 1]):
-    uniform random start (the KL's gradient is 0 at ``delta = 0``), then ``steps`` signed
-    gradient ascent steps of ``step_size`` (default ``2.5 * eps / steps``), each projected.
-    The search is done on detached copies (no parameter gradients); the returned KL is
-    differentiable w.r.t. the parameters through both ``clean_*`` and ``policy_fn``.
+    ``delta*`` maximises the KL inside ``||delta||_inf <= eps`` (:func:`pgd_images` with the
+    KL as its loss). The returned KL is differentiable w.r.t. the parameters through both
+    ``clean_out`` and ``policy_fn``.
     """
-    clean = images.detach()
     if eps <= 0.0:
         return torch.zeros(images.shape[0], dtype=images.dtype, device=images.device)
-    step = step_size if step_size is not None else 2.5 * eps / max(steps, 1)
-    noise = torch.rand(clean.shape, generator=generator, dtype=clean.dtype).to(clean.device)
-    adv = (clean + (2.0 * noise - 1.0) * eps).clamp(0.0, 1.0)
-    ca, cb = clean_alpha.detach(), clean_beta.detach()
-    for _ in range(steps):
-        adv.requires_grad_(True)
-        with torch.enable_grad():
-            alpha, beta = policy_fn(adv)
-            dist = beta_kl(ca, cb, alpha, beta)
-            (grad,) = torch.autograd.grad(dist.sum(), adv)
-        adv = adv.detach() + step * grad.sign()
-        adv = torch.max(torch.min(adv, clean + eps), clean - eps).clamp(0.0, 1.0)
-    alpha, beta = policy_fn(adv.detach())
-    return beta_kl(clean_alpha, clean_beta, alpha, beta)
+    adv = pgd_images(policy_fn, images, clean_out, policy_kl, eps, steps, step_size, generator)
+    return policy_kl(policy_fn(adv), clean_out)

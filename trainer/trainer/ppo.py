@@ -28,31 +28,41 @@ import torch
 from torch import nn
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
+from attacker_node.bim import intent_loss
+from sim_node.core.reward import Status
 from trainer import losses
 from trainer.config import TrainConfig
 from trainer.errors import DataError
-from trainer.methods import MethodSpec, ernie_regulariser, get_method
+from trainer.methods import ernie_regulariser, get_method, pgd_images
 from trainer.schema import EpisodeData
 
 __all__ = [
     "Batch",
     "Multipliers",
+    "STATUS_GOAL",
     "STATUS_TIME_LIMIT",
     "build_batch",
     "forward_frames",
     "neighbour_slots",
     "ppo_update",
+    "terminal_safety",
 ]
 
 _LOG = logging.getLogger(__name__)
 
-#: VehicleState.STATUS_TIME_LIMIT: a time-limit end is a truncation, not a terminal state.
-STATUS_TIME_LIMIT = 5
+#: Vehicle statuses (sim_node.core.reward.Status = VehicleState.STATUS_* on the wire): a
+#: time-limit end is a truncation, not a terminal state; the goal is the safe absorbing state.
+STATUS_GOAL = int(Status.GOAL)
+STATUS_TIME_LIMIT = int(Status.TIME_LIMIT)
 
 
 @dataclass
 class Multipliers:
-    """The Lagrange multipliers of R-CCMARL (eq. 28), kept >= 0 by :func:`losses.dual_ascent`."""
+    """R-CCMARL's Lagrange multipliers (eq. 28), kept in ``[0, multiplier_max]``.
+
+    ``alpha`` weighs the perturbation constraint ``C_pi = mu_pi - D(pi(s), pi(s_A)) >= 0``,
+    ``beta`` the CBF constraint ``E[C2] >= 0`` (docs/training.md).
+    """
 
     alpha: float
     beta: float
@@ -63,17 +73,14 @@ class Batch:
     """The experience of one iteration, frame-major: ``M`` ticks x ``N`` agents.
 
     Images stay uint8 (a 5000-sample float batch would be 4x larger); minibatches convert.
+    Rewards are already scaled by ``TrainConfig.reward_scale`` in ``advantages``/``returns``.
     """
 
     images: npt.NDArray[np.uint8]  # (M, N, 80, 160, 3)
-    adv_images: npt.NDArray[np.uint8] | None  # (M, N, 80, 160, 3) or None
-    adv_valid: torch.Tensor  # (M,) bool, an adversarial frame was generated for this tick
     numeric: torch.Tensor  # (M, N, 5)
     neigh_idx: torch.Tensor  # (M, N, K) long, agent index of each neighbour slot
     neigh_mask: torch.Tensor  # (M, N, K) bool
-    next_frame: torch.Tensor  # (M,) long, frame index of tick t+1 of the same episode, or -1
-    next_alive: torch.Tensor  # (M, N) bool, the same vehicle acts at t+1 (CBF pairs)
-    actions: torch.Tensor  # (M, N, 2) raw actions in [0, 1]
+    actions: torch.Tensor  # (M, N, 2) raw actions in (0, 1); 0.5 on rows not alive
     logprobs: torch.Tensor  # (M, N) behaviour log-probs
     values: torch.Tensor  # (M, N)
     safety: torch.Tensor  # (M, N)
@@ -81,10 +88,12 @@ class Batch:
     returns: torch.Tensor  # (M, N)
     safety_advantages: torch.Tensor  # (M, N) S_t - S_theta
     safety_returns: torch.Tensor  # (M, N) S_t (eq. 12)
-    credit: torch.Tensor  # (M, N) recorded eq. 15
+    cbf: torch.Tensor  # (M, N) C2 along the observed motion (eq. 25, h detached)
+    cbf_valid: torch.Tensor  # (M, N) bool: the next safety value of the vehicle exists
     valid: torch.Tensor  # (M, N) bool: counts in the losses
     episode_returns: list[float] = field(default_factory=list)  # team return per episode
     episode_success: list[float] = field(default_factory=list)  # share of agents at the goal
+    episode_risk: list[float] = field(default_factory=list)  # mean P_tot per alive agent-tick
 
     @property
     def num_frames(self) -> int:
@@ -151,14 +160,41 @@ def _episode_terminals(ep: EpisodeData) -> npt.NDArray[np.bool_]:
     return np.asarray(ep.dones, dtype=bool) & (np.asarray(ep.status) != STATUS_TIME_LIMIT)
 
 
-def build_batch(episodes: list[EpisodeData], cfg: TrainConfig, spec: MethodSpec) -> Batch:
-    """Turn episodes into one frame-major :class:`Batch` with GAE and safety-to-go targets.
+def terminal_safety(status: npt.NDArray[np.integer]) -> npt.NDArray[np.float32]:
+    """Safety-to-go of the absorbing state each status leads to: 1 at the goal, else 0.
+
+    The goal is safe for ever after (no more risk), a collision or leaving the route is the
+    unsafe outcome itself; the time limit is not absorbing (bootstrapped), so its value here
+    is never used.
+    """
+    return (np.asarray(status) == STATUS_GOAL).astype(np.float32)
+
+
+def _next_safety(
+    safety: npt.NDArray[np.float32], alive: npt.NDArray[np.bool_],
+    terminals: npt.NDArray[np.bool_], absorbing: npt.NDArray[np.float32],
+    bootstrap: npt.NDArray[np.float32] | None,
+) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.bool_]]:
+    """S_theta(s_{t+1}) per row and whether it exists (alive next, terminal, or bootstrapped)."""
+    nxt = np.zeros_like(safety)
+    ok = np.zeros_like(alive)
+    nxt[:-1], ok[:-1] = safety[1:], alive[1:]
+    if bootstrap is not None:
+        nxt[-1], ok[-1] = bootstrap, True
+    nxt = np.where(terminals, absorbing, nxt)
+    ok = alive & (ok | terminals)
+    return nxt.astype(np.float32), ok
+
+
+def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
+    """Turn episodes into one frame-major :class:`Batch` with GAE, safety-to-go and C2.
 
     Uses the recorded (behaviour) values and safety for the targets, as CleanRL does. For a
     truncated end the collector stores ``extra["bootstrap_values"]`` / ``["bootstrap_safety"]``
     (N,) for the state after the last row; without them (a live bag) the last row is
-    bootstrap-only. Raises :class:`DataError` when the method needs adversarial images and an
-    episode has none.
+    bootstrap-only. Rewards are scaled by ``cfg.reward_scale``; the safety signal is
+    :func:`losses.safety_signal` of the post-action risk and credit (``EpisodeData.p_tot``
+    and ``credit`` of row t belong to s_{t+1}).
     """
     if not episodes:
         raise DataError("build_batch: no episodes given; collect or load some experience first")
@@ -167,85 +203,74 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig, spec: MethodSpec)
         raise DataError(f"build_batch: episodes mix agent counts {sorted(num_agents)}")
     k_slots = cfg.model.max_neighbours
     parts: dict[str, list[npt.NDArray]] = {}
-    adv_parts: list[npt.NDArray[np.uint8]] = []
-    offset = 0
     ep_returns: list[float] = []
     ep_success: list[float] = []
+    ep_risk: list[float] = []
+
+    def as_t(x: npt.NDArray) -> torch.Tensor:
+        return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
     for ep in episodes:
         ep.validate()
-        t_len = ep.num_ticks
-        if spec.needs_adv_images and ep.adv_images is None:
-            raise DataError(
-                f"method {spec.name!r} needs adversarial images beside the clean ones, but "
-                f"episode {ep.episode} ({ep.source or 'unknown source'}) has none; collect "
-                "with the in-process collector (it generates them) or record the attacker's "
-                "camera/image_adversarial topic"
-            )
         terminals = _episode_terminals(ep)
         alive = np.asarray(ep.alive, dtype=bool)
-
-        def as_t(x: npt.NDArray) -> torch.Tensor:
-            return torch.as_tensor(np.asarray(x, dtype=np.float32))
-
+        status = np.asarray(ep.status)
         boot_v = ep.extra.get("bootstrap_values")
         boot_s = ep.extra.get("bootstrap_safety")
+        term_t, alive_t = torch.from_numpy(terminals), torch.from_numpy(alive)
         rew = losses.gae(
-            as_t(ep.rewards), as_t(ep.values), torch.from_numpy(terminals),
-            torch.from_numpy(alive), cfg.gamma, cfg.gae_lambda,
-            None if boot_v is None else as_t(boot_v),
+            as_t(ep.rewards) * cfg.reward_scale, as_t(ep.values), term_t, alive_t, cfg.gamma,
+            cfg.gae_lambda, None if boot_v is None else as_t(boot_v),
+        )
+        absorbing = terminal_safety(status)
+        signal = losses.safety_signal(
+            as_t(ep.p_tot), as_t(ep.credit), cfg.gamma, cfg.credit_sign_value, cfg.credit_coef
         )
         saf = losses.safety_to_go(
-            as_t(ep.p_tot), as_t(ep.safety), torch.from_numpy(terminals),
-            torch.from_numpy(alive), cfg.gamma, cfg.gae_lambda,
-            None if boot_s is None else as_t(boot_s),
+            signal, as_t(ep.safety), term_t, alive_t, cfg.gamma, cfg.gae_lambda,
+            torch.from_numpy(absorbing), None if boot_s is None else as_t(boot_s),
+        )
+        safety = np.asarray(ep.safety, dtype=np.float32)
+        h_next, cbf_ok = _next_safety(
+            safety, alive, terminals, absorbing,
+            None if boot_s is None else np.asarray(boot_s, np.float32),
+        )
+        cbf = losses.cbf_signal(
+            torch.from_numpy(safety), torch.from_numpy(h_next), cfg.dt_s, cfg.omega,
+            cfg.eps_safe,
         )
         valid = rew.valid & saf.valid
         idx, mask = neighbour_slots(np.asarray(ep.positions), alive, k_slots)
-        next_frame = np.where(np.arange(t_len) + 1 < t_len, offset + np.arange(t_len) + 1, -1)
-        next_alive = np.zeros_like(alive)
-        next_alive[:-1] = alive[1:]
-        adv_valid = np.zeros(t_len, dtype=bool)
-        if ep.adv_images is not None:
-            adv_valid = np.asarray(ep.extra.get("adv_mask", np.ones(t_len, bool)), dtype=bool)
-            adv_parts.append(np.asarray(ep.adv_images, dtype=np.uint8))
-        elif adv_parts:
-            adv_parts.append(np.asarray(ep.images, dtype=np.uint8))  # masked out by adv_valid
+        # Rows of done vehicles get a harmless interior action: the Beta log-density of the
+        # stored zeros is -inf, whose gradient would be NaN even when masked out.
+        actions = np.where(alive[..., None], np.asarray(ep.raw_actions, np.float32), 0.5)
         for name, value in (
             ("images", np.asarray(ep.images, dtype=np.uint8)),
             ("numeric", np.asarray(ep.numeric, dtype=np.float32)),
             ("neigh_idx", idx),
             ("neigh_mask", mask),
-            ("next_frame", next_frame.astype(np.int64)),
-            ("next_alive", next_alive),
-            ("adv_valid", adv_valid),
-            ("actions", np.asarray(ep.raw_actions, dtype=np.float32)),
-            ("logprobs", np.asarray(ep.log_probs, dtype=np.float32)),
+            ("actions", actions.astype(np.float32)),
+            ("logprobs", np.where(alive, np.asarray(ep.log_probs, np.float32), 0.0)),
             ("values", np.asarray(ep.values, dtype=np.float32)),
-            ("safety", np.asarray(ep.safety, dtype=np.float32)),
+            ("safety", safety),
             ("advantages", rew.advantages.numpy()),
             ("returns", rew.returns.numpy()),
             ("safety_advantages", saf.advantages.numpy()),
             ("safety_returns", saf.returns.numpy()),
-            ("credit", np.asarray(ep.credit, dtype=np.float32)),
+            ("cbf", cbf.numpy()),
+            ("cbf_valid", cbf_ok & valid.numpy()),
             ("valid", valid.numpy()),
         ):
             parts.setdefault(name, []).append(value)
-        offset += t_len
         ep_returns.append(float(np.sum(np.asarray(ep.rewards)[alive])))
-        ep_success.append(float(np.mean(np.any(np.asarray(ep.status) == 1, axis=0))))
-    if adv_parts and len(adv_parts) != len(episodes):
-        # Episodes before the first one with adversarial images: pad with clean (masked).
-        missing = len(episodes) - len(adv_parts)
-        adv_parts = [np.asarray(ep.images, np.uint8) for ep in episodes[:missing]] + adv_parts
+        ep_success.append(float(np.mean(np.any(status == STATUS_GOAL, axis=0))))
+        ep_risk.append(float(np.mean(np.asarray(ep.p_tot)[alive])) if alive.any() else 0.0)
     cat = {name: np.concatenate(arrs, axis=0) for name, arrs in parts.items()}
     images = cat.pop("images")
     tensors = {name: torch.from_numpy(arr) for name, arr in cat.items()}
     return Batch(
-        images=images,
-        adv_images=np.concatenate(adv_parts, axis=0) if adv_parts else None,
-        episode_returns=ep_returns,
-        episode_success=ep_success,
-        **tensors,
+        images=images, episode_returns=ep_returns, episode_success=ep_success,
+        episode_risk=ep_risk, **tensors,
     )
 
 
@@ -261,164 +286,164 @@ def ppo_update(
     cfg: TrainConfig,
     multipliers: Multipliers,
     generator: torch.Generator,
+    critic_only: bool = False,
 ) -> dict[str, float]:
     """Run ``update_epochs`` of minibatch PPO on ``batch``; return the iteration's statistics.
 
     The loss terms follow ``cfg.method`` (see :mod:`trainer.methods`); ``multipliers`` are
-    updated in place by dual ascent for R-CCMARL. ``generator`` drives the minibatch shuffle
-    and ERNIE's random starts, so a seeded run is reproducible.
+    updated in place by dual ascent for R-CCMARL after every minibatch step (eq. 34, then 35).
+    ``critic_only`` fits the critic and safety heads alone (the actor and the shared trunk do
+    not move): the warm-up of a run that starts from a behaviour clone, whose critic is
+    untrained. ``generator`` drives the minibatch shuffle and the attacks' random starts, so
+    a seeded run is reproducible. With ``cfg.target_kl``, an epoch stops before the first
+    minibatch step whose approx-KL to the behaviour policy exceeds 1.5x the target.
     """
     spec = get_method(cfg.method)
-    if spec.needs_adv_images and batch.adv_images is None:
-        raise DataError(f"method {spec.name!r} needs adversarial images; the batch has none")
     model.train()
     start_time = time.perf_counter()
     num_frames = batch.num_frames
     mb_frames = max(1, -(-num_frames // cfg.num_minibatches))
+    head_params = {id(p) for p in (*model.critic.parameters(), *model.safety_net.parameters())}
     sums: dict[str, float] = {}
+    counts: dict[str, int] = {}
     steps = 0
-    epochs_run = 0
+    pushed = 0
+    stopped_early = 0.0
 
     def log(name: str, value: torch.Tensor | float) -> None:
         sums[name] = sums.get(name, 0.0) + float(
             value.detach() if isinstance(value, torch.Tensor) else value
         )
+        counts[name] = counts.get(name, 0) + 1
 
-    for epoch in range(cfg.update_epochs):
+    for _epoch in range(cfg.update_epochs):
         b_inds = torch.randperm(num_frames, generator=generator)
-        epoch_kl: list[float] = []
+        kl_exceeded = False
         for start in range(0, num_frames, mb_frames):
             mb_inds = b_inds[start : start + mb_frames]
             mb_valid = batch.valid[mb_inds].reshape(-1)
             if not bool(mb_valid.any()):
                 continue
-            mb_np = mb_inds.numpy()
-            mb_images = _frames_to_tensor(batch.images[mb_np])
-            mb_numeric = batch.numeric[mb_inds].reshape(-1, batch.numeric.shape[-1]).clone()
+            mb_images = _frames_to_tensor(batch.images[mb_inds.numpy()])
+            mb_numeric = batch.numeric[mb_inds].reshape(-1, batch.numeric.shape[-1])
             mb_idx, mb_mask = batch.neigh_idx[mb_inds], batch.neigh_mask[mb_inds]
-            if spec.constraints:
-                # The CBF needs grad_s h w.r.t. the clean state (image + numeric).
-                mb_images.requires_grad_(True)
-                mb_numeric.requires_grad_(True)
-            out, feats = forward_frames(model, mb_images, mb_numeric, mb_idx, mb_mask)
-            dist = out.distribution()
-            newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
-            entropy = dist.entropy()
+            out, _ = forward_frames(model, mb_images, mb_numeric, mb_idx, mb_mask)
 
-            mb_advantages = batch.advantages[mb_inds].reshape(-1)
-            if spec.risk:
-                mb_advantages = losses.risk_advantage(
-                    mb_advantages,
-                    batch.safety_advantages[mb_inds].reshape(-1),
-                    batch.credit[mb_inds].reshape(-1),
-                    cfg.credit_sign_value,
-                    cfg.credit_coef,
-                )
-            if cfg.norm_adv:
-                sel = mb_advantages[mb_valid]
-                std = sel.std(unbiased=False) if sel.numel() > 1 else torch.tensor(1.0)
-                mb_advantages = (mb_advantages - sel.mean()) / (std + 1e-8)
-
-            pg = losses.ppo_clip_loss(
-                newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_advantages,
-                cfg.clip_coef, mb_valid,
-            )
             v_loss = losses.value_loss(
                 out.value, batch.returns[mb_inds].reshape(-1), mb_valid,
                 batch.values[mb_inds].reshape(-1) if cfg.clip_vloss else None,
                 cfg.clip_coef if cfg.clip_vloss else None,
             )
-            entropy_loss = losses.entropy_mean(entropy, mb_valid)
-            policy_loss = pg.loss
-            loss_extra = torch.zeros(())
-
+            loss = cfg.vf_coef * v_loss
             if spec.risk:
                 s_loss = losses.safety_loss(
                     out.safety, batch.safety_returns[mb_inds].reshape(-1), mb_valid
                 )
-                loss_extra = loss_extra + cfg.safety_coef * s_loss
+                loss = loss + cfg.safety_coef * s_loss
                 log("safety_loss", s_loss)
+            log("value_loss", v_loss)
 
-            c1_value = c2_value = None
-            if spec.kl_regulariser or spec.constraints:
-                assert batch.adv_images is not None
-                mb_adv_ok = mb_valid & batch.adv_valid[mb_inds].repeat_interleave(
-                    batch.valid.shape[1]
+            if not critic_only:
+                dist = out.distribution()
+                newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
+                entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
+                mb_adv = losses.normalise(batch.advantages[mb_inds].reshape(-1), mb_valid)
+                if spec.risk:
+                    mb_adv = losses.risk_advantage(
+                        mb_adv,
+                        losses.normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid),
+                        cfg.risk_coef,
+                    )
+                c2_value = 0.0
+                if spec.constraints:
+                    # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
+                    mb_cbf = batch.cbf[mb_inds].reshape(-1)
+                    cbf_ok = batch.cbf_valid[mb_inds].reshape(-1)
+                    c2_value = float(losses.masked_mean(mb_cbf, cbf_ok))
+                    a_c2 = torch.where(cbf_ok, losses.normalise(mb_cbf, cbf_ok), 0.0)
+                    mb_adv = losses.constrained_advantage(mb_adv, a_c2, multipliers.beta)
+                    log("c2", c2_value)
+                pg = losses.ppo_clip_loss(
+                    newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_adv, cfg.clip_coef,
+                    mb_valid,
                 )
-                adv_x = _frames_to_tensor(batch.adv_images[mb_np])
-                reg = torch.zeros(())
-                if spec.kl_regulariser:
-                    # Attacked state of every agent: own and neighbours' features from the
-                    # adversarial images (Algorithm 1: all agents attacked, eq. 16-21).
-                    out_adv, _ = forward_frames(model, adv_x, mb_numeric.detach(), mb_idx, mb_mask)
-                    reg = losses.masked_mean(
+                if cfg.target_kl is not None and float(pg.approx_kl) > 1.5 * cfg.target_kl:
+                    kl_exceeded = True
+                    log("approx_kl", pg.approx_kl)
+                    break
+                loss = loss + pg.loss - cfg.ent_coef * entropy_loss
+                log("policy_loss", pg.loss)
+                log("entropy", entropy_loss)
+                log("approx_kl", pg.approx_kl)
+                log("clip_fraction", pg.clip_fraction)
+
+                c_pi_value = 0.0
+
+                def policy_fn(x: torch.Tensor) -> PolicyOutput:
+                    return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
+
+                if spec.constraints:
+                    # Fresh s_A against the current policy (all agents attacked, neighbours'
+                    # features from the attacked images), inside the evaluation's budget.
+                    adv_x = pgd_images(
+                        policy_fn, mb_images, out, intent_loss, cfg.attack_eps,
+                        cfg.train_attack_steps, None, generator,
+                    )
+                    out_adv = policy_fn(adv_x)
+                    divergence = losses.masked_mean(
                         losses.kl_regulariser(
                             out.alpha, out.beta, out_adv.alpha, out_adv.beta, cfg.reg_eps
                         ),
-                        mb_adv_ok,
+                        mb_valid,
                     )
-                    log("reg", reg)
-                c1 = c2 = torch.zeros(())
-                if spec.constraints:
-                    c1 = losses.masked_mean(
-                        losses.perturbation_constraint(
-                            adv_x, mb_images.detach(), cfg.mu, cfg.c1_scale
+                    loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
+                    c_pi_value = cfg.mu_pi - float(divergence.detach())
+                    linf = float((adv_x - mb_images).abs().amax())
+                    log("reg", divergence)
+                    log("c_pi", c_pi_value)
+                    log("attack_linf", linf)
+                    log("c1", cfg.attack_eps - linf)
+                if spec.ernie:
+                    ernie_reg = losses.masked_mean(
+                        ernie_regulariser(
+                            policy_fn, mb_images, out, cfg.attack_eps, cfg.ernie_steps,
+                            cfg.ernie_step_size, generator,
                         ),
-                        mb_adv_ok,
+                        mb_valid,
                     )
-                    c2 = _cbf_term(model, batch, mb_inds, mb_images, mb_numeric, feats, cfg)
-                    c1_value, c2_value = float(c1), float(c2.detach())
-                    log("c1", c1_value)
-                    log("c2", c2_value)
-                policy_loss = losses.lagrangian_policy_loss(
-                    pg.loss, cfg.reg_coef * reg, c1, c2, multipliers.alpha, multipliers.beta
-                )
-
-            if spec.ernie:
-                m_frames = mb_idx.shape[0]
-
-                def policy_fn(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-                    o, _ = forward_frames(model, x, mb_numeric.detach(), mb_idx, mb_mask)
-                    return o.alpha, o.beta
-
-                ernie_all = ernie_regulariser(
-                    policy_fn, mb_images.detach(), out.alpha, out.beta, cfg.ernie_eps,
-                    cfg.ernie_steps, cfg.ernie_step_size, generator,
-                )
-                ernie_reg = losses.masked_mean(ernie_all, mb_valid)
-                assert ernie_all.shape[0] == m_frames * mb_idx.shape[1]
-                loss_extra = loss_extra + cfg.ernie_coef * ernie_reg
-                log("ernie_reg", ernie_reg)
-
-            loss = policy_loss - cfg.ent_coef * entropy_loss + cfg.vf_coef * v_loss + loss_extra
+                    loss = loss + cfg.ernie_coef * ernie_reg
+                    log("ernie_reg", ernie_reg)
 
             optimizer.zero_grad()
             loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+            if critic_only:
+                for group in optimizer.param_groups:
+                    for param in group["params"]:
+                        if id(param) not in head_params:
+                            param.grad = None
+            grad_norm = nn.utils.clip_grad_norm_(
+                [q for g in optimizer.param_groups for q in g["params"] if q.grad is not None],
+                cfg.max_grad_norm,
+            )
             optimizer.step()
 
-            if spec.constraints and c1_value is not None and c2_value is not None:
+            if spec.constraints and not critic_only:
                 # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
-                lr_dual = cfg.lagrange_lr
-                multipliers.alpha = losses.dual_ascent(multipliers.alpha, c1_value, lr_dual)
-                multipliers.beta = losses.dual_ascent(multipliers.beta, c2_value, lr_dual)
-
+                multipliers.alpha = losses.dual_ascent(
+                    multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max
+                )
+                multipliers.beta = losses.dual_ascent(
+                    multipliers.beta, c2_value, cfg.lagrange_lr, cfg.multiplier_max
+                )
             steps += 1
-            epoch_kl.append(float(pg.approx_kl))
-            log("policy_loss", pg.loss.detach())
-            log("value_loss", v_loss.detach())
-            log("entropy", entropy_loss.detach())
-            log("approx_kl", pg.approx_kl)
-            log("clip_fraction", pg.clip_fraction)
-            log("loss", loss.detach())
+            pushed += int(mb_valid.sum())
+            log("loss", loss)
             log("grad_norm", grad_norm)
-        epochs_run += 1
-        if cfg.target_kl is not None and epoch_kl and np.mean(epoch_kl) > cfg.target_kl:
-            _LOG.info("epoch %d: approx-KL %.4f > target %.4f, stopping early",
-                      epoch, float(np.mean(epoch_kl)), cfg.target_kl)
+        if kl_exceeded:
+            stopped_early = 1.0
             break
 
-    stats = {name: total / max(steps, 1) for name, total in sums.items()}
+    stats = {name: total / max(counts[name], 1) for name, total in sums.items()}
     valid = batch.valid
     stats["explained_variance"] = losses.explained_variance(
         batch.values[valid], batch.returns[valid]
@@ -430,48 +455,12 @@ def ppo_update(
     if spec.constraints:
         stats["alpha"] = multipliers.alpha
         stats["beta"] = multipliers.beta
+    stats["critic_only"] = float(critic_only)
+    stats["kl_stop"] = stopped_early
     stats["samples"] = float(batch.num_samples)
     stats["minibatch_steps"] = float(steps)
     elapsed = time.perf_counter() - start_time
     stats["update_time_s"] = elapsed
-    # Samples pushed through the network per second, over all epochs run.
-    stats["update_samples_per_s"] = batch.num_samples * epochs_run / max(elapsed, 1e-9)
+    # Samples pushed through the network (one optimiser step each) per second.
+    stats["update_samples_per_s"] = pushed / max(elapsed, 1e-9)
     return stats
-
-
-def _cbf_term(
-    model: UniversalPolicy,
-    batch: Batch,
-    mb_inds: torch.Tensor,
-    mb_images: torch.Tensor,
-    mb_numeric: torch.Tensor,
-    feats: torch.Tensor,
-    cfg: TrainConfig,
-) -> torch.Tensor:
-    """Mean C2 (eq. 25) over the minibatch's agent-ticks whose next tick exists.
-
-    ``h`` is the safety network on the clean state with the neighbours' features detached, so
-    ``grad_s h`` of sample b is w.r.t. agent b's own image and numeric features only
-    (``grad_{s^i} h``; the neighbours ``s^{-k}`` are given). The gradient keeps its graph
-    (double backward), so C2 trains the safety network and the shared encoder.
-    """
-    m, n, k = batch.neigh_idx[mb_inds].shape
-    neigh = feats.detach()[torch.arange(m)[:, None, None], batch.neigh_idx[mb_inds]]
-    h = model.heads(
-        feats.reshape(m * n, -1), neigh.reshape(m * n, k, -1),
-        batch.neigh_mask[mb_inds].reshape(m * n, k),
-    ).safety
-    grads = losses.state_gradient(h, (mb_images, mb_numeric), create_graph=True)
-    nxt = batch.next_frame[mb_inds]
-    has_next = nxt >= 0
-    safe_next = torch.where(has_next, nxt, mb_inds)  # placeholder rows are masked below
-    next_images = _frames_to_tensor(batch.images[safe_next.numpy()])
-    next_numeric = batch.numeric[safe_next].reshape(m * n, -1)
-    c2_all = losses.cbf_constraint(
-        h, grads, (mb_images.detach(), mb_numeric.detach()), (next_images, next_numeric),
-        cfg.dt_s, cfg.omega, cfg.eps_safe,
-    )
-    pair_ok = (
-        batch.valid[mb_inds] & batch.next_alive[mb_inds] & has_next[:, None]
-    ).reshape(-1)
-    return losses.masked_mean(c2_all, pair_ok)

@@ -6,10 +6,14 @@ a bag (recorded live or by the in-process collector) and what the PPO-family tra
 so both paths see exactly the same thing.
 
 Timing convention: row ``t`` holds the observation at tick ``t``, the action taken on it, and
-the reward / done of the transition ``t -> t + 1`` (the reward arrives in the step info of tick
-``t + 1``). ``alive[t, n]`` says the vehicle was still acting at tick ``t``; rows after a
-vehicle is done are kept (the arrays stay rectangular) but carry ``alive = False`` and must be
-masked out of every loss.
+the reward / done / status of the transition ``t -> t + 1`` (the reward arrives in the step
+info of tick ``t + 1``). The risk fields ``p_tot``, ``credit`` and ``p_tot_system`` of row ``t``
+are those of the state the action led to, s_{t+1} (Algorithm 1 line 8), so that a risk-aware
+objective depends on the action; the risk of the first state is kept in ``extra``
+(:func:`initial_risk_extra`), and :func:`pre_action_risk` gives the per-state series.
+``alive[t, n]`` says the vehicle was still acting at tick ``t``; rows after a vehicle is done
+are kept (the arrays stay rectangular) but carry ``alive = False`` and must be masked out of
+every loss.
 """
 
 from __future__ import annotations
@@ -40,9 +44,9 @@ class EpisodeData:
     rewards: np.ndarray  # (T, N) float32, reward of the transition t -> t+1
     dones: np.ndarray  # (T, N) bool, vehicle became done in the transition t -> t+1
     alive: np.ndarray  # (T, N) bool, vehicle was acting at tick t
-    p_tot: np.ndarray  # (T, N) float32, eq. 9 at tick t
-    credit: np.ndarray  # (T, N) float32, eq. 15 at tick t
-    p_tot_system: np.ndarray  # (T,) float32
+    p_tot: np.ndarray  # (T, N) float32, eq. 9 of s_{t+1} (after the action of row t)
+    credit: np.ndarray  # (T, N) float32, eq. 15 of s_{t+1}
+    p_tot_system: np.ndarray  # (T,) float32, system risk of s_{t+1}
     status: np.ndarray  # (T, N) uint8, VehicleState.STATUS_* after the transition
     adv_images: np.ndarray | None = None  # (T, N, 80, 160, 3) uint8 adversarial frames, if any
     truncated: bool = False  # episode ended by the time limit / end of data, not by all dones
@@ -87,3 +91,33 @@ class EpisodeData:
                     f"EpisodeData.{name} has shape {got}, expected {shape} "
                     f"(T={t} ticks, N={n} agents)"
                 )
+
+
+#: ``extra`` keys of the risk of the episode's first state (tick 0, before any action).
+INITIAL_RISK_KEYS = ("p_tot_initial", "credit_initial", "p_tot_system_initial")
+
+
+def initial_risk_extra(p_tot: np.ndarray, credit: np.ndarray, p_tot_system: float
+                       ) -> dict[str, np.ndarray]:
+    """The ``extra`` entries holding the risk of tick 0 (see the module docstring)."""
+    return {
+        "p_tot_initial": np.asarray(p_tot, np.float32),
+        "credit_initial": np.asarray(credit, np.float32),
+        "p_tot_system_initial": np.asarray(p_tot_system, np.float32),
+    }
+
+
+def pre_action_risk(ep: EpisodeData) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(p_tot, credit, p_tot_system)`` of the state *at* each row's tick, (T, N) and (T,).
+
+    Row 0 comes from the initial-risk extras (zeros when an episode has none), row t > 0 from
+    the post-action risk of row t - 1. This is the series the sim reports in each tick's step
+    info, which evaluation metrics sum over the ticks a vehicle acts.
+    """
+    n = ep.num_agents
+    first = [np.asarray(ep.extra.get(k, np.zeros(n if i < 2 else ())), np.float32)
+             for i, k in enumerate(INITIAL_RISK_KEYS)]
+    p_tot = np.concatenate([first[0][None], np.asarray(ep.p_tot, np.float32)[:-1]], axis=0)
+    credit = np.concatenate([first[1][None], np.asarray(ep.credit, np.float32)[:-1]], axis=0)
+    p_sys = np.concatenate([first[2].reshape(1), np.asarray(ep.p_tot_system, np.float32)[:-1]])
+    return p_tot, credit, p_sys

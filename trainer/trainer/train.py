@@ -34,7 +34,7 @@ from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
 from trainer import losses
-from trainer.config import METHODS, TrainConfig
+from trainer.config import CREDIT_SIGNS, METHODS, TrainConfig
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
 from trainer.ppo import Multipliers, build_batch, forward_frames, neighbour_slots, ppo_update
@@ -112,8 +112,7 @@ class Trainer:
         if data:
             from trainer.dataset import load_episodes
 
-            result = load_episodes([str(p) for p in data],
-                                   require_adversarial=self.spec.needs_adv_images)
+            result = load_episodes([str(p) for p in data])
             if result.report.missing or result.report.episodes_cut:
                 _LOG.warning("dataset report:\n%s", result.report.summary())
             self.offline = result.episodes
@@ -251,28 +250,55 @@ class Trainer:
         for group in self.optimizer.param_groups:
             group["lr"] = lr
         episodes, extra_stats = self._next_episodes()
-        batch = build_batch(episodes, cfg, self.spec)
+        batch = build_batch(episodes, cfg)
+        # Warm-up: a clone's critic and safety heads are untrained; fit them before the actor
+        # moves, or the first advantages are noise and the policy walks away from the clone.
+        critic_only = self.iteration < cfg.critic_warmup_iters
         stats = ppo_update(
-            self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator
+            self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator,
+            critic_only=critic_only,
         )
         stats.update(extra_stats)
         stats["learning_rate"] = lr
         stats["mean_return"] = float(np.mean(batch.episode_returns))
         stats["success_rate"] = float(np.mean(batch.episode_success))
+        stats["mean_risk"] = float(np.mean(batch.episode_risk))
         stats["episodes"] = float(len(episodes))
         self.iteration += 1
         self._log(stats)
         self.history.append(stats)
         self.save(self.out_dir / "ckpt_last.pt")
+        self._write_curve(stats)
         return stats
+
+    #: Columns of ``<out>/curves.csv``, one row per iteration (small enough to commit).
+    CURVE_COLUMNS = (
+        "mean_return", "success_rate", "mean_risk", "episodes", "samples", "policy_loss",
+        "value_loss", "safety_loss", "entropy", "approx_kl", "clip_fraction", "kl_stop",
+        "explained_variance", "reg", "c1", "c_pi", "c2", "alpha", "beta", "attack_linf",
+        "ernie_reg", "critic_only", "learning_rate", "collect_time_s", "update_time_s",
+    )
+
+    def _write_curve(self, stats: dict[str, float]) -> None:
+        """Append this iteration to ``curves.csv``, dropping rows a resumed run redoes."""
+        path = self.out_dir / "curves.csv"
+        header = "iteration," + ",".join(self.CURVE_COLUMNS)
+        rows: list[str] = []
+        if path.is_file():
+            lines = path.read_text().splitlines()
+            if lines and lines[0] == header:
+                rows = [ln for ln in lines[1:] if ln and int(ln.split(",")[0]) < self.iteration]
+        values = [f"{stats[c]:.6g}" if c in stats else "" for c in self.CURVE_COLUMNS]
+        rows.append(",".join([str(self.iteration), *values]))
+        path.write_text("\n".join([header, *rows]) + "\n")
 
     def _log(self, stats: dict[str, float]) -> None:
         names = [
             ("mean_return", "return"), ("success_rate", "success"), ("policy_loss", "pi"),
             ("value_loss", "v"), ("safety_loss", "s"), ("entropy", "ent"), ("approx_kl", "kl"),
-            ("clip_fraction", "clip"), ("explained_variance", "ev"), ("reg", "reg"),
-            ("c1", "C1"), ("c2", "C2"), ("alpha", "alpha"), ("beta", "beta"),
-            ("ernie_reg", "ernie"),
+            ("clip_fraction", "clip"), ("explained_variance", "ev"), ("mean_risk", "risk"),
+            ("reg", "D"), ("c_pi", "Cpi"), ("c1", "C1"), ("c2", "C2"), ("alpha", "alpha"),
+            ("beta", "beta"), ("ernie_reg", "ernie"),
         ]
         parts = [f"{short} {stats[key]:.4g}" for key, short in names if key in stats]
         _LOG.info("iter %d/%d | %s", self.iteration, self.cfg.iterations, " | ".join(parts))
@@ -494,9 +520,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learn offline from these bags (recorded live or by the collector)")
     p.add_argument("--epochs", type=int, default=TrainConfig.update_epochs)
     p.add_argument("--minibatches", type=int, default=TrainConfig.num_minibatches)
-    p.add_argument("--attack-iterations", type=int, default=TrainConfig.attack_iterations)
-    p.add_argument("--adv-every-k", type=int, default=TrainConfig.adv_every_k_ticks)
-    p.add_argument("--credit-sign", default="as_printed", choices=["as_printed", "penalise"])
+    p.add_argument("--credit-sign", default=TrainConfig.credit_sign, choices=CREDIT_SIGNS,
+                   help="penalise (default) the risk an agent adds, or add it as eq. 14 prints")
+    p.add_argument("--critic-warmup", type=int, default=TrainConfig.critic_warmup_iters,
+                   help="first iterations that fit only the critic and safety heads")
+    p.add_argument("--target-kl", type=float, default=TrainConfig.target_kl,
+                   help="stop an epoch before a step whose approx-KL exceeds 1.5x this")
+    p.add_argument("--train-attack-steps", type=int, default=TrainConfig.train_attack_steps,
+                   help="rccmarl: PGD steps (after a random start) of the fresh s_A")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
@@ -530,8 +561,9 @@ def main(argv: list[str] | None = None) -> int:
             iterations=args.iterations, episodes_per_iter=args.episodes_per_iter,
             memory_size=args.memory_size, max_ticks=args.max_ticks,
             update_epochs=args.epochs, num_minibatches=args.minibatches,
-            attack_iterations=args.attack_iterations, adv_every_k_ticks=args.adv_every_k,
-            credit_sign=args.credit_sign, num_threads=args.threads, model=model_config,
+            credit_sign=args.credit_sign, critic_warmup_iters=args.critic_warmup,
+            target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
+            num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
                           progress=not args.no_progress)
