@@ -431,12 +431,16 @@ class UniversalPolicy(nn.Module):
         fused = self.neigh_fc2(nnf.relu(self.neigh_fc1(x)))
         return self.attention1(fused)
 
+    def enhanced_features(self, own: torch.Tensor, context: torch.Tensor) -> torch.Tensor:
+        """Attention module 2 on ``[own, context]``: the (B, 2F) input of the three heads."""
+        return self.attention2(torch.cat((own, context), dim=1))
+
     def heads_from_context(self, own: torch.Tensor, context: torch.Tensor) -> PolicyOutput:
         """Attention module 2 on ``[own, context]`` then the three heads."""
         cfg = self.config
         self._check("own", own, (None, cfg.feature_dim))
         self._check("context", context, (own.shape[0], cfg.feature_dim))
-        enhanced = self.attention2(torch.cat((own, context), dim=1))
+        enhanced = self.enhanced_features(own, context)
         actor = self.actor(enhanced)
         concentration = cfg.beta_min_concentration + nnf.softplus(actor)
         return PolicyOutput(

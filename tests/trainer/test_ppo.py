@@ -142,18 +142,17 @@ def test_multipliers_stay_in_their_box() -> None:
 
 
 def test_critic_warmup_moves_only_the_critic_and_safety_heads() -> None:
-    cfg = tiny_config("rccmarl")
+    cfg = tiny_config("rccmarl", critic_warmup_epochs=3)
     model = UniversalPolicy(TINY_MODEL)
-    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
     batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
     before = {n: p.detach().clone() for n, p in model.named_parameters()}
-    mult = ppo.Multipliers(0.01, 0.01)
-    stats = ppo.ppo_update(model, opt, batch, cfg, mult, torch.Generator().manual_seed(0),
-                           critic_only=True)
+    stats = ppo.fit_critic(model, batch, cfg, torch.Generator().manual_seed(0))
     moved = {n for n, p in model.named_parameters() if not torch.equal(before[n], p)}
     assert moved and all(n.startswith(("critic.", "safety_net.")) for n in moved), moved
-    assert {n for n in before if n.startswith("critic.")} <= moved
-    assert "policy_loss" not in stats and mult.alpha == 0.01 and mult.beta == 0.01
+    assert {n for n in before if n.startswith(("critic.", "safety_net."))} == moved
+    assert stats["critic_only"] == 1.0 and "policy_loss" not in stats
+    # The fit is real: the heads explain the (noisy) returns better than before.
+    assert stats["warmup_explained_variance"] > stats["explained_variance"]
 
 
 def test_target_kl_stops_the_epochs_early() -> None:

@@ -38,7 +38,7 @@ class TrainConfig:
 
     Our choices (each explained in docs/training.md): ``gae_lambda`` 0.95, ``update_epochs``
     4, ``num_minibatches`` 4, ``ent_coef`` 0.001, ``vf_coef`` 0.5, ``safety_coef`` 0.5,
-    ``max_grad_norm`` 0.5, ``target_kl`` 0.02, ``reward_scale`` 0.01, ``critic_warmup_iters``
+    ``max_grad_norm`` 0.5, ``target_kl`` 0.03, ``reward_scale`` 0.01, ``critic_warmup_iters``
     2, ``risk_coef`` 0.5, ``omega`` 1.0 (CBF class-K gain, 1/s), ``reg_coef`` 1.0, ``mu_pi``
     0.05, ``multiplier_max`` 10, the training attack (PGD, 2 steps, random start) and ERNIE's.
     """
@@ -67,9 +67,11 @@ class TrainConfig:
     safety_coef: float = 0.5  # weight of the eq. 13 MSE (risk_only, rccmarl)
     max_grad_norm: float = 0.5
     adam_eps: float = 1e-5
-    target_kl: float | None = 0.02  # stop the epoch's minibatches once approx-KL exceeds this
+    target_kl: float | None = 0.03  # stop the update before a step past 1.5x this approx-KL
     reward_scale: float = 0.01  # rewards x this for the critic (returns of +-100 -> +-1)
     critic_warmup_iters: int = 2  # first iterations fit the critic/safety heads only
+    critic_warmup_epochs: int = 20  # epochs of each warm-up iteration (heads only: cheap)
+    critic_warmup_lr: float = 1e-3  # Adam step of the warm-up (heads only)
     # -- risk (eq. 12-15) -------------------------------------------------------------------
     credit_sign: str = "penalise"  # "penalise": the risk agent i adds is a cost; "as_printed"
     credit_coef: float = 1.0
@@ -118,7 +120,7 @@ class TrainConfig:
         ):
             _positive_int(name, getattr(self, name))
         for name in ("attack_iterations", "ernie_steps", "train_attack_steps",
-                     "critic_warmup_iters"):
+                     "critic_warmup_iters", "critic_warmup_epochs"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"TrainConfig.{name} must be an int >= 0, got {value!r}")
@@ -131,7 +133,7 @@ class TrainConfig:
             if not (_finite(value) and 0.0 <= value <= 1.0):
                 raise ConfigError(f"TrainConfig.{name} must be in [0, 1], got {value!r}")
         for name in ("lr_start", "lr_end", "clip_coef", "max_grad_norm", "adam_eps", "dt_s",
-                     "reward_scale"):
+                     "reward_scale", "critic_warmup_lr"):
             value = getattr(self, name)
             if not (_finite(value) and value > 0.0):
                 raise ConfigError(f"TrainConfig.{name} must be > 0, got {value!r}")

@@ -42,6 +42,7 @@ __all__ = [
     "STATUS_GOAL",
     "STATUS_TIME_LIMIT",
     "build_batch",
+    "fit_critic",
     "forward_frames",
     "neighbour_slots",
     "ppo_update",
@@ -286,15 +287,12 @@ def ppo_update(
     cfg: TrainConfig,
     multipliers: Multipliers,
     generator: torch.Generator,
-    critic_only: bool = False,
 ) -> dict[str, float]:
     """Run ``update_epochs`` of minibatch PPO on ``batch``; return the iteration's statistics.
 
     The loss terms follow ``cfg.method`` (see :mod:`trainer.methods`); ``multipliers`` are
     updated in place by dual ascent for R-CCMARL after every minibatch step (eq. 34, then 35).
-    ``critic_only`` fits the critic and safety heads alone (the actor and the shared trunk do
-    not move): the warm-up of a run that starts from a behaviour clone, whose critic is
-    untrained. ``generator`` drives the minibatch shuffle and the attacks' random starts, so
+    ``generator`` drives the minibatch shuffle and the attacks' random starts, so
     a seeded run is reproducible. With ``cfg.target_kl``, an epoch stops before the first
     minibatch step whose approx-KL to the behaviour policy exceeds 1.5x the target.
     """
@@ -303,7 +301,6 @@ def ppo_update(
     start_time = time.perf_counter()
     num_frames = batch.num_frames
     mb_frames = max(1, -(-num_frames // cfg.num_minibatches))
-    head_params = {id(p) for p in (*model.critic.parameters(), *model.safety_net.parameters())}
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
     steps = 0
@@ -343,91 +340,85 @@ def ppo_update(
                 log("safety_loss", s_loss)
             log("value_loss", v_loss)
 
-            if not critic_only:
-                dist = out.distribution()
-                newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
-                entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
-                mb_adv = losses.normalise(batch.advantages[mb_inds].reshape(-1), mb_valid)
-                if spec.risk:
-                    mb_adv = losses.risk_advantage(
-                        mb_adv,
-                        losses.normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid),
-                        cfg.risk_coef,
-                    )
-                c2_value = 0.0
-                if spec.constraints:
-                    # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
-                    mb_cbf = batch.cbf[mb_inds].reshape(-1)
-                    cbf_ok = batch.cbf_valid[mb_inds].reshape(-1)
-                    c2_value = float(losses.masked_mean(mb_cbf, cbf_ok))
-                    a_c2 = torch.where(cbf_ok, losses.normalise(mb_cbf, cbf_ok), 0.0)
-                    mb_adv = losses.constrained_advantage(mb_adv, a_c2, multipliers.beta)
-                    log("c2", c2_value)
-                pg = losses.ppo_clip_loss(
-                    newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_adv, cfg.clip_coef,
+            dist = out.distribution()
+            newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
+            entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
+            mb_adv = losses.normalise(batch.advantages[mb_inds].reshape(-1), mb_valid)
+            if spec.risk:
+                mb_adv = losses.risk_advantage(
+                    mb_adv,
+                    losses.normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid),
+                    cfg.risk_coef,
+                )
+            c2_value = 0.0
+            if spec.constraints:
+                # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
+                mb_cbf = batch.cbf[mb_inds].reshape(-1)
+                cbf_ok = batch.cbf_valid[mb_inds].reshape(-1)
+                c2_value = float(losses.masked_mean(mb_cbf, cbf_ok))
+                a_c2 = torch.where(cbf_ok, losses.normalise(mb_cbf, cbf_ok), 0.0)
+                mb_adv = losses.constrained_advantage(mb_adv, a_c2, multipliers.beta)
+                log("c2", c2_value)
+            pg = losses.ppo_clip_loss(
+                newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_adv, cfg.clip_coef,
+                mb_valid,
+            )
+            if cfg.target_kl is not None and float(pg.approx_kl) > 1.5 * cfg.target_kl:
+                kl_exceeded = True
+                log("approx_kl", pg.approx_kl)
+                break
+            loss = loss + pg.loss - cfg.ent_coef * entropy_loss
+            log("policy_loss", pg.loss)
+            log("entropy", entropy_loss)
+            log("approx_kl", pg.approx_kl)
+            log("clip_fraction", pg.clip_fraction)
+
+            c_pi_value = 0.0
+
+            def policy_fn(x: torch.Tensor) -> PolicyOutput:
+                return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
+
+            if spec.constraints:
+                # Fresh s_A against the current policy (all agents attacked, neighbours'
+                # features from the attacked images), inside the evaluation's budget.
+                adv_x = pgd_images(
+                    policy_fn, mb_images, out, intent_loss, cfg.attack_eps,
+                    cfg.train_attack_steps, None, generator,
+                )
+                out_adv = policy_fn(adv_x)
+                # The clean policy is the target (detached): the term pulls the attacked
+                # policy toward it, not the clean one toward the attacked (docs/training.md).
+                divergence = losses.masked_mean(
+                    losses.kl_regulariser(
+                        out.alpha.detach(), out.beta.detach(), out_adv.alpha, out_adv.beta,
+                        cfg.reg_eps,
+                    ),
                     mb_valid,
                 )
-                if cfg.target_kl is not None and float(pg.approx_kl) > 1.5 * cfg.target_kl:
-                    kl_exceeded = True
-                    log("approx_kl", pg.approx_kl)
-                    break
-                loss = loss + pg.loss - cfg.ent_coef * entropy_loss
-                log("policy_loss", pg.loss)
-                log("entropy", entropy_loss)
-                log("approx_kl", pg.approx_kl)
-                log("clip_fraction", pg.clip_fraction)
-
-                c_pi_value = 0.0
-
-                def policy_fn(x: torch.Tensor) -> PolicyOutput:
-                    return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
-
-                if spec.constraints:
-                    # Fresh s_A against the current policy (all agents attacked, neighbours'
-                    # features from the attacked images), inside the evaluation's budget.
-                    adv_x = pgd_images(
-                        policy_fn, mb_images, out, intent_loss, cfg.attack_eps,
-                        cfg.train_attack_steps, None, generator,
-                    )
-                    out_adv = policy_fn(adv_x)
-                    divergence = losses.masked_mean(
-                        losses.kl_regulariser(
-                            out.alpha, out.beta, out_adv.alpha, out_adv.beta, cfg.reg_eps
-                        ),
-                        mb_valid,
-                    )
-                    loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
-                    c_pi_value = cfg.mu_pi - float(divergence.detach())
-                    linf = float((adv_x - mb_images).abs().amax())
-                    log("reg", divergence)
-                    log("c_pi", c_pi_value)
-                    log("attack_linf", linf)
-                    log("c1", cfg.attack_eps - linf)
-                if spec.ernie:
-                    ernie_reg = losses.masked_mean(
-                        ernie_regulariser(
-                            policy_fn, mb_images, out, cfg.attack_eps, cfg.ernie_steps,
-                            cfg.ernie_step_size, generator,
-                        ),
-                        mb_valid,
-                    )
-                    loss = loss + cfg.ernie_coef * ernie_reg
-                    log("ernie_reg", ernie_reg)
+                loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
+                c_pi_value = cfg.mu_pi - float(divergence.detach())
+                linf = float((adv_x - mb_images).abs().amax())
+                log("reg", divergence)
+                log("c_pi", c_pi_value)
+                log("attack_linf", linf)
+                log("c1", cfg.attack_eps - linf)
+            if spec.ernie:
+                ernie_reg = losses.masked_mean(
+                    ernie_regulariser(
+                        policy_fn, mb_images, out, cfg.attack_eps, cfg.ernie_steps,
+                        cfg.ernie_step_size, generator,
+                    ),
+                    mb_valid,
+                )
+                loss = loss + cfg.ernie_coef * ernie_reg
+                log("ernie_reg", ernie_reg)
 
             optimizer.zero_grad()
             loss.backward()
-            if critic_only:
-                for group in optimizer.param_groups:
-                    for param in group["params"]:
-                        if id(param) not in head_params:
-                            param.grad = None
-            grad_norm = nn.utils.clip_grad_norm_(
-                [q for g in optimizer.param_groups for q in g["params"] if q.grad is not None],
-                cfg.max_grad_norm,
-            )
+            grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
 
-            if spec.constraints and not critic_only:
+            if spec.constraints:
                 # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
                 multipliers.alpha = losses.dual_ascent(
                     multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max
@@ -455,7 +446,7 @@ def ppo_update(
     if spec.constraints:
         stats["alpha"] = multipliers.alpha
         stats["beta"] = multipliers.beta
-    stats["critic_only"] = float(critic_only)
+    stats["critic_only"] = 0.0
     stats["kl_stop"] = stopped_early
     stats["samples"] = float(batch.num_samples)
     stats["minibatch_steps"] = float(steps)
@@ -463,4 +454,75 @@ def ppo_update(
     stats["update_time_s"] = elapsed
     # Samples pushed through the network (one optimiser step each) per second.
     stats["update_samples_per_s"] = pushed / max(elapsed, 1e-9)
+    return stats
+
+
+def fit_critic(
+    model: UniversalPolicy, batch: Batch, cfg: TrainConfig, generator: torch.Generator
+) -> dict[str, float]:
+    """Fit the critic (and safety) heads alone on ``batch``: the warm-up of a fine-tuning run.
+
+    A behaviour clone's actor drives well but its critic and safety heads are untrained; if
+    the actor moved on their advantages at once it would walk away from the clone. Here the
+    trunk (encoder, neighbour layers, both attention modules) runs once over the batch without
+    gradients, and the two heads are fitted on those fixed features for
+    ``cfg.critic_warmup_epochs`` epochs with their own Adam at ``cfg.critic_warmup_lr``: the
+    actor's output cannot change, and it costs one forward pass plus small MLP steps.
+    """
+    spec = get_method(cfg.method)
+    start_time = time.perf_counter()
+    was_training = model.training
+    model.eval()
+    feats: list[torch.Tensor] = []
+    with torch.no_grad():
+        m_chunk = 64
+        for start in range(0, batch.num_frames, m_chunk):
+            sl = slice(start, start + m_chunk)
+            m = batch.neigh_idx[sl].shape[0]
+            own = model.encode(_frames_to_tensor(batch.images[sl]),
+                               batch.numeric[sl].reshape(-1, batch.numeric.shape[-1]))
+            f = own.view(m, -1, own.shape[-1])
+            k = batch.neigh_idx.shape[-1]
+            neigh = f[torch.arange(m)[:, None, None], batch.neigh_idx[sl]]
+            ctx = model.neighbour_context(neigh.reshape(-1, k, own.shape[-1]),
+                                          batch.neigh_mask[sl].reshape(-1, k))
+            feats.append(model.enhanced_features(own, ctx))
+    model.train(was_training)
+    enhanced = torch.cat(feats)
+    valid = batch.valid.reshape(-1)
+    rows = torch.nonzero(valid).squeeze(1)
+    returns = batch.returns.reshape(-1)
+    safety_returns = batch.safety_returns.reshape(-1)
+    heads: list[nn.Module] = [model.critic] + ([model.safety_net] if spec.risk else [])
+    params = [p for h in heads for p in h.parameters()]
+    optimizer = torch.optim.Adam(params, lr=cfg.critic_warmup_lr, eps=cfg.adam_eps)
+    mb_size = max(1, -(-rows.numel() // cfg.num_minibatches))
+    v_loss = s_loss = torch.zeros(())
+    for _ in range(cfg.critic_warmup_epochs):
+        order = rows[torch.randperm(rows.numel(), generator=generator)]
+        for start in range(0, order.numel(), mb_size):
+            mb = order[start : start + mb_size]
+            x = enhanced[mb]
+            v_loss = losses.value_loss(model.critic(x).squeeze(-1), returns[mb])
+            loss = cfg.vf_coef * v_loss
+            if spec.risk:
+                s_loss = losses.safety_loss(model.safety_net(x).squeeze(-1), safety_returns[mb])
+                loss = loss + cfg.safety_coef * s_loss
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            optimizer.step()
+    with torch.no_grad():
+        v_pred = model.critic(enhanced[rows]).squeeze(-1)
+    stats = {
+        "value_loss": float(v_loss.detach()),
+        "explained_variance": losses.explained_variance(batch.values[batch.valid],
+                                                        batch.returns[batch.valid]),
+        "warmup_explained_variance": losses.explained_variance(v_pred, returns[rows]),
+        "critic_only": 1.0,
+        "samples": float(batch.num_samples),
+        "update_time_s": time.perf_counter() - start_time,
+    }
+    if spec.risk:
+        stats["safety_loss"] = float(s_loss.detach())
     return stats

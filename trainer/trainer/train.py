@@ -37,7 +37,14 @@ from trainer import losses
 from trainer.config import CREDIT_SIGNS, METHODS, TrainConfig
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
-from trainer.ppo import Multipliers, build_batch, forward_frames, neighbour_slots, ppo_update
+from trainer.ppo import (
+    Multipliers,
+    build_batch,
+    fit_critic,
+    forward_frames,
+    neighbour_slots,
+    ppo_update,
+)
 from trainer.schema import EpisodeData
 
 __all__ = ["Trainer", "behaviour_clone", "main"]
@@ -253,11 +260,12 @@ class Trainer:
         batch = build_batch(episodes, cfg)
         # Warm-up: a clone's critic and safety heads are untrained; fit them before the actor
         # moves, or the first advantages are noise and the policy walks away from the clone.
-        critic_only = self.iteration < cfg.critic_warmup_iters
-        stats = ppo_update(
-            self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator,
-            critic_only=critic_only,
-        )
+        if self.iteration < cfg.critic_warmup_iters:
+            stats = fit_critic(self.model, batch, cfg, self.learn_generator)
+        else:
+            stats = ppo_update(
+                self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator
+            )
         stats.update(extra_stats)
         stats["learning_rate"] = lr
         stats["mean_return"] = float(np.mean(batch.episode_returns))
@@ -275,8 +283,9 @@ class Trainer:
     CURVE_COLUMNS = (
         "mean_return", "success_rate", "mean_risk", "episodes", "samples", "policy_loss",
         "value_loss", "safety_loss", "entropy", "approx_kl", "clip_fraction", "kl_stop",
-        "explained_variance", "reg", "c1", "c_pi", "c2", "alpha", "beta", "attack_linf",
-        "ernie_reg", "critic_only", "learning_rate", "collect_time_s", "update_time_s",
+        "explained_variance", "warmup_explained_variance", "reg", "c1", "c_pi", "c2",
+        "alpha", "beta", "attack_linf", "ernie_reg", "critic_only", "learning_rate",
+        "collect_time_s", "update_time_s",
     )
 
     def _write_curve(self, stats: dict[str, float]) -> None:
