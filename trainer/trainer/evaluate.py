@@ -1,7 +1,7 @@
 """Evaluation of policies under no attack and BIM attacks (paper 4.2: Tables 2-5, Fig. 6-9).
 
 ``python -m trainer.evaluate --checkpoints a.pt b.pt --labels MAPPO R-CCMARL --scenario S1
---episodes 50 --eps 0.1 --iterations 20 --variant paper --out results/s1``
+--episodes 50 --eps 0.1 --iterations 20 --variant projected --out results/s1``
 
 For every checkpoint (method) and every condition (``none``, ``agent1``, ``agent2``,
 ``agent3``, ``all``) it runs the same episodes (episode ``i`` uses env seed ``seed + i``) of the

@@ -1,7 +1,7 @@
 """Evaluation through the live ROS system, with bags recorded (paper 4.2, live path).
 
 ``python -m trainer.live_eval --checkpoint a.pt --label A --conditions none,agent2,all
---episodes 3 --scenario S1 --seed 0 --eps 0.1 --iterations 20 --variant paper --out results/x``
+--episodes 3 --scenario S1 --seed 0 --eps 0.1 --iterations 20 --variant projected --out results/x``
 
 For every checkpoint (method) and every condition it starts, with ``ros2 run`` and on a
 ``ROS_DOMAIN_ID`` of its own (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), the recorder

@@ -3,16 +3,16 @@
 One switch, ``TrainConfig.method``, selects the terms; network, hyper-parameters and seeds are
 shared, so the methods differ only here:
 
-=============  ====  ============  =========  ===================  =============
-method         PPO   safety MSE +  KL reg.    C1, C2 + dual ascent  ERNIE reg.
-                     risk adv. +   (eq. 21)   (eq. 24-35)
-                     credit
-=============  ====  ============  =========  ===================  =============
-``mappo``      yes   -             -          -                     -
-``risk_only``  yes   yes           -          -                     -
-``rccmarl``    yes   yes           yes        yes                   -
-``ernie``      yes   -             -          -                     yes
-=============  ====  ============  =========  ===================  =============
+=============  ====  ==================  ===========================  =============
+method         PPO   safety MSE + risk   fresh PGD s_A, KL reg.        ERNIE reg.
+                     adv. with credit    (eq. 21), C_pi, C2 (eq. 25)
+                     (eq. 12-15)         + dual ascent (eq. 34-35)
+=============  ====  ==================  ===========================  =============
+``mappo``      yes   -                   -                             -
+``risk_only``  yes   yes                 -                             -
+``rccmarl``    yes   yes                 yes                           -
+``ernie``      yes   -                   -                             yes
+=============  ====  ==================  ===========================  =============
 
 ERNIE (Bukharin et al., "Robust Multi-Agent Reinforcement Learning via Adversarial
 Regularization", NeurIPS 2023) regularises the policy's smoothness: for every state it looks,
