@@ -1,19 +1,33 @@
-"""Lockstep loop benchmark: sim + 3 agent nodes through DDS, as a user starts them.
+"""Lockstep loop benchmark: sim + 3 agent nodes through DDS, as a user starts them, and the
+live attack experiment: the same with the attacker node on all three cameras.
 
     source ros_ws/env.sh && python benchmarks/bench_lockstep.py [--ticks 300] [--scenario S1]
+        [--cases plain,attack,attack-pinned,realtime,realtime-pinned]
 
-Starts ``ros2 run sim_node sim`` and three ``ros2 run agent_node agent`` processes on a domain
-of its own (loopback only), and a probe node that receives every camera frame and every
-control. Prints, per vehicle and overall, the latency from a camera frame's arrival to the
-arrival of the control answering it (p50/p99), the lockstep ticks per second, and the count of
-frames without a control (dropped messages). The target of the agent issue: >= 30 ticks/s with
-no drops on 2 cores.
+Each case starts ``ros2 run sim_node sim`` and three ``ros2 run agent_node agent`` processes on
+a domain of its own (loopback only), and a probe node that receives every clean camera frame
+and every control:
+
+- ``plain``: sim + 3 agents in lockstep. Target of the agent issue: >= 30 ticks/s, no drops.
+- ``attack``: + ``ros2 run attacker_node attacker`` with ``targets:=[1,2,3]`` (projected
+  BIM-20, eps 0.1), the agents remapped to ``camera/image_attacked``; lockstep. Target:
+  >= 10 ticks/s (the paper's 10 Hz).
+- ``realtime``: the same at ``mode:=realtime rate_hz:=10``; target: no frame past the
+  attacker's deadline (``deadline_s``, 0.08 s).
+- ``*-pinned``: the attacker pinned to the last core and sim + agents to the others
+  (``taskset``), so the attack's BLAS threads do not fight the agents' for a core.
+
+Prints per case the latency from a clean frame's arrival to the control answering it
+(p50/p99), the ticks per second (from the sim's log), the live ticks without a control
+(drops), the sim's control timeouts, and for attack cases the attacker's counters (frames
+attacked, past the deadline).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import re
 import signal
 import subprocess
 import tempfile
@@ -23,15 +37,11 @@ import time
 import numpy as np
 
 
-def main() -> int:
-    """Run the benchmark and print its figures."""
-    parser = argparse.ArgumentParser(description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--ticks", type=int, default=300)
-    parser.add_argument("--scenario", default="S1")
-    args = parser.parse_args()
-
-    domain = 100 - os.getpid() % 20
+def run_case(args: argparse.Namespace, case: str, domain: int) -> dict[str, object]:
+    """Run one case (see the module docstring) on ``domain``; return its figures."""
+    attack = case != "plain"
+    realtime = case.startswith("realtime")
+    pinned = case.endswith("-pinned")
     env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     os.environ.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
 
@@ -69,25 +79,36 @@ def main() -> int:
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
 
-    logdir = tempfile.mkdtemp(prefix="bench_lockstep_")
+    logdir = tempfile.mkdtemp(prefix=f"bench_lockstep_{case}_")
     procs = []
+    cores = os.cpu_count() or 1
+    last = str(cores - 1)
+    rest = f"0-{cores - 2}" if cores > 2 else "0"
 
-    def start(name: str, cmd: list[str]) -> subprocess.Popen[bytes]:
+    def start(name: str, cmd: list[str], cpus: str | None = None) -> subprocess.Popen[bytes]:
+        if pinned and cpus is not None and cores > 1:
+            cmd = ["taskset", "-c", cpus, *cmd]
         log = open(os.path.join(logdir, name + ".log"), "wb")  # noqa: SIM115
         p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
                              start_new_session=True)
         procs.append(p)
         return p
 
-    sim = start("sim", ["ros2", "run", "sim_node", "sim", "--ros-args", "-p",
-                        f"scenario:={args.scenario}", "-p", f"max_ticks:={args.ticks}",
-                        "-p", "settle_s:=1.0"])
+    sim_args = ["-p", f"scenario:={args.scenario}", "-p", f"max_ticks:={args.ticks}",
+                "-p", "settle_s:=1.0"]
+    if realtime:
+        sim_args += ["-p", "mode:=realtime", "-p", "rate_hz:=10.0"]
+    sim = start("sim", ["ros2", "run", "sim_node", "sim", "--ros-args", *sim_args], rest)
     time.sleep(1.0)
+    if attack:
+        start("attacker", ["ros2", "run", "attacker_node", "attacker", "--ros-args", "-p",
+                           "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20"], last)
+    remap = ["-r", "camera/image_raw:=camera/image_attacked"] if attack else []
     for k in (1, 2, 3):
         start(f"agent{k}", ["ros2", "run", "agent_node", "agent", "--ros-args", "-r",
-                            f"__ns:=/vehicle_{k}", "-p", f"vehicle_id:={k}"])
+                            f"__ns:=/vehicle_{k}", "-p", f"vehicle_id:={k}", *remap], rest)
     try:
-        sim.wait(timeout=600)
+        sim.wait(timeout=900)
         time.sleep(0.5)
     finally:
         for p in procs:
@@ -101,28 +122,48 @@ def main() -> int:
         rclpy.shutdown()
 
     sim_log = open(os.path.join(logdir, "sim.log")).read()
-    rate_line = [ln for ln in sim_log.splitlines() if "ticks/s wall time" in ln]
+    rate = re.search(r"ran (\d+) ticks at ([0-9.]+) ticks/s", sim_log)
+    out: dict[str, object] = {"case": case, "logdir": logdir,
+                              "ticks_per_s": float(rate.group(2)) if rate else float("nan")}
     with lock:
-        lat = {k: [controls[key] - t for key, t in frames.items()
-                   if key[0] == k and key in controls] for k in (1, 2, 3)}
-        answered = {k: sum(1 for key in controls if key[0] == k) for k in (1, 2, 3)}
-        framed = {k: sum(1 for key in frames if key[0] == k) for k in (1, 2, 3)}
-    print(f"lockstep {args.scenario}, {args.ticks} ticks, sim + 3 agents on "
-          f"{os.cpu_count()} cores (logs: {logdir})")
-    allv = []
-    for k in (1, 2, 3):
-        ms = np.asarray(lat[k]) * 1e3
-        allv.extend(ms.tolist())
-        print(f"  vehicle {k}: frames {framed[k]}, controls {answered[k]}, frame->control "
-              f"p50 {np.percentile(ms, 50):.2f} ms  p99 {np.percentile(ms, 99):.2f} ms")
-    all_ms = np.asarray(allv)
-    print(f"  all: p50 {np.percentile(all_ms, 50):.2f} ms  p99 {np.percentile(all_ms, 99):.2f} ms")
-    # a done vehicle needs no control; a live tick without one is a dropped message
-    dropped = sum(1 for key in live if key not in controls)
-    print(f"  live ticks {len(live)}, live ticks without a control (drops): {dropped}")
-    print("  " + (rate_line[0].split("]: ")[-1] if rate_line else "no rate line in sim log"))
-    timeouts = [ln for ln in sim_log.splitlines() if "no control from" in ln]
-    print(f"  sim control timeouts: {len(timeouts)}")
+        lat = [controls[key] - t for key, t in frames.items() if key in controls]
+        out["dropped"] = sum(1 for key in live if key not in controls)
+        out["live"] = len(live)
+    ms = np.asarray(lat) * 1e3 if lat else np.full(1, np.nan)
+    out["p50_ms"], out["p99_ms"] = float(np.percentile(ms, 50)), float(np.percentile(ms, 99))
+    out["timeouts"] = sum(1 for ln in sim_log.splitlines() if "no control from" in ln)
+    if attack:
+        att_log = open(os.path.join(logdir, "attacker.log")).read()
+        m = re.search(r"frames (\d+): attacked (\d+), delayed (\d+).*?; (\d+) past the "
+                      r"deadline", att_log)
+        # delayed frames were attacked too, and published after their deadline
+        out["attacked"] = int(m.group(2)) + int(m.group(3)) if m else -1
+        out["late"] = int(m.group(4)) if m else -1
+    return out
+
+
+def main() -> int:
+    """Run the benchmark and print its figures."""
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--ticks", type=int, default=300)
+    parser.add_argument("--scenario", default="S1")
+    parser.add_argument("--cases", default="plain,attack,attack-pinned,realtime,realtime-pinned")
+    args = parser.parse_args()
+    cases = [c for c in args.cases.split(",") if c]
+    known = {"plain", "attack", "attack-pinned", "realtime", "realtime-pinned"}
+    if not cases or set(cases) - known:
+        parser.error(f"--cases must be a comma-separated subset of {sorted(known)}")
+    base = 100 - os.getpid() % 20
+    print(f"{args.scenario}, {args.ticks} ticks, sim + 3 agents (+ attacker on all, projected "
+          f"BIM-20 eps 0.1) on {os.cpu_count()} cores")
+    print(f"{'case':16s} {'ticks/s':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'drops':>6s} "
+          f"{'timeouts':>8s} {'attacked':>8s} {'late':>6s}")
+    for case in cases:
+        r = run_case(args, case, base)
+        print(f"{case:16s} {r['ticks_per_s']:8.1f} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f} "
+              f"{r['dropped']:6d} {r['timeouts']:8d} {r.get('attacked', '-')!s:>8s} "
+              f"{r.get('late', '-')!s:>6s}")
     return 0
 
 
