@@ -493,7 +493,9 @@ def fit_critic(
     rows = torch.nonzero(valid).squeeze(1)
     returns = batch.returns.reshape(-1)
     safety_returns = batch.safety_returns.reshape(-1)
-    heads: list[nn.Module] = [model.critic] + ([model.safety_net] if spec.risk else [])
+    heads: list[nn.Module] = [model.critic]
+    if spec.risk:
+        heads.append(model.safety_net)
     params = [p for h in heads for p in h.parameters()]
     optimizer = torch.optim.Adam(params, lr=cfg.critic_warmup_lr, eps=cfg.adam_eps)
     mb_size = max(1, -(-rows.numel() // cfg.num_minibatches))
