@@ -71,6 +71,8 @@ class Collector:
         cfg: training configuration (scenario, max_ticks, seed, attack and action settings).
         generate_adv: store BIM adversarial frames beside the clean ones (for bags).
         sim_overrides: extra ``SimConfig`` fields (e.g. ``{"traffic_count": 0}``).
+        rank: the data-parallel rank (:mod:`trainer.distributed`): rank 0 uses the
+            single-process seed streams, every other rank streams of its own.
     """
 
     def __init__(
@@ -79,6 +81,7 @@ class Collector:
         cfg: TrainConfig,
         generate_adv: bool = False,
         sim_overrides: dict[str, Any] | None = None,
+        rank: int = 0,
     ) -> None:
         # Imported here so the rest of the trainer (offline learning from bags) does not
         # need pybullet.
@@ -96,7 +99,8 @@ class Collector:
         self.env = IntersectionEnv(self.sim_config)
         # Two streams so that changing the attack or the number of ticks never shifts the
         # episode seeds (and vice versa).
-        seeds = np.random.SeedSequence(cfg.seed).spawn(2)
+        seeds = (np.random.SeedSequence(cfg.seed) if rank == 0
+                 else np.random.SeedSequence([cfg.seed, rank])).spawn(2)
         self.seed_rng = np.random.Generator(np.random.PCG64(seeds[0]))
         self.action_rng = np.random.Generator(np.random.PCG64(seeds[1]))
         self.episodes_done = 0

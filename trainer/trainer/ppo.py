@@ -32,6 +32,7 @@ from attacker_node.bim import intent_loss
 from sim_node.core.reward import Status
 from trainer import losses
 from trainer.config import TrainConfig
+from trainer.distributed import SINGLE, Dist
 from trainer.errors import DataError
 from trainer.methods import ernie_regulariser, get_method, pgd_images
 from trainer.schema import EpisodeData
@@ -287,6 +288,7 @@ def ppo_update(
     cfg: TrainConfig,
     multipliers: Multipliers,
     generator: torch.Generator,
+    world: Dist = SINGLE,
 ) -> dict[str, float]:
     """Run ``update_epochs`` of minibatch PPO on ``batch``; return the iteration's statistics.
 
@@ -295,12 +297,25 @@ def ppo_update(
     ``generator`` drives the minibatch shuffle and the attacks' random starts, so
     a seeded run is reproducible. With ``cfg.target_kl``, an epoch stops before the first
     minibatch step whose approx-KL to the behaviour policy exceeds 1.5x the target.
+
+    With ``world`` of several ranks (:mod:`trainer.distributed`) each rank holds its own
+    ``batch``: every epoch splits it into exactly ``num_minibatches`` parts, the advantage
+    normalisation uses the statistics of all ranks' minibatch, each rank's loss is weighted by
+    its share of the valid samples and the gradients are summed, so one step equals the step
+    on the union of the ranks' minibatches; the KL stop and the constraint values of the dual
+    ascent are reduced the same way, so every rank takes the same steps and multipliers.
     """
     spec = get_method(cfg.method)
     model.train()
     start_time = time.perf_counter()
     num_frames = batch.num_frames
     mb_frames = max(1, -(-num_frames // cfg.num_minibatches))
+    if world.active and num_frames < cfg.num_minibatches:
+        raise DataError(
+            f"rank {world.rank} has {num_frames} ticks of experience, fewer than the "
+            f"{cfg.num_minibatches} minibatches every rank must step through; collect more"
+        )
+    params = [q for q in model.parameters()]
     sums: dict[str, float] = {}
     counts: dict[str, int] = {}
     steps = 0
@@ -316,11 +331,18 @@ def ppo_update(
     for _epoch in range(cfg.update_epochs):
         b_inds = torch.randperm(num_frames, generator=generator)
         kl_exceeded = False
-        for start in range(0, num_frames, mb_frames):
-            mb_inds = b_inds[start : start + mb_frames]
+        if world.active:
+            chunks = list(torch.tensor_split(b_inds, cfg.num_minibatches))
+        else:
+            chunks = [b_inds[start : start + mb_frames]
+                      for start in range(0, num_frames, mb_frames)]
+        for mb_inds in chunks:
             mb_valid = batch.valid[mb_inds].reshape(-1)
-            if not bool(mb_valid.any()):
+            if not world.active and not bool(mb_valid.any()):
                 continue
+            # This rank's share of the step's valid samples (1 on a single rank).
+            n_local = float(mb_valid.sum())
+            share = n_local / max(world.sum_float(n_local), 1.0) if world.active else 1.0
             mb_images = _frames_to_tensor(batch.images[mb_inds.numpy()])
             mb_numeric = batch.numeric[mb_inds].reshape(-1, batch.numeric.shape[-1])
             mb_idx, mb_mask = batch.neigh_idx[mb_inds], batch.neigh_mask[mb_inds]
@@ -343,11 +365,11 @@ def ppo_update(
             dist = out.distribution()
             newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
             entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
-            mb_adv = losses.normalise(batch.advantages[mb_inds].reshape(-1), mb_valid)
+            mb_adv = _normalise(batch.advantages[mb_inds].reshape(-1), mb_valid, world)
             if spec.risk:
                 mb_adv = losses.risk_advantage(
                     mb_adv,
-                    losses.normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid),
+                    _normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid, world),
                     cfg.risk_coef,
                 )
             c2_value = 0.0
@@ -355,15 +377,17 @@ def ppo_update(
                 # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
                 mb_cbf = batch.cbf[mb_inds].reshape(-1)
                 cbf_ok = batch.cbf_valid[mb_inds].reshape(-1)
-                c2_value = float(losses.masked_mean(mb_cbf, cbf_ok))
-                a_c2 = torch.where(cbf_ok, losses.normalise(mb_cbf, cbf_ok), 0.0)
+                c2_value = _mean_over_ranks(float(losses.masked_mean(mb_cbf, cbf_ok)),
+                                            float(cbf_ok.sum()), world)
+                a_c2 = torch.where(cbf_ok, _normalise(mb_cbf, cbf_ok, world), 0.0)
                 mb_adv = losses.constrained_advantage(mb_adv, a_c2, multipliers.beta)
                 log("c2", c2_value)
             pg = losses.ppo_clip_loss(
                 newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_adv, cfg.clip_coef,
                 mb_valid,
             )
-            if cfg.target_kl is not None and float(pg.approx_kl) > 1.5 * cfg.target_kl:
+            step_kl = _mean_over_ranks(float(pg.approx_kl), n_local, world)
+            if cfg.target_kl is not None and step_kl > 1.5 * cfg.target_kl:
                 kl_exceeded = True
                 log("approx_kl", pg.approx_kl)
                 break
@@ -396,7 +420,8 @@ def ppo_update(
                     mb_valid,
                 )
                 loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
-                c_pi_value = cfg.mu_pi - float(divergence.detach())
+                c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()), n_local,
+                                                          world)
                 linf = float((adv_x - mb_images).abs().amax())
                 log("reg", divergence)
                 log("c_pi", c_pi_value)
@@ -414,7 +439,11 @@ def ppo_update(
                 log("ernie_reg", ernie_reg)
 
             optimizer.zero_grad()
-            loss.backward()
+            if world.active:
+                (loss * share).backward()
+                world.sum_grads_(params)
+            else:
+                loss.backward()
             grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
             optimizer.step()
 
@@ -458,7 +487,8 @@ def ppo_update(
 
 
 def fit_critic(
-    model: UniversalPolicy, batch: Batch, cfg: TrainConfig, generator: torch.Generator
+    model: UniversalPolicy, batch: Batch, cfg: TrainConfig, generator: torch.Generator,
+    world: Dist = SINGLE,
 ) -> dict[str, float]:
     """Fit the critic (and safety) heads alone on ``batch``: the warm-up of a fine-tuning run.
 
@@ -467,7 +497,9 @@ def fit_critic(
     trunk (encoder, neighbour layers, both attention modules) runs once over the batch without
     gradients, and the two heads are fitted on those fixed features for
     ``cfg.critic_warmup_epochs`` epochs with their own Adam at ``cfg.critic_warmup_lr``: the
-    actor's output cannot change, and it costs one forward pass plus small MLP steps.
+    actor's output cannot change, and it costs one forward pass plus small MLP steps. Several
+    ranks step together as in :func:`ppo_update` (same number of minibatches, gradients
+    weighted by each rank's share and summed).
     """
     spec = get_method(cfg.method)
     start_time = time.perf_counter()
@@ -502,8 +534,11 @@ def fit_critic(
     v_loss = s_loss = torch.zeros(())
     for _ in range(cfg.critic_warmup_epochs):
         order = rows[torch.randperm(rows.numel(), generator=generator)]
-        for start in range(0, order.numel(), mb_size):
-            mb = order[start : start + mb_size]
+        if world.active:
+            chunks = list(torch.tensor_split(order, cfg.num_minibatches))
+        else:
+            chunks = [order[start : start + mb_size] for start in range(0, order.numel(), mb_size)]
+        for mb in chunks:
             x = enhanced[mb]
             v_loss = losses.value_loss(model.critic(x).squeeze(-1), returns[mb])
             loss = cfg.vf_coef * v_loss
@@ -511,7 +546,14 @@ def fit_critic(
                 s_loss = losses.safety_loss(model.safety_net(x).squeeze(-1), safety_returns[mb])
                 loss = loss + cfg.safety_coef * s_loss
             optimizer.zero_grad()
-            loss.backward()
+            if world.active:
+                n_local = float(mb.numel())
+                share = n_local / max(world.sum_float(n_local), 1.0)
+                # an empty part still joins the sum (its mean loss is NaN-free as 0 * 0)
+                (torch.nan_to_num(loss) * share).backward()
+                world.sum_grads_(params)
+            else:
+                loss.backward()
             nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
             optimizer.step()
     with torch.no_grad():
@@ -528,3 +570,30 @@ def fit_critic(
     if spec.risk:
         stats["safety_loss"] = float(s_loss.detach())
     return stats
+
+
+def _mean_over_ranks(local_mean: float, local_count: float, world: Dist) -> float:
+    """The mean over every rank's samples from each rank's mean and count (local if single)."""
+    if not world.active:
+        return local_mean
+    t = torch.tensor([local_mean * local_count, local_count], dtype=torch.float64)
+    world.sum_(t)
+    return float(t[0] / t[1].clamp_min(1.0))
+
+
+def _normalise(x: torch.Tensor, mask: torch.Tensor, world: Dist) -> torch.Tensor:
+    """:func:`losses.normalise` with the mean and std of all ranks' selected entries."""
+    if not world.active:
+        return losses.normalise(x, mask)
+    sel = x[mask].double()
+    stats = torch.stack((torch.tensor(float(sel.numel()), dtype=torch.float64), sel.sum(),
+                         (sel * sel).sum()))
+    world.sum_(stats)
+    n = float(stats[0])
+    if n == 0:
+        return x
+    mean = stats[1] / n
+    if n == 1:
+        return x - mean.to(x.dtype)
+    std = torch.sqrt((stats[2] / n - mean * mean).clamp_min(0.0))
+    return ((x - mean.to(x.dtype)) / (std.to(x.dtype) + 1e-8))

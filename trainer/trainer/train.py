@@ -35,6 +35,7 @@ from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
 from trainer import losses
 from trainer.config import CREDIT_SIGNS, METHODS, TrainConfig
+from trainer.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
 from trainer.ppo import (
@@ -85,6 +86,9 @@ class Trainer:
         data: bag paths to learn from offline instead of collecting in-process.
         episodes: already-loaded episodes to learn from offline (tests, notebooks).
         sim_overrides: extra SimConfig fields for the in-process collector.
+        world: this process's rank and world size (:mod:`trainer.distributed`); several ranks
+            each collect ``episodes_per_iter`` episodes with their own seeds, step together,
+            and rank 0 alone logs and writes checkpoints (with every rank's RNG states).
     """
 
     def __init__(
@@ -96,23 +100,30 @@ class Trainer:
         episodes: list[EpisodeData] | None = None,
         sim_overrides: dict[str, Any] | None = None,
         progress: bool = True,
+        world: Dist = SINGLE,
     ) -> None:
         self.cfg = cfg
+        self.world = world
         self.spec = get_method(cfg.method)
         self.out_dir = Path(out_dir)
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        self.progress = progress
+        self.progress = progress and world.is_main
         torch.set_num_threads(cfg.num_threads)
         seeds = np.random.SeedSequence(cfg.seed).spawn(3)
+        # Rank 0 keeps the single-process streams; every other rank gets its own.
+        rank_seeds = seeds if world.rank == 0 else np.random.SeedSequence(
+            [cfg.seed, world.rank]).spawn(3)
         if init_checkpoint is not None:
             self.model = self._load_weights(init_checkpoint)
         else:
             self.model = _seeded_model(cfg.model, int(seeds[0].generate_state(1)[0]))
+        world.broadcast_module_(self.model)
         self.optimizer = torch.optim.Adam(
             self.model.parameters(), lr=cfg.lr_start, eps=cfg.adam_eps
         )
         self.multipliers = Multipliers(cfg.alpha_init, cfg.beta_init)
-        self.learn_generator = torch.Generator().manual_seed(int(seeds[1].generate_state(1)[0]))
+        self.learn_generator = torch.Generator().manual_seed(
+            int(rank_seeds[1].generate_state(1)[0]))
         self.iteration = 0
         self.offline_cursor = 0
         self.offline: list[EpisodeData] | None = episodes
@@ -123,13 +134,16 @@ class Trainer:
             if result.report.missing or result.report.episodes_cut:
                 _LOG.warning("dataset report:\n%s", result.report.summary())
             self.offline = result.episodes
+            if self.offline and world.active:
+                self.offline = self.offline[world.rank :: world.world_size]
             if not self.offline:
                 raise TrainerError(f"no complete episode in {list(map(str, data))}")
         self.collector: Any = None
         if self.offline is None:
             from trainer.collector import Collector
 
-            self.collector = Collector(self.model, cfg, sim_overrides=sim_overrides)
+            self.collector = Collector(self.model, cfg, sim_overrides=sim_overrides,
+                                       rank=world.rank)
         self.writer: Any = None
         self.history: list[dict[str, float]] = []
 
@@ -144,26 +158,40 @@ class Trainer:
             ) from exc
         return loaded.model
 
-    def state_extra(self) -> dict[str, Any]:
-        """Everything besides the weights needed to resume exactly."""
+    def _rank_state(self) -> dict[str, Any]:
         return {
+            "learn_generator": self.learn_generator.get_state(),
+            "collector": self.collector.state_dict() if self.collector is not None else None,
+            "offline_cursor": self.offline_cursor,
+        }
+
+    def state_extra(self) -> dict[str, Any]:
+        """Everything besides the weights needed to resume exactly (every rank calls it)."""
+        state = {
             "format": STATE_FORMAT,
             "iteration": self.iteration,
             "train_config": self.cfg.to_dict(),
             "optimizer": _optimizer_state_to_extra(self.optimizer.state_dict()),
             "alpha": self.multipliers.alpha,
             "beta": self.multipliers.beta,
-            "learn_generator": self.learn_generator.get_state(),
-            "collector": self.collector.state_dict() if self.collector is not None else None,
-            "offline_cursor": self.offline_cursor,
+            **self._rank_state(),
         }
+        if self.world.active:
+            state["world_size"] = self.world.world_size
+            state["ranks"] = self.world.gather(self._rank_state())
+        return state
 
     def save(self, path: str | Path) -> str:
-        """Write a policy checkpoint carrying the trainer state; return its checkpoint_id."""
-        return save_checkpoint(
-            path, self.model, method=self.cfg.method,
-            extra={"iteration": self.iteration, "trainer_state": self.state_extra()},
-        )
+        """Write a policy checkpoint carrying the trainer state; return its checkpoint_id.
+
+        Every rank must call it (the ranks' states are gathered); rank 0 writes the file.
+        """
+        extra = {"iteration": self.iteration, "trainer_state": self.state_extra()}
+        ckpt_id = ""
+        if self.world.is_main:
+            ckpt_id = save_checkpoint(path, self.model, method=self.cfg.method, extra=extra)
+        self.world.barrier()
+        return ckpt_id
 
     def resume(self, path: str | Path) -> None:
         """Restore weights and trainer state from a checkpoint written by :meth:`save`."""
@@ -185,14 +213,21 @@ class Trainer:
                 f"cannot resume {path}: its configuration differs in {diff}; resume with the "
                 "same options (only --iterations may grow)"
             )
+        saved_world = int(state.get("world_size", 1))
+        if saved_world != self.world.world_size:
+            raise TrainerError(
+                f"cannot resume {path}: it was trained with {saved_world} rank(s), this run has "
+                f"{self.world.world_size}; resume with the same --nproc-per-node x --nnodes"
+            )
+        own = state["ranks"][self.world.rank] if self.world.active else state
         self.model.load_state_dict(model.state_dict())
         self.model.train()
         self.optimizer.load_state_dict(_optimizer_state_from_extra(state["optimizer"]))
         self.multipliers = Multipliers(float(state["alpha"]), float(state["beta"]))
-        self.learn_generator.set_state(state["learn_generator"])
-        if self.collector is not None and state["collector"] is not None:
-            self.collector.load_state_dict(state["collector"])
-        self.offline_cursor = int(state["offline_cursor"])
+        self.learn_generator.set_state(own["learn_generator"])
+        if self.collector is not None and own["collector"] is not None:
+            self.collector.load_state_dict(own["collector"])
+        self.offline_cursor = int(own["offline_cursor"])
         self.iteration = int(state["iteration"])
         _LOG.info("resumed %s at iteration %d", path, self.iteration)
 
@@ -231,7 +266,8 @@ class Trainer:
 
         cfg = self.cfg
         # purge_step drops events a crashed run wrote after the checkpoint it resumes from.
-        self.writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.iteration)
+        if self.world.is_main:
+            self.writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.iteration)
         bar = tqdm(
             total=cfg.iterations, initial=self.iteration, desc=f"{cfg.method}",
             disable=not self.progress, unit="it",
@@ -245,7 +281,8 @@ class Trainer:
                                 kl=f"{stats.get('approx_kl', 0.0):.4f}")
         finally:
             bar.close()
-            self.writer.close()
+            if self.writer is not None:
+                self.writer.close()
             if self.collector is not None:
                 self.collector.close()
         return self.history
@@ -261,22 +298,29 @@ class Trainer:
         # Warm-up: a clone's critic and safety heads are untrained; fit them before the actor
         # moves, or the first advantages are noise and the policy walks away from the clone.
         if self.iteration < cfg.critic_warmup_iters:
-            stats = fit_critic(self.model, batch, cfg, self.learn_generator)
+            stats = fit_critic(self.model, batch, cfg, self.learn_generator, self.world)
         else:
             stats = ppo_update(
-                self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator
+                self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator,
+                self.world,
             )
         stats.update(extra_stats)
         stats["learning_rate"] = lr
-        stats["mean_return"] = float(np.mean(batch.episode_returns))
-        stats["success_rate"] = float(np.mean(batch.episode_success))
-        stats["mean_risk"] = float(np.mean(batch.episode_risk))
-        stats["episodes"] = float(len(episodes))
+        # Episode figures over every rank's episodes (one rank: this batch's).
+        per_rank = self.world.gather(
+            (batch.episode_returns, batch.episode_success, batch.episode_risk,
+             batch.num_samples))
+        stats["mean_return"] = float(np.mean([x for r in per_rank for x in r[0]]))
+        stats["success_rate"] = float(np.mean([x for r in per_rank for x in r[1]]))
+        stats["mean_risk"] = float(np.mean([x for r in per_rank for x in r[2]]))
+        stats["episodes"] = float(sum(len(r[0]) for r in per_rank))
+        stats["samples"] = float(sum(r[3] for r in per_rank))
         self.iteration += 1
-        self._log(stats)
         self.history.append(stats)
         self.save(self.out_dir / "ckpt_last.pt")
-        self._write_curve(stats)
+        if self.world.is_main:
+            self._log(stats)
+            self._write_curve(stats)
         return stats
 
     #: Columns of ``<out>/curves.csv``, one row per iteration (small enough to commit).
@@ -550,7 +594,11 @@ def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    world = SINGLE
     try:
+        world = init_from_env()
+        if world.active and args.method == "bc":
+            raise TrainerError("behaviour cloning runs in one process; start it without torchrun")
         if args.method == "bc":
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
@@ -575,13 +623,15 @@ def main(argv: list[str] | None = None) -> int:
             num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
-                          progress=not args.no_progress)
+                          progress=not args.no_progress, world=world)
         if args.resume is not None:
             trainer.resume(args.resume)
         trainer.train(stop_after=args.stop_after)
     except (TrainerError, CheckpointError, ConfigError) as exc:
         _LOG.error("%s", exc)
         return 2
+    finally:
+        world.close()
     return 0
 
 
