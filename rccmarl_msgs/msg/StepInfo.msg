@@ -18,3 +18,8 @@ float32[] pairwise_risk          # row-major N x N matrix of P_risk (eq. 8), zer
 float32 p_tot_system             # system risk: 1 - prod over all pairs (1 - P_risk)
 bool[] control_timed_out         # vehicle braked because its control did not arrive in time
 bool episode_done
+# Fault and intruder bookkeeping (added in schema v2; bags without them read as all false/0)
+bool[] unresponsive              # missed control_miss_limit ticks in a row: braked, not awaited
+bool[] neighbours_timed_out      # its control of the last tick acted without a live neighbour
+uint32[] foreign_writers         # writers on /vehicle_k/control that are not the system's own
+uint32[] rejected_controls       # controls of vehicle k rejected so far this episode

@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.bagio import BagError, open_bag, stamp_to_ns
+from trainer.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.errors import TrainerError
 from trainer.live_eval import (
     AGENT_IDS,
@@ -126,7 +126,7 @@ def _controls(messages: Iterable[Any], store: Any, topics: dict[str, str],
         if not (raw.topic.startswith("/vehicle_") and raw.topic.endswith("/control")):
             continue
         try:
-            m = store.deserialize_cdr(raw.data, raw.msgtype)
+            m = deserialize(raw.data, raw.msgtype)
         except Exception as exc:  # noqa: BLE001 - one bad message does not end the run
             _LOG.warning("undecodable control on %s: %r", raw.topic, exc)
             continue

@@ -50,6 +50,7 @@ from trainer.schema import IMAGE_SHAPE, EpisodeData
 __all__ = [
     "BagError",
     "BagWriter",
+    "deserialize",
     "OpenedBag",
     "RawMessage",
     "WriteSummary",
@@ -205,6 +206,48 @@ def make_typestore(msg_dir: Path | None = None) -> Typestore:
 def typestore() -> Typestore:
     """The process-wide typestore (built once; see :func:`make_typestore`)."""
     return make_typestore()
+
+
+#: Fields appended in schema v2 (fault and intruder bookkeeping, message tags). Bags written
+#: before them hold the v1 layout, which :func:`deserialize` still reads (the new fields then
+#: read as empty).
+V2_FIELDS = {
+    "StepInfo": ("unresponsive", "neighbours_timed_out", "foreign_writers",
+                 "rejected_controls"),
+    "VehicleControl": ("auth_tag",),
+    "EncodedFeatures": ("auth_tag",),
+}
+
+
+@functools.cache
+def legacy_typestore() -> Typestore:
+    """The v1 types (the .msg files without :data:`V2_FIELDS`), for bags recorded before."""
+    store = get_typestore(Stores.ROS2_JAZZY)
+    directory = find_msg_dir()
+    types: dict[str, Any] = {}
+    for name in RCCMARL_MSG_NAMES:
+        lines = (directory / f"{name}.msg").read_text(encoding="utf8").splitlines()
+        drop = V2_FIELDS.get(name, ())
+        kept = [ln for ln in lines if not (len(ln.split()) > 1 and ln.split()[1] in drop)]
+        types.update(get_types_from_msg("\n".join(kept) + "\n", f"rccmarl_msgs/msg/{name}"))
+    store.register(types)
+    return store
+
+
+def deserialize(data: bytes | memoryview, msgtype: str) -> Any:
+    """Decode CDR bytes of ``msgtype``, in the current layout or, failing that, in v1 (a bag
+    recorded before schema v2); the v2 fields of a v1 message are filled with empty arrays.
+    Raises the decoder's error when neither layout fits."""
+    try:
+        return typestore().deserialize_cdr(data, msgtype)
+    except Exception:
+        name = msgtype.rsplit("/", 1)[-1]
+        if name not in V2_FIELDS:
+            raise
+    msg = legacy_typestore().deserialize_cdr(data, msgtype)
+    for fname in V2_FIELDS[name]:
+        setattr(msg, fname, np.zeros(0, dtype=np.uint8))
+    return msg
 
 
 # --- writing ------------------------------------------------------------------------------------
@@ -517,7 +560,10 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
             pairwise_risk=(np.zeros((n, n)) if last else pairwise[tick]).astype(
                 np.float32).reshape(-1),
             p_tot_system=float(0.0 if last else ep.p_tot_system[tick]),
-            control_timed_out=np.zeros(n, dtype=bool), episode_done=last)
+            control_timed_out=np.zeros(n, dtype=bool), episode_done=last,
+            unresponsive=np.zeros(n, dtype=bool), neighbours_timed_out=np.zeros(n, dtype=bool),
+            foreign_writers=np.zeros(n, dtype=np.uint32),
+            rejected_controls=np.zeros(n, dtype=np.uint32))
         bag.write(TOPIC_STEP_INFO, info, stamp)
         if last:
             break
@@ -529,7 +575,8 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                 header=_header(store, stamp, "world"), vehicle_id=vid, episode=int(ep.episode),
                 tick=tick, checkpoint_id=checkpoint_id, x_m=float(ep.positions[tick, j, 0]),
                 y_m=float(ep.positions[tick, j, 1]), done=False,
-                features=np.ascontiguousarray(fvec, dtype=np.float32)), stamp)
+                features=np.ascontiguousarray(fvec, dtype=np.float32),
+                auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
             raw = np.asarray(ep.raw_actions[tick, j], dtype=np.float32)
             bag.write(vehicle_topic(vid, LEAF_CONTROL), types[T_CONTROL](
                 header=_header(store, stamp, "world"), vehicle_id=vid, episode=int(ep.episode),
@@ -537,7 +584,7 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                 raw_action=raw.copy(), log_prob=float(ep.log_probs[tick, j]),
                 value=float(ep.values[tick, j]), safety=float(ep.safety[tick, j]),
                 deterministic=False, neighbours_used=0, neighbours_timed_out=False,
-                checkpoint_id=checkpoint_id), stamp)
+                checkpoint_id=checkpoint_id, auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
     return t0_ns + (t_rows + 1) * DT_NS
 
 

@@ -36,13 +36,13 @@ from trainer.bagio import (
     LEAF_STATE,
     TOPIC_STEP_INFO,
     BagError,
+    deserialize,
     expected_type,
     image_to_array,
     is_rccmarl_topic,
     open_bag,
     parse_vehicle_topic,
     stamp_to_ns,
-    typestore,
     vehicle_topic,
 )
 from trainer.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData
@@ -136,7 +136,6 @@ def load_episodes(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str
 def _read_tables(path: Path, report: DatasetReport) -> _Tables:
     """One pass over the bag: decode the rccmarl topics and index them."""
     bag = open_bag(path)
-    store = typestore()
     tables = _Tables()
     tables.topics.update(bag.topics)
     for raw in bag.messages():
@@ -149,7 +148,7 @@ def _read_tables(path: Path, report: DatasetReport) -> _Tables:
             report.undecodable[f"{raw.topic} (type {raw.msgtype}, expected {want})"] += 1
             continue
         try:
-            msg = store.deserialize_cdr(raw.data, want)
+            msg = deserialize(raw.data, want)
         except Exception as exc:  # noqa: BLE001 - rosbags raises several kinds; count and go on
             _LOG.debug("cannot decode %s: %r", raw.topic, exc)
             report.undecodable[raw.topic] += 1
