@@ -13,6 +13,8 @@
 #                                             hosts (then also set ROS_STATIC_PEERS as needed)
 #   ROS_DOMAIN_ID                             kept if set, else derived from this checkout's
 #                                             path, so terminals of one checkout share a domain
+#   RCCMARL_AUTH_KEY_FILE                     kept if set, else ros_ws/auth/run.key (created
+#                                             with mode 0600 if missing)
 #
 # Works in bash and zsh, with or without `set -u`.
 
@@ -66,6 +68,13 @@ fi
 # Faster initial discovery announcements (see fastdds_profile.xml), unless the user has one.
 if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
   export FASTDDS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
+fi
+# Message authentication (docs/security.md): the run's key file, made once per checkout unless
+# RCCMARL_AUTH_KEY_FILE names another; `ros2 run sim_node keygen --overwrite` makes a new one.
+export RCCMARL_AUTH_KEY_FILE="${RCCMARL_AUTH_KEY_FILE:-$RCCMARL_WS/auth/run.key}"
+if [ ! -e "$RCCMARL_AUTH_KEY_FILE" ]; then
+  python -c 'import sys; from rccmarl_ros.auth import create_key_file as c; c(sys.argv[1])' \
+    "$RCCMARL_AUTH_KEY_FILE" || echo "rccmarl: could not create $RCCMARL_AUTH_KEY_FILE" >&2
 fi
 # Unbuffered Python output, so node logs appear as they happen when piped to files.
 export PYTHONUNBUFFERED=1

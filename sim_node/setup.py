@@ -19,7 +19,8 @@ setup(
     entry_points={
         "console_scripts": [
             "sim = sim_node.sim:main",
-            "driver = sim_node.driver:main"
+            "driver = sim_node.driver:main",
+            "keygen = sim_node.keygen:main"
         ],
     },
 )

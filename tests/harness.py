@@ -221,10 +221,22 @@ class RosSystem:
             RCUTILS_LOGGING_BUFFERED_STREAM="0",
             RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}]: {message}",
         )
+        # a message-auth key of the test's own (docs/security.md); tests sign with auth()
+        from rccmarl_ros.auth import ENV_KEY_FILE, create_key_file
+
+        self.key_file = create_key_file(workdir / "run.key", overwrite=True)
+        self.env[ENV_KEY_FILE] = str(self.key_file)
         self.processes: list[NodeProcess] = []
         self._probe: Probe | None = None
         self._subscriptions: dict[str, list[Any]] = {}
         self._names = itertools.count()
+
+    def auth(self) -> Any:
+        """An :class:`rccmarl_ros.auth.Authenticator` with the test's key (to sign as the
+        system's own nodes do)."""
+        from rccmarl_ros.auth import Authenticator, load_key
+
+        return Authenticator(load_key(self.key_file))
 
     # --- processes -----------------------------------------------------------------------
     def start(

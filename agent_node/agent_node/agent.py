@@ -31,10 +31,12 @@ from agent_node.convert import (
     numeric_from_state,
     stamp_key,
 )
-from agent_node.runner import AgentConfig, PolicyRunner, TickExchange
+from agent_node.runner import AgentConfig, CameraWatch, PolicyRunner, TickExchange
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
-from rccmarl_ros.node_util import ParameterError, declare_config, run
+from rccmarl_ros.auth import AuthError, Authenticator
+from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_ros.writers import WriterWatch, writers_from_infos
 
 #: lockstep keeps one tick in flight; the depth only absorbs bursts (no loss at 300 Hz)
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -50,16 +52,33 @@ class AgentNode(Node):
             self.runner = PolicyRunner(self.config)
         except CheckpointError as exc:
             raise ParameterError(f"checkpoint: {exc}") from exc
+        try:
+            self.auth = Authenticator.from_parameters(self.config.authenticate,
+                                                      self.config.auth_key_file)
+        except AuthError as exc:
+            raise ParameterError(str(exc)) from exc
         self.exchange = TickExchange(self.config.peers, self.config.neighbour_timeout_s)
+        self.camera = CameraWatch(self.config.camera_silence_s)
+        self.watch = WriterWatch(self.config.trusted_writers)
+        self.camera_topic = ""
+        self.last_checked_key: int | None = None
         self.episode: int | None = None
         self.rejected = 0
+        self.log_throttle = Throttle(1.0)
         self.ticks_acted = 0
         self.ticks_timed_out = 0
 
         self.features_pub = self.create_publisher(EncodedFeatures, "features", QOS)
         self.control_pub = self.create_publisher(VehicleControl, "control", QOS)
         self.create_subscription(Image, "camera/image_raw", self.on_image, QOS)
-        self.create_subscription(VehicleState, "state", self.on_state, QOS)
+        # the state subscription is what the sim waits for before tick 0: it is made only
+        # once this agent's publishers have matched every reader the graph shows (a recorder,
+        # a probe), so nobody misses the first ticks' features and controls (see
+        # publishers_matched)
+        self.state_sub: Any = None
+        self.matched_since: float | None = None
+        self.start_wall = time.monotonic()
+        self.match_timer = self.create_timer(0.05, self.publishers_matched)
         for peer in self.config.peers:
             self.create_subscription(
                 EncodedFeatures, f"/vehicle_{peer}/features",
@@ -68,6 +87,7 @@ class AgentNode(Node):
         self.add_on_set_parameters_callback(self.on_parameters)
         # timeouts are checked on a short timer; arrivals are handled in their callbacks
         self.create_timer(0.005, self.check_timeouts)
+        self.camera_topic = self.resolve_topic_name("camera/image_raw")
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
             f"({self.runner.loaded.method}), peers {list(self.config.peers)}, "
@@ -77,7 +97,9 @@ class AgentNode(Node):
     # --- inputs --------------------------------------------------------------------------
     def _reject(self, what: str, exc: Exception) -> None:
         self.rejected += 1
-        self.get_logger().warning(f"rejected {what}: {exc} (rejected so far: {self.rejected})")
+        text = f"rejected {what}: {exc}"
+        if self.log_throttle.allow(text, time.monotonic()):
+            self.get_logger().warning(f"{text} (rejected so far: {self.rejected})")
 
     def on_image(self, msg: Image) -> None:
         """Camera frame of a tick: check it, keep it until the state of the tick arrives."""
@@ -88,6 +110,9 @@ class AgentNode(Node):
             self._reject("camera image", exc)
             return
         key = stamp_key(msg.header.stamp)
+        notice = self.camera.frame(key)
+        if notice:
+            self.get_logger().info(notice)
         self.exchange.add_image(key, image)
         self.try_encode(key)
 
@@ -109,11 +134,22 @@ class AgentNode(Node):
             self.episode = msg.episode
             self.exchange.reset(before=stamp_key(msg.header.stamp))
         key = stamp_key(msg.header.stamp)
+        if not msg.done:
+            self.camera.state(key, time.monotonic())
+        self.check_writers(key)
         self.exchange.add_state(key, msg)
         self.try_encode(key)
 
     def on_neighbour(self, peer: int, msg: EncodedFeatures) -> None:
-        """A neighbour's features: usable if same model, right length, finite."""
+        """A neighbour's features: usable if authentic, same model, right length, finite."""
+        where = f"features on /vehicle_{peer}/features"
+        if msg.vehicle_id != peer:
+            self._reject(where, ConversionError(f"they name vehicle {msg.vehicle_id}"))
+            return
+        why = self.auth.check("features", msg)
+        if why:
+            self._reject(where, ConversionError(why))
+            return
         key = stamp_key(msg.header.stamp)
         xy = (float(msg.x_m), float(msg.y_m))
         features = None
@@ -129,7 +165,7 @@ class AgentNode(Node):
             try:
                 features = features_from_msg(msg, self.runner.feature_dim)
             except ConversionError as exc:
-                self._reject(f"features of vehicle {peer}", exc)
+                self._reject(where, exc)
         self.exchange.add_neighbour(key, peer, xy, features, bool(msg.done))
         self.try_act(key)
 
@@ -150,6 +186,7 @@ class AgentNode(Node):
         out.x_m, out.y_m = state.x_m, state.y_m
         out.done = bool(state.done)
         out.features = features.tolist()
+        self.auth.sign("features", out)
         self.features_pub.publish(out)
         self.exchange.set_features(key, features, time.monotonic())
         if state.done:
@@ -174,8 +211,11 @@ class AgentNode(Node):
         msg.log_prob, msg.value, msg.safety = decision.log_prob, decision.value, decision.safety
         msg.deterministic = self.config.deterministic
         msg.neighbours_used = decision.neighbours_used
-        msg.neighbours_timed_out = timed_out
+        # flagged whenever a neighbour that is not done was left out (timed out now, or not
+        # waited for because it missed a tick before): the decision is not the lockstep one
+        msg.neighbours_timed_out = timed_out or self.exchange.missing_peers(key) != []
         msg.checkpoint_id = self.runner.checkpoint_id
+        self.auth.sign("control", msg)
         self.control_pub.publish(msg)
         self.ticks_acted += 1
         if timed_out:
@@ -186,10 +226,57 @@ class AgentNode(Node):
                 f"(no message within {self.config.neighbour_timeout_s:.2f} s)",
                 throttle_duration_sec=2.0)
 
+    def publishers_matched(self) -> None:
+        """Timer until ready: subscribe to the state once ``features`` and ``control`` have
+        matched every subscription in the graph for ``match_settle_s`` in a row (or after
+        ``match_timeout_s``: then go on, saying which readers may miss the first ticks)."""
+        now = time.monotonic()
+        short = [p.topic_name for p in (self.features_pub, self.control_pub)
+                 if p.get_subscription_count() < self.count_subscribers(p.topic_name)]
+        if short:
+            self.matched_since = None
+        elif self.matched_since is None:
+            self.matched_since = now
+        settled = self.matched_since is not None and (
+            now - self.matched_since >= self.config.match_settle_s)
+        timed_out = now - self.start_wall >= self.config.match_timeout_s
+        if not (settled or timed_out):
+            return
+        if short:
+            self.get_logger().warning(
+                f"readers of {short} not matched after {self.config.match_timeout_s:g} s; "
+                "starting anyway (they may miss the first ticks)")
+        self.match_timer.cancel()
+        self.state_sub = self.create_subscription(VehicleState, "state", self.on_state, QOS)
+
     def check_timeouts(self) -> None:
-        """Timer: act on ticks whose neighbour wait has run out."""
+        """Timer: act on ticks whose neighbour wait has run out; notice a silent camera."""
         for key in self.exchange.pending_keys():
             self.try_act(key)
+        warning = self.camera.poll(time.monotonic())
+        if warning:
+            self.get_logger().warning(f"{warning} ({self.camera_topic})")
+
+    def check_writers(self, key: int) -> None:
+        """Once per tick: strangers on the camera topic or the neighbours' features topics."""
+        if key == self.last_checked_key:
+            return
+        self.last_checked_key = key
+        topics = [(self.camera_topic, self.config.vehicle_id)]
+        topics += [(f"/vehicle_{p}/features", p) for p in self.config.peers]
+        for topic, vid in topics:
+            try:
+                infos = self.get_publishers_info_by_topic(topic)
+            except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
+                self.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
+                                          throttle_duration_sec=5.0)
+                continue
+            for w in self.watch.update(topic, vid, writers_from_infos(infos)):
+                self.get_logger().error(
+                    f"foreign writer on {topic}: node {w.node} (gid {w.gid[:24]}) is not one of "
+                    f"{list(self.config.trusted_writers)}"
+                    + ("; its unsigned features are rejected" if topic.endswith("features")
+                       and self.auth.enabled else ""))
 
     # --- reload --------------------------------------------------------------------------
     def _reload(self, path: str) -> tuple[bool, str]:
@@ -223,7 +310,8 @@ class AgentNode(Node):
         """Final log line with the node's counters."""
         self.get_logger().info(
             f"stopping: acted on {self.ticks_acted} ticks, {self.ticks_timed_out} without all "
-            f"neighbours, {self.rejected} inputs rejected")
+            f"neighbours, {self.rejected} inputs rejected, {self.watch.total_seen} foreign "
+            f"writers seen, {self.camera.silent_ticks} ticks without a camera frame")
 
 
 def main(args: list[str] | None = None) -> int:

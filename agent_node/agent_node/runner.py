@@ -20,6 +20,7 @@ import torch
 from agent_node.checkpoint import LoadedCheckpoint, default_checkpoint_path, load_checkpoint
 from agent_node.errors import AgentError
 from agent_node.model import images_to_tensor, order_neighbours, raw_to_command
+from rccmarl_ros.writers import DEFAULT_TRUSTED
 
 
 @dataclass(frozen=True)
@@ -32,9 +33,24 @@ class AgentConfig:
         checkpoint: policy checkpoint file; "" = the default checkpoint shipped with agent_node.
         deterministic: act with the Beta mean (inference, paper 3.5.2) instead of sampling.
         seed: seed of the sampling generator (stochastic mode).
-        neighbour_timeout_s: how long to wait for neighbours' features of a tick before
-            acting without the missing ones (wall-clock seconds).
+        neighbour_timeout_s: how long to wait for a live neighbour's features of a tick
+            before acting without them (wall-clock seconds). A neighbour that missed it once
+            is not waited for again until it is heard from. Keep it well below the sim's
+            ``control_timeout_s`` and above any lag the machine's load can cause: then a late
+            neighbour is always waited for and lockstep runs are reproducible.
         torch_threads: intra-op threads of this process (several agents share the CPU).
+        camera_silence_s: a state whose camera frame has not come after this long (while
+            states keep coming) means the camera topic went silent (e.g. the attacker in front
+            of it died): logged as such, once, until frames come back.
+        match_settle_s: before subscribing to its state (which lets the sim start), the
+            agent waits until its publishers have matched every reader in the graph for this
+            long in a row, so a recorder or monitor sees tick 0.
+        match_timeout_s: ... but never longer than this after start.
+        authenticate: sign own features and controls and accept only neighbours' features with
+            a valid tag (docs/security.md); false = unsigned, accepts anything well formed.
+        auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
+        trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the
+            camera and neighbours' features topics; any other writer is logged.
     """
 
     vehicle_id: int = 1
@@ -42,8 +58,14 @@ class AgentConfig:
     checkpoint: str = ""
     deterministic: bool = True
     seed: int = 0
-    neighbour_timeout_s: float = 0.2
+    neighbour_timeout_s: float = 1.0
     torch_threads: int = 1
+    camera_silence_s: float = 1.0
+    match_settle_s: float = 0.5
+    match_timeout_s: float = 10.0
+    authenticate: bool = True
+    auth_key_file: str = ""
+    trusted_writers: tuple[str, ...] = DEFAULT_TRUSTED
 
     def __post_init__(self) -> None:
         if self.num_agents < 1:
@@ -57,6 +79,13 @@ class AgentConfig:
                 f"neighbour_timeout_s must be a finite number >= 0, got "
                 f"{self.neighbour_timeout_s}"
             )
+        if not (math.isfinite(self.camera_silence_s) and self.camera_silence_s > 0):
+            raise AgentError(f"camera_silence_s must be a finite number > 0, got "
+                             f"{self.camera_silence_s}")
+        for name in ("match_settle_s", "match_timeout_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise AgentError(f"{name} must be a finite number >= 0, got {value}")
         if self.torch_threads < 1:
             raise AgentError(f"torch_threads must be >= 1, got {self.torch_threads}")
 
@@ -262,6 +291,11 @@ class TickExchange:
         ]
         return t, usable
 
+    def missing_peers(self, key: int) -> list[int]:
+        """Peers with no features message for the tick (neither usable nor done)."""
+        heard = self._neigh.get(key, {})
+        return [p for p in self.peers if p not in heard]
+
     def pending_keys(self) -> list[int]:
         """Ticks encoded but not yet acted on, oldest first."""
         return sorted(k for k, t in self._ticks.items() if t.features is not None and not t.acted)
@@ -276,3 +310,51 @@ class TickExchange:
             for key in [k for k in store if before is None or k < before]:
                 del store[key]
         self.absent.clear()
+
+
+@dataclass
+class CameraWatch:
+    """Notices a camera topic that went silent while the states of the ticks keep coming.
+
+    ``state(key, now)`` and ``frame(key)`` are fed on arrival; ``poll(now)`` returns a warning
+    once the oldest state without its frame is older than ``silence_s``, and a notice once
+    frames come back. Pure bookkeeping of wall times, no rclpy.
+    """
+
+    silence_s: float
+    _waiting: dict[int, float] = field(default_factory=dict)  # state key -> arrival wall time
+    _framed: set[int] = field(default_factory=set)
+    silent: bool = False
+    silent_ticks: int = 0
+
+    def state(self, key: int, now_s: float) -> None:
+        """A state of tick ``key`` arrived."""
+        if key not in self._framed:
+            self._waiting.setdefault(key, now_s)
+
+    def frame(self, key: int) -> str:
+        """A frame of tick ``key`` arrived; returns a notice if the camera was silent."""
+        self._waiting.pop(key, None)
+        self._framed.add(key)
+        if len(self._framed) > 16:
+            self._framed.discard(min(self._framed))
+        if self.silent:
+            self.silent = False
+            return (f"camera frames are back after {self.silent_ticks} tick(s) without "
+                    "(its publisher recovered)")
+        return ""
+
+    def poll(self, now_s: float) -> str:
+        """A warning when the camera just went silent, else ""."""
+        late = [k for k, t in self._waiting.items() if now_s - t >= self.silence_s]
+        for k in late:
+            del self._waiting[k]
+        if not late:
+            return ""
+        self.silent_ticks += len(late)
+        if self.silent:
+            return ""
+        self.silent = True
+        return (f"no camera frame for {len(late)} tick(s) within {self.silence_s:g} s of their "
+                "state: the camera topic is silent (its publisher, the sim or the attacker in "
+                "front of it, died or hangs); not acting until frames come")

@@ -100,6 +100,29 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
         raise ParameterError(str(exc)) from exc
 
 
+class Throttle:
+    """Lets a log line of each kind through at most once per ``period_s`` (kinds are the text
+    with its numbers blanked), so a flood of malformed input cannot flood the log while every
+    kind of rejection is still logged at least once."""
+
+    def __init__(self, period_s: float = 1.0) -> None:
+        self.period_s = period_s
+        self._last: dict[str, float] = {}
+        self.suppressed = 0
+
+    def allow(self, text: str, now_s: float) -> bool:
+        """True when ``text`` may be logged now."""
+        kind = re.sub(r"[-+]?\d[\d.e+-]*|nan|inf", "#", text)
+        last = self._last.get(kind)
+        if last is not None and now_s - last < self.period_s:
+            self.suppressed += 1
+            return False
+        if len(self._last) > 256:
+            self._last.clear()
+        self._last[kind] = now_s
+        return True
+
+
 def format_param(value: Any) -> str:
     """A Python value as the text of ``-p name:=value`` (rcl reads it as YAML)."""
     if isinstance(value, bool):

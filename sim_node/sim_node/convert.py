@@ -56,9 +56,12 @@ def state_msg(obs: AgentObservation, episode: int, tick: int, sec: int, nanosec:
     return msg
 
 
-def step_info_msg(info: StepInfoData, timed_out: list[bool], sec: int, nanosec: int
-                  ) -> StepInfo:
-    """Per-tick summary (rewards, dones, risk) as StepInfo."""
+def step_info_msg(info: StepInfoData, timed_out: list[bool], sec: int, nanosec: int, *,
+                  unresponsive: list[bool] | None = None,
+                  neighbours_timed_out: list[bool] | None = None,
+                  foreign_writers: list[int] | None = None,
+                  rejected_controls: list[int] | None = None) -> StepInfo:
+    """Per-tick summary (rewards, dones, risk, fault and intruder flags) as StepInfo."""
     msg = StepInfo()
     _set_header(msg, sec, nanosec)
     msg.episode, msg.tick = info.episode, info.tick
@@ -72,6 +75,11 @@ def step_info_msg(info: StepInfoData, timed_out: list[bool], sec: int, nanosec: 
     msg.pairwise_risk = [float(p) for p in np.asarray(info.pairwise_risk).reshape(-1)]
     msg.p_tot_system = float(info.p_tot_system)
     msg.control_timed_out = list(timed_out)
+    n = len(msg.vehicle_ids)
+    msg.unresponsive = list(unresponsive or [False] * n)
+    msg.neighbours_timed_out = list(neighbours_timed_out or [False] * n)
+    msg.foreign_writers = [int(c) for c in (foreign_writers or [0] * n)]
+    msg.rejected_controls = [int(c) for c in (rejected_controls or [0] * n)]
     msg.episode_done = bool(info.episode_done)
     return msg
 

@@ -16,7 +16,8 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from rccmarl_msgs.msg import VehicleControl, VehicleState
-from rccmarl_ros.node_util import declare_config, run
+from rccmarl_ros.auth import AuthError, Authenticator
+from rccmarl_ros.node_util import ParameterError, declare_config, run
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 
@@ -30,10 +31,15 @@ class DriverConfig:
     Fields:
         vehicle_ids: vehicles to drive.
         target_speed_mps: cruise speed of the speed controller.
+        authenticate: sign the controls (the sim rejects unsigned ones unless it was started
+            with ``authenticate:=false``).
+        auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
     """
 
     vehicle_ids: tuple[int, ...] = (1, 2, 3)
     target_speed_mps: float = 6.0
+    authenticate: bool = True
+    auth_key_file: str = ""
 
     def __post_init__(self) -> None:
         if not self.vehicle_ids or any(v < 1 for v in self.vehicle_ids):
@@ -48,6 +54,11 @@ class DriverNode(Node):
     def __init__(self) -> None:
         super().__init__("driver")
         self.config = declare_config(self, DriverConfig)
+        try:
+            self.auth = Authenticator.from_parameters(self.config.authenticate,
+                                                      self.config.auth_key_file)
+        except AuthError as exc:
+            raise ParameterError(str(exc)) from exc
         self.pubs = {}
         for vid in self.config.vehicle_ids:
             self.pubs[vid] = self.create_publisher(VehicleControl, f"/vehicle_{vid}/control", QOS)
@@ -69,6 +80,7 @@ class DriverNode(Node):
         out.raw_action = [(cmd.steer + 1.0) / 2.0, cmd.throttle]
         out.deterministic = True
         out.checkpoint_id = "rule-based"
+        self.auth.sign("control", out)
         self.pubs[vid].publish(out)
 
 

@@ -1,8 +1,9 @@
 """Pure bookkeeping of the sim node: the lockstep control gate and the episode summary.
 
 No rclpy here. :class:`ControlGate` collects the controls of the current tick and says when
-the simulator may step (every live vehicle answered, or the timeout passed: the missing ones
-brake). :class:`EpisodeSummary` accumulates per-agent return and risk for the end-of-episode
+the simulator may step (every awaited vehicle answered, or the timeout passed: the missing ones
+brake), and tracks vehicles that stopped answering (unresponsive: braked, no longer
+awaited). :class:`EpisodeSummary` accumulates per-agent return and risk for the end-of-episode
 report, with the sign convention of docs/architecture.md (risk = -sum of P_tot over the
 agent's live ticks).
 """
@@ -12,6 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from rccmarl_ros.writers import DEFAULT_TRUSTED
 from sim_node.core.env import StepInfoData, VehicleCommand
 from sim_node.core.errors import SimError
 
@@ -47,6 +49,14 @@ class SimNodeConfig:
         max_ticks: time limit of an episode in ticks (dt 0.1 s).
         traffic_count: S2 surrounding vehicles (0..7).
         render_images: render the cameras (off only for headless speed tests).
+        control_miss_limit: lockstep: a vehicle whose control missed this many ticks in a
+            row is unresponsive: braked, flagged in StepInfo, no longer waited for (until it
+            is heard from again).
+        authenticate: accept only controls with a valid HMAC tag (docs/security.md); false
+            lets unsigned foreign tools drive (then strangers are only detected and logged).
+        auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
+        trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the
+            vehicles' control, features and camera topics; any other writer is reported.
     """
 
     scenario: str = "S1"
@@ -64,6 +74,10 @@ class SimNodeConfig:
     max_ticks: int = 300
     traffic_count: int = 7
     render_images: bool = True
+    control_miss_limit: int = 3
+    authenticate: bool = True
+    auth_key_file: str = ""
+    trusted_writers: tuple[str, ...] = DEFAULT_TRUSTED
 
     def __post_init__(self) -> None:
         if self.mode not in MODES:
@@ -82,39 +96,91 @@ class SimNodeConfig:
             raise SimError(f"episodes={self.episodes} must be >= 0 (0 = until stopped)")
         if self.seed < 0:
             raise SimError(f"seed={self.seed} must be >= 0")
+        if self.control_miss_limit < 1:
+            raise SimError(f"control_miss_limit={self.control_miss_limit} must be >= 1")
+
+
+@dataclass(frozen=True)
+class TickOutcome:
+    """What the gate decided for one tick when it was closed (:meth:`ControlGate.take`).
+
+    Fields:
+        commands: the command of every live vehicle (received, or BRAKE).
+        timed_out: vehicles waited for whose control did not come (they brake).
+        unresponsive: vehicles not waited for this tick (braked unless they answered).
+        lost: vehicles that became unresponsive with this tick (log them).
+    """
+
+    commands: dict[int, VehicleCommand]
+    timed_out: list[int]
+    unresponsive: list[int]
+    lost: list[int]
 
 
 @dataclass
 class ControlGate:
-    """Controls received for the tick being waited on (lockstep) or the latest (realtime)."""
+    """Controls of the tick being waited on (lockstep), and who is still answering.
+
+    A live vehicle whose control of ``miss_limit`` ticks in a row did not come in time is
+    *unresponsive*: it brakes and the gate stops waiting for it, so the others go on at full
+    pace; any control from it afterwards (even a late one) makes it responsive again from the
+    next tick. The first accepted control of a vehicle for a tick is the one applied: a later,
+    different one for the same tick is rejected (it cannot overwrite the agent's).
+    """
 
     agent_ids: tuple[int, ...]
+    miss_limit: int = 3
     commands: dict[int, VehicleCommand] = field(default_factory=dict)
     episode: int = -1
     tick: int = -1
+    live: frozenset[int] = frozenset()
     waiting_for: frozenset[int] = frozenset()
     deadline_s: float = math.inf
+    misses: dict[int, int] = field(default_factory=dict)
+    unresponsive: set[int] = field(default_factory=set)
+    recovered: list[int] = field(default_factory=list)  # heard again; drained by the node
 
     def open(self, episode: int, tick: int, live: set[int], now_s: float, timeout_s: float
              ) -> None:
-        """Start waiting for the controls of ``(episode, tick)`` from the live vehicles."""
+        """Start waiting for the controls of ``(episode, tick)`` from the live, responsive
+        vehicles."""
         self.episode, self.tick = episode, tick
-        self.waiting_for = frozenset(live)
+        self.live = frozenset(live)
+        self.waiting_for = frozenset(live - self.unresponsive)
         self.commands = {}
         self.deadline_s = now_s + timeout_s
 
+    def heard(self, vehicle_id: int) -> None:
+        """An authentic control of ``vehicle_id`` arrived (for any tick): it is alive."""
+        self.misses[vehicle_id] = 0
+        if vehicle_id in self.unresponsive:
+            self.unresponsive.discard(vehicle_id)
+            self.recovered.append(vehicle_id)
+
     def offer(self, vehicle_id: int, episode: int, tick: int, command: VehicleCommand) -> str:
-        """A control arrived; returns "" if taken, else why it was not."""
+        """An authentic control arrived; returns "" if taken, else why it was not."""
         if vehicle_id not in self.agent_ids:
             return f"unknown vehicle id {vehicle_id}; agents are {list(self.agent_ids)}"
+        self.heard(vehicle_id)
         if (episode, tick) != (self.episode, self.tick):
             return (f"control of vehicle {vehicle_id} is for episode {episode} tick {tick}, "
                     f"waiting for episode {self.episode} tick {self.tick}")
+        previous = self.commands.get(vehicle_id)
+        if previous is not None:
+            if previous == command:
+                return ""  # the same command again (a DDS resend): harmless
+            return (f"second, different control of vehicle {vehicle_id} for tick {tick}: the "
+                    "first one stays (another writer on the topic?)")
         self.commands[vehicle_id] = command
         return ""
 
+    @property
+    def is_open(self) -> bool:
+        """A tick is being waited on (between :meth:`open` and :meth:`take`)."""
+        return self.deadline_s < math.inf
+
     def complete(self) -> bool:
-        """Every live vehicle of the tick has answered."""
+        """Every awaited vehicle of the tick has answered."""
         return self.waiting_for.issubset(self.commands)
 
     def expired(self, now_s: float) -> bool:
@@ -122,18 +188,32 @@ class ControlGate:
         return now_s >= self.deadline_s
 
     def missing(self) -> list[int]:
-        """Live vehicles without a control for the tick."""
+        """Awaited vehicles without a control for the tick."""
         return sorted(self.waiting_for - set(self.commands))
 
-    def take(self) -> tuple[dict[int, VehicleCommand], list[int]]:
-        """The commands to apply (missing ones brake) and the ids that timed out."""
-        missing = self.missing()
+    def take(self) -> TickOutcome:
+        """Close the tick: the commands to apply (missing ones brake) and who was missing."""
+        timed_out = self.missing()
         commands = dict(self.commands)
-        for vid in missing:
+        for vid in self.live - set(commands):
             commands[vid] = BRAKE
+        lost = []
+        for vid in timed_out:
+            self.misses[vid] = self.misses.get(vid, 0) + 1
+            if self.misses[vid] >= self.miss_limit and vid not in self.unresponsive:
+                self.unresponsive.add(vid)
+                lost.append(vid)
+        unresponsive = sorted((self.live - self.waiting_for) - set(self.commands))
         self.waiting_for = frozenset()
+        self.live = frozenset()
         self.deadline_s = math.inf
-        return commands, missing
+        return TickOutcome(commands, timed_out, unresponsive, lost)
+
+    def reset(self) -> None:
+        """A new episode: everybody is awaited again (a restarted agent gets its chance)."""
+        self.misses.clear()
+        self.unresponsive.clear()
+        self.recovered.clear()
 
 
 @dataclass

@@ -26,12 +26,15 @@ from sensor_msgs.msg import Image
 
 from rccmarl_msgs.msg import StepInfo, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ResetEpisode
-from rccmarl_ros.node_util import ParameterError, declare_config, run
+from rccmarl_ros.auth import AuthError, Authenticator
+from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_ros.writers import (RECORDER_PENDING, RECORDER_READY, WriterWatch,
+                                 writers_from_infos)
 from sim_node.convert import command_from_msg, image_msg, stamp_of, state_msg, step_info_msg
 from sim_node.core.config import SCENARIOS, SimConfig
 from sim_node.core.env import IntersectionEnv, Status
 from sim_node.core.errors import SimError
-from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig
+from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcome
 
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
 
@@ -50,7 +53,20 @@ class SimNode(Node):
         except SimError as exc:
             raise ParameterError(str(exc)) from exc
         self.agent_ids = tuple(self.env.agent_ids)
-        self.gate = ControlGate(self.agent_ids)
+        self.gate = ControlGate(self.agent_ids, cfg.control_miss_limit)
+        try:
+            self.auth = Authenticator.from_parameters(cfg.authenticate, cfg.auth_key_file)
+        except AuthError as exc:
+            raise ParameterError(str(exc)) from exc
+        self.watch = WriterWatch(cfg.trusted_writers)
+        # guarded topics per vehicle: nobody but the system's own nodes may write them
+        self.guarded = {k: [f"/vehicle_{k}/{leaf}" for leaf in
+                            ("control", "features", "camera/image_raw", "camera/image_attacked")]
+                        for k in self.agent_ids}
+        self.rejected_by: dict[int, int] = {k: 0 for k in self.agent_ids}
+        self.neigh_flags: dict[int, bool] = {}  # neighbours_timed_out of the tick's controls
+        self.unresponsive_last: list[bool] = [False] * len(self.agent_ids)
+        self.neigh_last: list[bool] = [False] * len(self.agent_ids)
         self.latest: dict[int, Any] = {}  # realtime: latest command per vehicle
         self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/camera/image_raw", QOS)
                            for k in self.agent_ids}
@@ -68,6 +84,7 @@ class SimNode(Node):
         self.next_scenario = cfg.scenario
         self.summary: EpisodeSummary | None = None
         self.rejected = 0
+        self.log_throttle = Throttle(1.0)
         self.timed_out_last: list[bool] = [False] * len(self.agent_ids)
         self.started = False
         self.finished = False
@@ -91,6 +108,10 @@ class SimNode(Node):
         self.latest.clear()  # realtime: a command of the last episode must not drive this one
         self.summary = EpisodeSummary(self.agent_ids)
         self.timed_out_last = [False] * len(self.agent_ids)
+        self.unresponsive_last = [False] * len(self.agent_ids)
+        self.neigh_last = [False] * len(self.agent_ids)
+        self.rejected_by = {k: 0 for k in self.agent_ids}
+        self.gate.reset()
         info = self.env.last_info
         assert info is not None
         self.summary.add(info)
@@ -137,11 +158,56 @@ class SimNode(Node):
             self.state_pubs[vid].publish(state_msg(o, env.episode, env.tick, sec, nsec))
         info = env.last_info
         assert info is not None
-        self.info_pub.publish(step_info_msg(info, self.timed_out_last, sec, nsec))
+        foreign = self.check_writers()
+        self.info_pub.publish(step_info_msg(
+            info, self.timed_out_last, sec, nsec, unresponsive=self.unresponsive_last,
+            neighbours_timed_out=self.neigh_last, foreign_writers=foreign,
+            rejected_controls=[self.rejected_by[k] for k in self.agent_ids]))
         self.tick_wall.append(time.monotonic())
         live = {vid for vid in self.agent_ids if not obs[vid].done}
+        self.neigh_flags = {}
         self.gate.open(env.episode, env.tick, live, time.monotonic(),
                        self.config.control_timeout_s)
+
+    def check_writers(self) -> list[int]:
+        """Strangers on each vehicle's guarded topics, from the graph (checked every tick)."""
+        counts = []
+        for vid in self.agent_ids:
+            for topic in self.guarded[vid]:
+                try:
+                    infos = self.get_publishers_info_by_topic(topic)
+                except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
+                    self.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
+                                              throttle_duration_sec=5.0)
+                    continue
+                for w in self.watch.update(topic, vid, writers_from_infos(infos)):
+                    self.get_logger().error(
+                        f"foreign writer on {topic}: node {w.node} (gid {w.gid[:24]}) is not "
+                        f"one of {list(self.config.trusted_writers)}; "
+                        + ("its unsigned or forged messages are rejected"
+                           if self.auth.enabled else
+                           "authentication is off: it may drive the vehicle"))
+            counts.append(self.watch.count(self.guarded[vid]))
+        return counts
+
+    def close_tick(self) -> None:
+        """Lockstep: the tick is complete or expired; log who was lost or back, then step."""
+        outcome: TickOutcome = self.gate.take()
+        for vid in self.gate.recovered:
+            self.get_logger().info(f"vehicle {vid} answers again: it is waited for again")
+        self.gate.recovered.clear()
+        if outcome.timed_out:
+            self.get_logger().warning(
+                f"tick {self.gate.tick}: no control from vehicle(s) {outcome.timed_out} "
+                f"within {self.config.control_timeout_s:.2f} s; they brake")
+        for vid in outcome.lost:
+            self.get_logger().error(
+                f"vehicle {vid} is unresponsive: no control for {self.config.control_miss_limit}"
+                " ticks in a row; it brakes and is not waited for until it is heard from again")
+        self.unresponsive_last = [vid in self.gate.unresponsive or vid in outcome.unresponsive
+                                  for vid in self.agent_ids]
+        self.neigh_last = [self.neigh_flags.get(vid, False) for vid in self.agent_ids]
+        self.advance(outcome.commands, outcome.timed_out)
 
     def advance(self, commands: dict[int, Any], timed_out: list[int]) -> None:
         """Step the core with the commands, then publish the new tick (or end the episode)."""
@@ -154,6 +220,7 @@ class SimNode(Node):
             # publish the final tick too: recorders and agents see every outcome
             self.publish_tick()
             self.gate.take()
+            self.gate.recovered.clear()
             self.end_episode()
         else:
             self.publish_tick()
@@ -170,16 +237,25 @@ class SimNode(Node):
             except SimError as exc:
                 reason = f"control of vehicle {topic_vehicle} rejected: {exc}"
         if not reason:
+            why = self.auth.check("control", msg)
+            if why:
+                reason = f"control on /vehicle_{topic_vehicle}/control rejected: {why}"
+        if not reason:
             if self.config.mode == "realtime":
                 self.latest[topic_vehicle] = command
                 return
             reason = self.gate.offer(topic_vehicle, msg.episode, msg.tick, command)
+            if not reason and (msg.episode, msg.tick) == (self.gate.episode, self.gate.tick):
+                self.neigh_flags[topic_vehicle] = bool(msg.neighbours_timed_out)
         if reason:
             self.rejected += 1
-            self.get_logger().warning(f"{reason} (rejected so far: {self.rejected})")
+            if topic_vehicle in self.rejected_by:
+                self.rejected_by[topic_vehicle] += 1
+            if self.log_throttle.allow(reason, time.monotonic()):
+                self.get_logger().warning(f"{reason} (rejected so far: {self.rejected})")
             return
-        if self.started and self.gate.waiting_for and self.gate.complete():
-            self.advance(*self.gate.take())
+        if self.started and self.gate.is_open and self.gate.complete():
+            self.close_tick()
 
     def on_timer(self) -> None:
         """Start when the agents are there; lockstep timeouts; realtime stepping."""
@@ -198,6 +274,7 @@ class SimNode(Node):
                             for k in self.agent_ids)
                 ready = ready and (self.info_pub.get_subscription_count()
                                    >= self.config.step_info_subscribers)
+                ready = ready and self.recorders_ready() and self.own_publishers_matched()
                 if ready:
                     self.ready_at = now + self.config.settle_s
                 elif now >= self.start_deadline:
@@ -218,12 +295,25 @@ class SimNode(Node):
             self.gate.take()
             self.advance(commands, missing)
             return
-        if self.gate.waiting_for and self.gate.expired(time.monotonic()):
-            missing = self.gate.missing()
-            self.get_logger().warning(
-                f"tick {self.gate.tick}: no control from vehicle(s) {missing} within "
-                f"{self.config.control_timeout_s:.2f} s; they brake")
-            self.advance(*self.gate.take())
+        if self.gate.is_open and (self.gate.complete() or self.gate.expired(time.monotonic())):
+            self.close_tick()
+
+    def recorders_ready(self) -> bool:
+        """No recorder in the graph is still matching the publishers it must record."""
+        pending = self.count_subscribers(RECORDER_PENDING)
+        if pending and self.ready_at is None:
+            self.get_logger().info(
+                f"waiting for {pending} recorder(s) to match every publisher "
+                f"({self.count_subscribers(RECORDER_READY)} ready)", throttle_duration_sec=2.0)
+        return pending == 0
+
+    def own_publishers_matched(self) -> bool:
+        """Every subscription the graph shows on the sim's topics is matched with its writer
+        (a writer sends nothing to a reader it has not matched yet)."""
+        pubs = [*self.image_pubs.values(), *self.state_pubs.values(), self.info_pub,
+                self.clock_pub]
+        return all(p.get_subscription_count() >= self.count_subscribers(p.topic_name)
+                   for p in pubs)
 
     def on_reset(self, request: Any, response: Any) -> Any:
         """Service: start a new episode now with the given scenario / seed."""

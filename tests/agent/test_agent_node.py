@@ -107,8 +107,12 @@ def test_bad_input_is_rejected_and_the_agent_keeps_running(ros_system):
     img_pub.publish(_image(w=100, sec=1))
     img_pub.publish(_image(enc="bgr8", sec=2))
     st_pub.publish(_state(sec=3, steer=math.nan))
-    nb_pub.publish(EncodedFeatures(vehicle_id=2, checkpoint_id="another-model",
-                                   features=[0.0] * 64))
+    other_model = EncodedFeatures(vehicle_id=2, checkpoint_id="another-model",
+                                  features=[0.0] * 64)
+    nb_pub.publish(other_model)  # unsigned: not from this system
+    agent.wait_for_log("rejected features on /vehicle_2/features: it carries no auth tag")
+    ros_system.auth().sign("features", other_model)  # signed, but of another model
+    nb_pub.publish(other_model)
     agent.wait_for_log("rejected features of vehicle 2: checkpoint 'another-model'")
     agent.wait_for_log(r"rejected camera image: image is 100x80, expected 160x80")
     agent.wait_for_log(r"rejected camera image: image encoding is 'bgr8'")

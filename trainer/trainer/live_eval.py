@@ -107,6 +107,12 @@ class NodeGroup:
                         ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
                         PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0",
                         RCUTILS_LOGGING_BUFFERED_STREAM="0")
+        # a fresh message-auth key per group: its nodes trust each other and nobody else
+        from rccmarl_ros.auth import ENV_KEY_FILE, create_key_file
+
+        key = self.log_dir / "run.key"
+        create_key_file(key, overwrite=True)
+        self.env[ENV_KEY_FILE] = str(key)
 
     def __enter__(self) -> NodeGroup:
         return self

@@ -12,6 +12,15 @@ Log time of a message = the DDS *received* timestamp from the message info (syst
 falling back to the recorder's system clock when the middleware gives none; sim time is in the
 messages' header stamps, which is what the dataset joins on.
 
+Completeness (docs/bags.md): until every subscription has matched every publisher the graph
+shows on its topic, and every core topic of ``expect_vehicles`` has a matched publisher, the
+recorder holds a subscription on ``/rccmarl/recorder/pending``; then it moves it to
+``/rccmarl/recorder/ready``. The sim does not step tick 0 while any recorder is pending, so an
+episode is recorded from its first message, however the nodes were started. The summary warns
+for every per-vehicle topic with fewer messages than the recorded step infos say it must have
+(one per tick; controls one per tick the vehicle was live). Core topics are ``/clock``,
+``/sim/step_info`` and each vehicle's camera, state and control (features when published).
+
 Crash safety: chunks are closed and flushed every ``flush_period_s`` and whenever they exceed
 ``chunk_size_bytes``, so a SIGKILL loses at most that much; the dataset reads such a bag
 without its metadata.yaml (see :mod:`trainer.bagio`). SIGINT / SIGTERM, ``duration_s`` and
@@ -31,8 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trainer.bagio import (TOPIC_CLOCK, BagWriter, expected_type, is_rccmarl_topic,
-                           typestore, vehicle_topic)
+from rccmarl_ros.writers import RECORDER_PENDING, RECORDER_READY
+from trainer.bagio import (TOPIC_CLOCK, BagWriter, deserialize, expected_type, is_rccmarl_topic,
+                           parse_vehicle_topic, typestore, vehicle_topic)
 from trainer.errors import ConfigError
 
 __all__ = ["RecorderConfig", "Recorder", "main"]
@@ -127,11 +137,50 @@ class Recorder:
         self.last_msg_wall: float | None = None
         self.errors = 0
         self._discovery = node.create_timer(cfg.discovery_period_s, self.poll_graph)
+        # ready marker (see the module docstring); checked often until the system runs
+        from std_msgs.msg import Empty
+
+        self._marker_type = Empty
+        self._marker = node.create_subscription(Empty, RECORDER_PENDING, lambda _m: None, 1)
+        self.ready = False
+        self._ready_timer = node.create_timer(0.05, self.check_ready)
+        # completeness: ticks and live ticks per vehicle, from the recorded step infos
+        self.ticks = 0
+        self.live_ticks: dict[int, int] = {}
         self._flusher = node.create_timer(cfg.flush_period_s, self._flush)
-        for topic in _core_topics(cfg.expect_vehicles):
+        self._core = set(_core_topics(cfg.expect_vehicles))
+        for topic in sorted(self._core):
             if cfg.wants(topic):
                 self._subscribe(topic, [str(expected_type(topic))])
         self.poll_graph()
+
+    def check_ready(self) -> None:
+        """Move the graph marker to READY once every publisher is matched (or back)."""
+        try:
+            ready = self.all_matched()
+        except Exception as exc:  # noqa: BLE001 - a timer callback must log and go on
+            self.log.error(f"readiness check failed: {exc!r}")
+            return
+        if ready == self.ready:
+            return
+        self.ready = ready
+        self.node.destroy_subscription(self._marker)
+        topic = RECORDER_READY if ready else RECORDER_PENDING
+        self._marker = self.node.create_subscription(self._marker_type, topic,
+                                                     lambda _m: None, 1)
+        self.log.info("matched every publisher to record: ready" if ready else
+                      "a new publisher is not matched yet: pending")
+
+    def all_matched(self) -> bool:
+        """Every subscription matched every publisher in the graph; every core topic has one."""
+        self.poll_graph()
+        for topic in _core_topics(self.cfg.expect_vehicles):
+            # features are optional (a rule-based driver publishes none); matched if present
+            if (self.cfg.wants(topic) and not topic.endswith("/features")
+                    and self.node.count_publishers(topic) < 1):
+                return False
+        return all(sub.get_publisher_count() >= max(1, self.node.count_publishers(topic))
+                   for topic, sub in self._subs.items())
 
     def poll_graph(self) -> None:
         """Subscribe to every wanted topic that appeared since the last poll."""
@@ -139,6 +188,10 @@ class Recorder:
             for topic, types in self.node.get_topic_names_and_types():
                 if topic in self._subs or topic in self._skipped or not self.cfg.wants(topic):
                     continue
+                if topic.startswith("/rccmarl/"):
+                    continue  # graph markers (ours and other recorders'), never data
+                if self.node.count_publishers(topic) < 1 and topic not in self._core:
+                    continue  # only subscribers so far: subscribe once it has a publisher
                 self._subscribe(topic, types)
         except Exception as exc:  # noqa: BLE001 - a timer callback must log and go on
             self.log.error(f"graph poll failed: {exc!r}")
@@ -190,9 +243,44 @@ class Recorder:
                 stamp = int(info.get("received_timestamp", 0) or 0)
             self.writer.write_raw(topic, stamp or time.time_ns(), data)
             self.last_msg_wall = time.monotonic()
+            if topic == "/sim/step_info":
+                self._count_tick(data)
         except Exception as exc:  # noqa: BLE001 - log and go on; never lose the whole bag
             self.errors += 1
             self.log.error(f"cannot write a message of {topic}: {exc!r}")
+
+    def _count_tick(self, data: bytes) -> None:
+        try:
+            info = deserialize(bytes(data), "rccmarl_msgs/msg/StepInfo")
+        except Exception as exc:  # noqa: BLE001 - counting must never lose the bag
+            self.log.warning(f"cannot read a step info for the completeness check: {exc!r}",
+                             throttle_duration_sec=5.0)
+            return
+        self.ticks += 1
+        for vid, done in zip(info.vehicle_ids, info.done):
+            self.live_ticks[int(vid)] = self.live_ticks.get(int(vid), 0) + (not bool(done))
+
+    def incomplete(self) -> list[str]:
+        """Warnings for per-vehicle topics with fewer messages than the ticks recorded."""
+        out = []
+        counts = self.writer.counts
+        for topic in sorted(self._subs):
+            parsed = parse_vehicle_topic(topic)
+            if parsed is None or not self.ticks:
+                continue
+            vid, leaf = parsed
+            if leaf == "control":
+                want = self.live_ticks.get(vid, 0)
+            elif leaf in ("camera/image_raw", "state", "features", "camera/image_attacked"):
+                want = self.ticks if vid in self.live_ticks else 0
+            else:
+                continue
+            got = counts.get(topic, 0)
+            if got < want:
+                out.append(f"  WARNING: {topic} has {got} messages, the recorded episodes "
+                           f"need {want} (ticks{' the vehicle was live' * (leaf == 'control')})"
+                           "; the bag is incomplete")
+        return out
 
     def _flush(self) -> None:
         try:
@@ -227,6 +315,7 @@ class Recorder:
         lines += [f"  {t:<{width}}  {n}" for t, n in sorted(counts.items())]
         if self.errors:
             lines.append(f"  write errors: {self.errors} (see the log)")
+        lines += self.incomplete()
         return "\n".join(lines)
 
 
