@@ -1,0 +1,134 @@
+"""The live system under faults and intruders: a dead agent, a dead attacker, a stranger.
+
+Each test runs sim + three agents as a user would (``ros2 run``) and checks the episode
+finishes at nearly full pace with an outcome for every vehicle (issue 13, items 2 and 3).
+"""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+
+pytestmark = [pytest.mark.system, pytest.mark.slow]
+
+IDS = (1, 2, 3)
+TICKS = 50
+TIMEOUT_S = 0.5  # the sim's control_timeout_s in these tests
+MISS_LIMIT = 3
+
+
+def start_system(ros_system, remap2: bool = False, **sim_params):
+    """Agents first (agent 2 possibly behind the attacker's topic), then the sim."""
+    agents = {}
+    for k in IDS:
+        remaps = ({"camera/image_raw": "camera/image_attacked"} if remap2 and k == 2 else {})
+        agents[k] = ros_system.start("agent_node", "agent", name=f"agent{k}",
+                                     namespace=f"/vehicle_{k}",
+                                     params={"vehicle_id": k, "neighbour_timeout_s": 0.3},
+                                     remaps=remaps)
+    for k in IDS:
+        ros_system.wait_for_topic(f"/vehicle_{k}/control")
+    sim = ros_system.start("sim_node", "sim", params={
+        "scenario": "S1", "seed": 2, "max_ticks": TICKS, "control_timeout_s": TIMEOUT_S,
+        "control_miss_limit": MISS_LIMIT, "settle_s": 1.0, **sim_params})
+    ros_system.wait_for_topic("/sim/step_info")
+    return sim, agents
+
+
+def outcomes_logged(sim) -> None:
+    log = sim.log()
+    assert "episode 0 finished" in log
+    for k in IDS:
+        assert f"vehicle {k}: outcome" in log
+
+
+def test_a_killed_agent_is_braked_and_the_others_go_on_at_full_pace(ros_system):
+    from rccmarl_msgs.msg import StepInfo
+
+    infos = ros_system.collect("/sim/step_info", StepInfo)
+    arrivals: list[float] = []
+    ros_system.probe.node.create_subscription(
+        StepInfo, "/sim/step_info", lambda _m: arrivals.append(time.monotonic()), 100)
+    sim, agents = start_system(ros_system)
+    infos.wait_for(8, timeout_s=90)
+    ros_system.kill(agents[2])
+    killed_at = len(infos.snapshot())
+    assert sim.wait_exit(120) == 0
+    steps = infos.snapshot()
+    assert steps[-1].episode_done and steps[-1].tick == TICKS
+    timed_out = [m.tick for m in steps if m.control_timed_out[1]]
+    # vehicle 2 was waited for MISS_LIMIT ticks (give or take the tick it died in), never again
+    assert MISS_LIMIT <= len(timed_out) <= MISS_LIMIT + 1, timed_out
+    flagged = [m.tick for m in steps if m.unresponsive[1]]
+    assert flagged and flagged[0] <= timed_out[-1] + 1
+    assert all(m.unresponsive[1] for m in steps if m.tick > flagged[0] and not m.done[1])
+    assert not any(m.control_timed_out[0] or m.control_timed_out[2] for m in steps)
+    # after it was dropped the others run at full pace: no tick waits for the timeout
+    after = arrivals[killed_at + MISS_LIMIT + 2:]
+    gaps = [b - a for a, b in zip(after, after[1:])]
+    assert gaps and max(gaps) < TIMEOUT_S, f"slowest tick after the drop: {max(gaps):.2f} s"
+    assert "vehicle 2 is unresponsive" in sim.log()
+    outcomes_logged(sim)
+
+
+def test_a_killed_attacker_starves_its_agent_which_says_so_and_the_episode_finishes(ros_system):
+    from rccmarl_msgs.msg import StepInfo
+
+    infos = ros_system.collect("/sim/step_info", StepInfo)
+    attacker = ros_system.start("attacker_node", "attacker", params={"targets": []})
+    attacker.wait_for_log("targets none", timeout_s=60)
+    sim, agents = start_system(ros_system, remap2=True)
+    infos.wait_for(8, timeout_s=90)
+    t_kill = time.monotonic()
+    ros_system.kill(attacker)
+    assert sim.wait_exit(120) == 0
+    elapsed = time.monotonic() - t_kill
+    steps = infos.snapshot()
+    assert steps[-1].episode_done
+    # at most MISS_LIMIT (+1) waits of TIMEOUT_S, the rest at full pace
+    assert elapsed < TICKS * 0.15 + (MISS_LIMIT + 1) * TIMEOUT_S + 10, elapsed
+    assert any(m.unresponsive[1] for m in steps)
+    assert not any(m.unresponsive[0] or m.unresponsive[2] for m in steps)
+    agents[2].wait_for_log("camera topic is silent", timeout_s=10)
+    outcomes_logged(sim)
+
+
+def test_an_intruder_answering_each_tick_changes_nothing_and_is_reported(ros_system):
+    from rccmarl_msgs.msg import StepInfo, VehicleControl, VehicleState
+
+    infos = ros_system.collect("/sim/step_info", StepInfo)
+    states = ros_system.collect("/vehicle_2/state", VehicleState)
+    controls = ros_system.collect("/vehicle_2/control", VehicleControl)
+    intruder = ros_system.publisher("/vehicle_2/control", VehicleControl)
+    sent = []
+
+    def answer(info: StepInfo) -> None:
+        # well formed, right id, episode and tick, sent at once: hard left, full throttle
+        msg = VehicleControl(vehicle_id=2, episode=info.episode, tick=info.tick, steer=1.0,
+                             throttle=1.0, checkpoint_id="intruder")
+        msg.header.stamp = info.header.stamp
+        intruder.publish(msg)
+        sent.append(info.tick)
+
+    ros_system.probe.node.create_subscription(StepInfo, "/sim/step_info", answer, 100)
+    sim, _agents = start_system(ros_system)
+    assert sim.wait_exit(120) == 0
+    steps = infos.snapshot()
+    assert steps[-1].episode_done and len(sent) > 10
+    log = sim.log()
+    assert "foreign writer on /vehicle_2/control: node /harness_probe" in log
+    assert "it carries no auth tag" in log
+    assert all(m.foreign_writers[1] >= 1 for m in steps[1:]), "counted in every StepInfo"
+    assert steps[-1].rejected_controls[1] >= 10
+    # the applied steer (state of tick t+1) is the agent's command of tick t, never the
+    # intruder's hard left
+    agent = {m.tick: m.steer for m in controls.snapshot() if m.checkpoint_id != "intruder"}
+    applied = {m.tick: m.steer for m in states.snapshot()}
+    checked = 0
+    for tick, steer in agent.items():
+        if tick + 1 in applied and not steps[tick + 1].done[1]:
+            assert abs(applied[tick + 1] - steer) < 1e-5, (tick, applied[tick + 1], steer)
+            checked += 1
+    assert checked > 10
+    assert not any(abs(applied[t] - 1.0) < 1e-6 for t in applied if t > 0)
