@@ -1,0 +1,103 @@
+"""Recorded episodes are complete from tick 0 and lockstep is reproducible, also under load.
+
+The nodes are started as the README's five terminals do (recorder first, the sim with its
+defaults: no ``step_info_subscribers``), once on a quiet machine and once with CPU-bound
+processes beside them (issue 13, items 1 and 5). Every per-vehicle topic must hold one message
+per tick (controls: per live tick), and the two bags must hold the same trajectories.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import defaultdict
+
+import pytest
+
+pytestmark = [pytest.mark.system, pytest.mark.slow]
+
+IDS = (1, 2, 3)
+TICKS = 30
+BURN = "import time\nend = time.monotonic() + 300\nwhile time.monotonic() < end:\n    pass\n"
+
+
+def run_recorded_episode(ros_system, bag, load: int) -> str:
+    """One episode as by hand; returns the recorder's summary."""
+    burners = [ros_system.start_command([sys.executable, "-c", BURN], name=f"burn{i}")
+               for i in range(load)]
+    rec = ros_system.start("trainer", "record", name="record", params={"output": str(bag)})
+    rec.wait_for_log("recording into", timeout_s=60)
+    sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 5,
+                                                      "max_ticks": TICKS})
+    agents = [ros_system.start("agent_node", "agent", name=f"agent{k}",
+                               namespace=f"/vehicle_{k}", params={"vehicle_id": k})
+              for k in IDS]
+    assert sim.wait_exit(240) == 0
+    time.sleep(1.0)
+    ros_system.stop(rec)
+    for node in [*agents, *burners]:
+        ros_system.stop(node)
+    assert "matched every publisher to record: ready" in rec.log()
+    return rec.log()
+
+
+def read_bag(bag):
+    from trainer.bagio import deserialize, open_bag, parse_vehicle_topic
+
+    counts: dict[str, int] = defaultdict(int)
+    controls: dict[tuple[int, int], tuple[float, float, bool]] = {}
+    infos = []
+    for raw in open_bag(bag).messages():
+        counts[raw.topic] += 1
+        parsed = parse_vehicle_topic(raw.topic)
+        if parsed and parsed[1] == "control":
+            m = deserialize(raw.data, raw.msgtype)
+            controls[(int(m.vehicle_id), int(m.tick))] = (
+                float(m.steer), float(m.throttle), bool(m.neighbours_timed_out))
+        elif raw.topic == "/sim/step_info":
+            infos.append(deserialize(raw.data, raw.msgtype))
+    return counts, controls, infos
+
+
+def assert_complete(bag, summary: str) -> None:
+    counts, controls, infos = read_bag(bag)
+    ticks = len(infos)
+    assert ticks == TICKS + 1 and [m.tick for m in infos] == list(range(ticks))
+    assert counts["/clock"] == ticks
+    for j, k in enumerate(IDS):
+        for leaf in ("camera/image_raw", "state", "features"):
+            assert counts[f"/vehicle_{k}/{leaf}"] == ticks, (k, leaf, counts)
+        live = sum(not m.done[j] for m in infos)
+        assert counts[f"/vehicle_{k}/control"] == live, (k, counts)
+        assert {t for (v, t) in controls if v == k} == {
+            m.tick for m in infos if not m.done[j]}
+    assert "WARNING" not in summary
+
+
+def test_episodes_are_complete_and_identical_with_and_without_load(ros_system, tmp_path):
+    quiet, loaded = tmp_path / "quiet", tmp_path / "loaded"
+    s1 = run_recorded_episode(ros_system, quiet, load=0)
+    s2 = run_recorded_episode(ros_system, loaded, load=2)
+    assert_complete(quiet, s1)
+    assert_complete(loaded, s2)
+    _, c1, i1 = read_bag(quiet)
+    _, c2, i2 = read_bag(loaded)
+    assert c1 == c2, "the same seed and policy give the same commands whatever the load"
+    assert not any(flag for (_s, _t, flag) in c1.values()), "every neighbour was waited for"
+    assert [list(m.status) for m in i1] == [list(m.status) for m in i2]
+    assert [list(m.reward) for m in i1] == [list(m.reward) for m in i2]
+
+
+def test_the_summary_warns_about_a_topic_with_fewer_messages_than_ticks(ros_system, tmp_path):
+    """Vehicle 3 is answered by nobody: its controls are missing and the summary says so."""
+    bag = tmp_path / "short"
+    rec = ros_system.start("trainer", "record", name="record", params={"output": str(bag)})
+    rec.wait_for_log("recording into", timeout_s=60)
+    sim = ros_system.start("sim_node", "sim", params={
+        "scenario": "S1", "seed": 5, "max_ticks": 8, "control_timeout_s": 0.2,
+        "wait_for_cameras": False, "start_timeout_s": 8.0})
+    ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2]})
+    assert sim.wait_exit(120) == 0
+    time.sleep(0.5)
+    ros_system.stop(rec)
+    assert "WARNING: /vehicle_3/control has 0 messages, the recorded episodes need" in rec.log()
