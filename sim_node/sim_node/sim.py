@@ -11,7 +11,11 @@ step info, so a crashed agent never deadlocks the simulator. In realtime mode it
 ``rate_hz`` with the latest command of each vehicle. A control with NaN or out-of-range values
 or of an unknown vehicle is rejected with a log line. ``/sim/reset_episode`` starts a new
 episode (scenario, seed). At the end of each episode it logs each agent's outcome, return and
-risk. All simulation is done by :mod:`sim_node.core`; this file only moves messages.
+risk. A vehicle silent for ``control_miss_limit`` ticks is braked and no longer waited for
+(unresponsive, in StepInfo) until heard from again; controls without a valid HMAC tag are
+rejected, and writers that are not the system's own on the vehicles' topics are reported
+(docs/security.md). Before tick 0 it waits for any recorder to be ready. All simulation is done
+by :mod:`sim_node.core`; this file only moves messages.
 """
 
 from __future__ import annotations
