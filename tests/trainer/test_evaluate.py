@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -92,7 +93,8 @@ def test_same_seeds_same_numbers(ckpts: list[str], full_run: Path, tmp_path: Pat
 
 
 @pytest.mark.parametrize("bad", ["unknown", "other_shape", "missing", "none_given"])
-def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path) -> None:
+def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
     args = ["--checkpoints", ckpts[0], *_FAST, "--out", str(tmp_path / "x")]
     if bad == "unknown":
         args += ["--conditions", "none,agent7"]
@@ -103,12 +105,17 @@ def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path) 
         match = "wide.pt has another network shape than .*a.pt"
     elif bad == "missing":
         args[1] = str(tmp_path / "nope.pt")
-        match = "nope.pt does not exist"
+        match = "nope.pt: no such file"
     else:
         args = args[2:]
-        match = "no checkpoints"
-    with pytest.raises(TrainerError, match=match):
-        main(args)
+        match = "give --checkpoints or --bags"
+    # one line and status 2 (argparse's usage errors exit 2 as well), never a traceback
+    try:
+        status = main(args)
+    except SystemExit as exc:
+        status = exc.code
+    assert status == 2
+    assert re.search(match, capsys.readouterr().err)
     assert not (tmp_path / "x" / "results.json").exists()
 
 

@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from trainer.cli import existing_file, guarded, prepare_output
 from trainer.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.errors import TrainerError
 from trainer.live_eval import (
@@ -311,6 +312,7 @@ def compute(cfg: DeviationConfig) -> dict[str, Any]:
     return summary
 
 
+@guarded("python -m trainer.action_deviation")
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; see the module docstring."""
     parser = argparse.ArgumentParser(
@@ -318,7 +320,8 @@ def main(argv: list[str] | None = None) -> int:
         description="Paper Fig. 8: replay a clean bag into the attacked system (all agents "
         "attacked) and compare the controls with the clean ones, tick by tick.")
     parser.add_argument("--bag", required=True, help="clean bag (recorded without attack)")
-    parser.add_argument("--checkpoint", required=True, help="the policy the bag was run with")
+    parser.add_argument("--checkpoint", required=True, type=existing_file,
+                        help="the policy the bag was run with")
     parser.add_argument("--eps", type=float, default=0.1)
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--variant", default="paper", choices=["paper", "projected"])
@@ -332,7 +335,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain-id", type=int, default=None)
     parser.add_argument("--start-timeout-s", type=float, default=120.0)
     parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = parser.parse_args(argv)
+    if not Path(args.bag).exists():
+        parser.error(f"--bag {args.bag}: no such bag")
+    prepare_output(args.out, overwrite=args.overwrite)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         cfg = DeviationConfig(bag=args.bag, checkpoint=args.checkpoint, out=args.out,

@@ -590,6 +590,10 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
 
 # --- reading ------------------------------------------------------------------------------------
 
+#: what a damaged-bag error tells the user to do
+REPAIR = ("repair it with `ros2 bag reindex BAG` (a ROS 2 install), or for MCAP move its "
+          "metadata.yaml away: then the readable chunks are recovered by streaming")
+
 @dataclass(frozen=True)
 class RawMessage:
     """One serialised message from a bag: topic, type name, log time and CDR bytes."""
@@ -622,7 +626,8 @@ class OpenedBag:
                     for conn, ts, data in reader.messages():
                         yield RawMessage(conn.topic, conn.msgtype, int(ts), data)
             except (ReaderError, McapError, struct.error, ValueError, EOFError) as exc:
-                raise BagError(f"{self.path}: bag is damaged, reading failed: {exc}") from None
+                raise BagError(f"{self.path}: bag is damaged, reading failed: {exc}; {REPAIR}"
+                               ) from None
             return
         for path in self.files:
             yield from self._stream_mcap(path)
@@ -703,7 +708,7 @@ def open_bag(path: str | os.PathLike[str]) -> OpenedBag:
             return OpenedBag(p, mcaps, recovered=True,
                              notes=[f"{p.name}: metadata or MCAP summary unusable ({exc}); "
                                     "reading the MCAP files directly"])
-        raise BagError(f"{p}: bag is damaged: {exc}") from None
+        raise BagError(f"{p}: bag is damaged: {exc}; {REPAIR}") from None
     topics = {c.topic: c.msgtype for c in reader.connections}
     reader.close()
     return OpenedBag(p, files, topics=topics, _reader=Reader(p))

@@ -31,6 +31,7 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import UniversalPolicy, images_to_tensor, raw_to_command
+from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.config import TrainConfig
 from trainer.methods import get_method
 from trainer.ppo import neighbour_slots
@@ -355,6 +356,7 @@ def write_bag(path: str | os.PathLike[str], episodes: list[EpisodeData],
     return write_episodes(path, episodes, checkpoint_id=checkpoint_id, writer_name="collector")
 
 
+@guarded("python -m trainer.collector")
 def main(argv: list[str] | None = None) -> int:
     """CLI: ``python -m trainer.collector --episodes 4 --out bags/run1 [--checkpoint P]``."""
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
@@ -365,23 +367,26 @@ def main(argv: list[str] | None = None) -> int:
         "For the live ROS system, record a bag with `ros2 run trainer record` instead; "
         "`python -m trainer.train --data BAG` learns from either.",
     )
-    parser.add_argument("--checkpoint", default=None, help="policy (default: shipped one)")
-    parser.add_argument("--episodes", type=int, default=1)
+    parser.add_argument("--checkpoint", default=None, type=existing_file,
+                        help="policy (default: shipped one)")
+    parser.add_argument("--episodes", type=positive_int, default=1)
     parser.add_argument("--scenario", default="S1")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--max-ticks", type=int, default=None)
+    parser.add_argument("--max-ticks", type=positive_int, default=None)
     parser.add_argument("--adversarial", action="store_true",
                         help="store BIM adversarial images beside the clean ones")
-    parser.add_argument("--adv-every-k", type=int, default=1)
-    parser.add_argument("--attack-iterations", type=int, default=20)
+    parser.add_argument("--adv-every-k", type=positive_int, default=1)
+    parser.add_argument("--attack-iterations", type=nonnegative_int, default=20)
     parser.add_argument("--deterministic", action="store_true", help="act with the Beta mean")
     parser.add_argument("--out", required=True, help="output bag directory")
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--threads", type=positive_int, default=2)
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     parser.add_argument("--live", action="store_true",
                         help="collect from the live ROS system instead (ros2 run sim, 3 agents "
                         "acting stochastically, the recorder; --adversarial adds the attacker "
                         "in shadow mode); needs `source ros_ws/env.sh`")
     args = parser.parse_args(argv)
+    prepare_output(args.out, overwrite=args.overwrite, what="output bag")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     if args.live:
         from trainer.live_collect import collect_live

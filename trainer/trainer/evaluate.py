@@ -44,6 +44,8 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
+from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
+                         unique_labels)
 from trainer.errors import TrainerError
 from trainer.ppo import neighbour_slots
 
@@ -558,13 +560,15 @@ def results_from_bags(bag_groups: list[list[str]], labels: list[str],
             "seconds_per_episode": {}, "source": "bags"}
 
 
+@guarded("python -m trainer.evaluate")
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; see the module docstring."""
     parser = argparse.ArgumentParser(
         prog="python -m trainer.evaluate",
         description="Evaluate policies under no attack and BIM attacks (paper Tables 2-5, "
         "Figures 6-9).")
-    parser.add_argument("--checkpoints", nargs="+", default=[], help="policy checkpoints")
+    parser.add_argument("--checkpoints", nargs="+", default=[], type=existing_file,
+                        help="policy checkpoints")
     parser.add_argument("--labels", nargs="+", default=None, help="one name per method")
     parser.add_argument("--bags", nargs="+", action="append", default=None,
                         help="recorded bags of one method instead of in-process runs "
@@ -572,18 +576,24 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bag-conditions", default=None,
                         help="comma-separated condition of each --bags group (default none)")
     parser.add_argument("--scenario", default="S1")
-    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--episodes", type=positive_int, default=50)
     parser.add_argument("--eps", type=float, default=0.1)
-    parser.add_argument("--iterations", type=int, default=20)
+    parser.add_argument("--iterations", type=nonnegative_int, default=20)
     parser.add_argument("--variant", default="paper", choices=["paper", "projected"])
     parser.add_argument("--loss", default="intent")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
-    parser.add_argument("--max-ticks", type=int, default=None)
-    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--max-ticks", type=positive_int, default=None)
+    parser.add_argument("--threads", type=positive_int, default=2)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = parser.parse_args(argv)
+    if not args.checkpoints and not args.bags:
+        parser.error("give --checkpoints or --bags")
+    if args.labels is not None and len(set(args.labels)) != len(args.labels):
+        parser.error(f"--labels must be unique, got {args.labels}")
+    prepare_output(args.out, overwrite=args.overwrite)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
     conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
@@ -605,7 +615,7 @@ def main(argv: list[str] | None = None) -> int:
             raise TrainerError(f"--bags: method/condition pairs without bags: {missing}; "
                                "give every label a bag for every condition")
     else:
-        labels = args.labels or [Path(p).stem for p in args.checkpoints]
+        labels = args.labels or unique_labels(args.checkpoints)
         results = evaluate_checkpoints(args.checkpoints, labels, cfg,
                                        progress=not args.no_progress)
     write_outputs(args.out, results)

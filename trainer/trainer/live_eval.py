@@ -34,6 +34,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from trainer.cli import existing_file, guarded, positive_int, prepare_output, unique_labels
 from trainer.errors import TrainerError
 from trainer.evaluate import CONDITIONS, EvalConfig, results_from_bags, write_outputs
 
@@ -435,17 +436,19 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     return write_outputs(cfg.out, results)
 
 
+@guarded("python -m trainer.live_eval")
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; see the module docstring."""
     parser = argparse.ArgumentParser(
         prog="python -m trainer.live_eval",
         description="Evaluate policies through the live ROS system (sim, attacker, agents, "
         "recorder) and compute the paper's tables and figures from the recorded bags.")
-    parser.add_argument("--checkpoint", nargs="+", required=True, help="policy checkpoint(s)")
+    parser.add_argument("--checkpoint", nargs="+", required=True, type=existing_file,
+                        help="policy checkpoint(s)")
     parser.add_argument("--label", nargs="+", default=None, help="one name per checkpoint")
     parser.add_argument("--conditions", default="none,all",
                         help=f"comma-separated subset of {','.join(CONDITIONS)}")
-    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--episodes", type=positive_int, default=3)
     parser.add_argument("--scenario", default="S1")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--eps", type=float, default=0.1)
@@ -461,12 +464,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--settle-s", type=float, default=3.0,
                         help="the sim's wait between seeing the agents and tick 0")
     parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = parser.parse_args(argv)
+    prepare_output(args.out, overwrite=args.overwrite)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         cfg = LiveEvalConfig(
             checkpoints=tuple(args.checkpoint),
-            labels=tuple(args.label or [Path(p).stem for p in args.checkpoint]),
+            labels=tuple(args.label or unique_labels(args.checkpoint)),
             out=args.out, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
             eps=args.eps, iterations=args.iterations, variant=args.variant, loss=args.loss,
             conditions=tuple(c.strip() for c in args.conditions.split(",") if c.strip()),

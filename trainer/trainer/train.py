@@ -34,6 +34,7 @@ from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
 from trainer import losses
+from trainer.cli import guarded, prepare_output
 from trainer.config import METHODS, TrainConfig
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
@@ -506,9 +507,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+@guarded("python -m trainer.train")
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out run (else refused unless --resume)")
+    args = parser.parse_args(argv)
+    if args.resume is None:
+        prepare_output(args.out, overwrite=args.overwrite, what="run folder",
+                       resume_hint=True)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         if args.method == "bc":
@@ -539,7 +547,7 @@ def main(argv: list[str] | None = None) -> int:
             trainer.resume(args.resume)
         trainer.train(stop_after=args.stop_after)
     except (TrainerError, CheckpointError, ConfigError) as exc:
-        _LOG.error("%s", exc)
+        _LOG.error("%s", " ".join(str(exc).split()))  # one line, however long the cause
         return 2
     return 0
 
