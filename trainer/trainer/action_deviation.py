@@ -41,7 +41,8 @@ import numpy as np
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 
-from trainer.bagio import BagError, open_bag, stamp_to_ns
+from trainer.bagio import BagError, deserialize, open_bag, stamp_to_ns
+from trainer.cli import existing_file, guarded, prepare_output
 from trainer.errors import TrainerError
 from trainer.live_eval import (
     AGENT_IDS,
@@ -128,7 +129,7 @@ def _controls(messages: Iterable[Any], store: Any, topics: dict[str, str],
         if not (raw.topic.startswith("/vehicle_") and raw.topic.endswith("/control")):
             continue
         try:
-            m = store.deserialize_cdr(raw.data, raw.msgtype)
+            m = deserialize(raw.data, raw.msgtype)
         except Exception as exc:  # noqa: BLE001 - one bad message does not end the run
             _LOG.warning("undecodable control on %s: %r", raw.topic, exc)
             continue
@@ -313,6 +314,7 @@ def compute(cfg: DeviationConfig) -> dict[str, Any]:
     return summary
 
 
+@guarded("python -m trainer.action_deviation")
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; see the module docstring."""
     parser = argparse.ArgumentParser(
@@ -320,7 +322,8 @@ def main(argv: list[str] | None = None) -> int:
         description="Paper Fig. 8: replay a clean bag into the attacked system (all agents "
         "attacked) and compare the controls with the clean ones, tick by tick.")
     parser.add_argument("--bag", required=True, help="clean bag (recorded without attack)")
-    parser.add_argument("--checkpoint", required=True, help="the policy the bag was run with")
+    parser.add_argument("--checkpoint", required=True, type=existing_file,
+                        help="the policy the bag was run with")
     parser.add_argument("--eps", type=float, default=0.1)
     parser.add_argument("--iterations", type=int, default=20)
     parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
@@ -334,7 +337,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--domain-id", type=int, default=None)
     parser.add_argument("--start-timeout-s", type=float, default=120.0)
     parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
     args = parser.parse_args(argv)
+    if not Path(args.bag).exists():
+        parser.error(f"--bag {args.bag}: no such bag")
+    prepare_output(args.out, overwrite=args.overwrite)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
         cfg = DeviationConfig(bag=args.bag, checkpoint=args.checkpoint, out=args.out,
