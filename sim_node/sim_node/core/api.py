@@ -8,7 +8,8 @@ import numpy as np
 
 from sim_node.core.reward import Status
 
-__all__ = ["VehicleCommand", "AgentObservation", "StepInfoData", "StepResult", "Status"]
+__all__ = ["VehicleCommand", "AgentObservation", "StepInfoData", "StepResult", "Status",
+           "TrafficData"]
 
 
 @dataclass(frozen=True)
@@ -71,3 +72,18 @@ class StepResult:
     rewards: dict[int, float]
     dones: dict[int, bool]
     info: StepInfoData
+
+
+@dataclass(frozen=True)
+class TrafficData:
+    """The surrounding (autopilot) traffic in the world at one tick; arrays are indexed alike.
+
+    Only vehicles that are in the world (spawned, not done) are listed; S1 has none.
+    """
+
+    vehicle_ids: np.ndarray  # (M,) int64, 101..107
+    xy_m: np.ndarray  # (M, 2) float64 world position of the body centre
+    yaw_rad: np.ndarray  # (M,) float64, counter-clockwise from +x
+    speed_mps: np.ndarray  # (M,) float64
+    length_m: float
+    width_m: float

@@ -18,7 +18,7 @@ import numpy as np
 
 from sim_node.core import risk as risk_mod
 from sim_node.core.api import (AgentObservation, Status, StepInfoData, StepResult,
-                               VehicleCommand)
+                               TrafficData, VehicleCommand)
 from sim_node.core.autopilot import Autopilot, DriverView
 from sim_node.core.config import GEOMETRY_COUNT, SCENARIOS, SimConfig
 from sim_node.core.errors import SimError
@@ -29,7 +29,7 @@ from sim_node.core.vehicle import VehicleState, step_vehicle, wrap_angle
 from sim_node.core.world import CollisionWorld
 
 __all__ = ["IntersectionEnv", "VehicleCommand", "AgentObservation", "StepResult",
-           "StepInfoData", "Status"]
+           "StepInfoData", "Status", "TrafficData"]
 
 _log = logging.getLogger(__name__)
 
@@ -144,6 +144,18 @@ class IntersectionEnv:
     def route(self, vehicle_id: int) -> Route:
         """Route (lane-centre polyline) of a vehicle in the current episode."""
         return self._vehicle(vehicle_id).route
+
+    def traffic(self) -> TrafficData:
+        """The surrounding traffic in the world now (S2's autopilot vehicles; S1: empty)."""
+        live = [v for v in self._vehicles.values() if not v.is_agent and v.live]
+        live.sort(key=lambda v: v.vehicle_id)
+        return TrafficData(
+            vehicle_ids=np.array([v.vehicle_id for v in live], dtype=np.int64),
+            xy_m=np.array([[v.state.x_m, v.state.y_m] for v in live],
+                          dtype=np.float64).reshape(-1, 2),
+            yaw_rad=np.array([v.state.yaw_rad for v in live], dtype=np.float64),
+            speed_mps=np.array([v.state.speed_mps for v in live], dtype=np.float64),
+            length_m=self.config.vehicle_length_m, width_m=self.config.vehicle_width_m)
 
     def vehicle_ids(self) -> list[int]:
         """All vehicle ids of the episode (agents then traffic)."""
