@@ -12,6 +12,7 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   "msg/EncodedFeatures.msg"
   "msg/StepInfo.msg"
   "msg/AttackReport.msg"
+  "msg/TrafficState.msg"
   "srv/ResetEpisode.srv"
   "srv/ReloadCheckpoint.srv"
   DEPENDENCIES std_msgs

@@ -8,9 +8,9 @@ from typing import Any
 
 import numpy as np
 
-from rccmarl_msgs.msg import StepInfo, VehicleControl, VehicleState
+from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from sensor_msgs.msg import Image
-from sim_node.core.env import AgentObservation, StepInfoData, VehicleCommand
+from sim_node.core.env import AgentObservation, StepInfoData, TrafficData, VehicleCommand
 from sim_node.core.errors import SimError
 
 FRAME_ID = "map"
@@ -73,6 +73,21 @@ def step_info_msg(info: StepInfoData, timed_out: list[bool], sec: int, nanosec: 
     msg.p_tot_system = float(info.p_tot_system)
     msg.control_timed_out = list(timed_out)
     msg.episode_done = bool(info.episode_done)
+    return msg
+
+
+def traffic_msg(traffic: TrafficData, episode: int, tick: int, sec: int, nanosec: int
+                ) -> TrafficState:
+    """The surrounding traffic in the world (ids, poses, speeds) as TrafficState."""
+    msg = TrafficState()
+    _set_header(msg, sec, nanosec)
+    msg.episode, msg.tick = episode, tick
+    msg.vehicle_ids = [int(v) for v in traffic.vehicle_ids]
+    msg.x_m = [float(v) for v in traffic.xy_m[:, 0]]
+    msg.y_m = [float(v) for v in traffic.xy_m[:, 1]]
+    msg.yaw_rad = [float(v) for v in traffic.yaw_rad]
+    msg.speed_mps = [float(v) for v in traffic.speed_mps]
+    msg.length_m, msg.width_m = float(traffic.length_m), float(traffic.width_m)
     return msg
 
 

@@ -4,7 +4,8 @@
         [-p episodes:=1] [-p control_timeout_s:=2.0] [-p max_ticks:=300]
 
 Per tick it publishes ``/clock``, then for each agent vehicle k ``/vehicle_k/camera/image_raw``
-(sensor_msgs/Image rgb8 160x80) and ``/vehicle_k/state``, then ``/sim/step_info``. In lockstep
+(sensor_msgs/Image rgb8 160x80) and ``/vehicle_k/state``, then ``/sim/traffic`` (S2's autopilot
+vehicles: ids, poses, speeds) and ``/sim/step_info``. In lockstep
 mode it then waits for ``/vehicle_k/control`` of that tick from every live vehicle; after
 ``control_timeout_s`` a vehicle without one brakes, the wait is logged and flagged in the next
 step info, so a crashed agent never deadlocks the simulator. In realtime mode it steps at
@@ -24,10 +25,11 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
-from rccmarl_msgs.msg import StepInfo, VehicleControl, VehicleState
+from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ResetEpisode
 from rccmarl_ros.node_util import ParameterError, declare_config, run
-from sim_node.convert import command_from_msg, image_msg, stamp_of, state_msg, step_info_msg
+from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
+                              traffic_msg)
 from sim_node.core.config import SCENARIOS, SimConfig
 from sim_node.core.env import IntersectionEnv, Status
 from sim_node.core.errors import SimError
@@ -60,6 +62,7 @@ class SimNode(Node):
             self.create_subscription(VehicleControl, f"/vehicle_{k}/control",
                                      lambda msg, k=k: self.on_control(k, msg), QOS)
         self.info_pub = self.create_publisher(StepInfo, "/sim/step_info", QOS)
+        self.traffic_pub = self.create_publisher(TrafficState, "/sim/traffic", QOS)
         self.clock_pub = self.create_publisher(Clock, "/clock", QOS)
         self.create_service(ResetEpisode, "/sim/reset_episode", self.on_reset)
 
@@ -135,6 +138,7 @@ class SimNode(Node):
             o = obs[vid]
             self.image_pubs[vid].publish(image_msg(o, sec, nsec))
             self.state_pubs[vid].publish(state_msg(o, env.episode, env.tick, sec, nsec))
+        self.traffic_pub.publish(traffic_msg(env.traffic(), env.episode, env.tick, sec, nsec))
         info = env.last_info
         assert info is not None
         self.info_pub.publish(step_info_msg(info, self.timed_out_last, sec, nsec))
@@ -249,7 +253,8 @@ class SimNode(Node):
         """Deliver what is still in flight (the final tick), then log counters."""
         from rclpy.duration import Duration
 
-        for pub in [*self.image_pubs.values(), *self.state_pubs.values(), self.info_pub]:
+        for pub in [*self.image_pubs.values(), *self.state_pubs.values(), self.traffic_pub,
+                    self.info_pub]:
             pub.wait_for_all_acked(Duration(seconds=1.0))
         self.get_logger().info(
             f"stopping after {self.episodes_done} episode(s); {self.rejected} controls rejected")

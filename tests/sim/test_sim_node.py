@@ -130,3 +130,31 @@ def test_integer_literal_is_accepted_for_a_float_parameter(ros_system):
     ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
     assert sim.wait_exit(60) == 0
     assert infos.snapshot()[-1].episode_done
+
+
+def test_s2_traffic_is_published_every_tick(ros_system):
+    """/sim/traffic carries the autopilot vehicles of each tick (ids, poses, speeds)."""
+    from rccmarl_msgs.msg import TrafficState
+    from sim_node.core.config import SimConfig
+    from sim_node.core.env import IntersectionEnv
+
+    infos = _step_infos(ros_system)
+    traffic = ros_system.collect("/sim/traffic", TrafficState)
+    sim = start_sim(ros_system, **{**SHORT, "scenario": "S2", "max_ticks": 15})
+    driver = ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    assert sim.wait_exit(90) == 0
+    got, steps = traffic.snapshot(), infos.snapshot()
+    assert [m.tick for m in got] == [m.tick for m in steps] == list(range(len(steps)))
+    core = IntersectionEnv(SimConfig(scenario="S2", render_images=False))
+    try:
+        core.reset(seed=SHORT["seed"])
+        want = core.traffic()
+    finally:
+        core.close()
+    first = got[0]
+    assert list(first.vehicle_ids) == want.vehicle_ids.tolist() and len(want.vehicle_ids) > 0
+    assert list(first.x_m) == pytest.approx(want.xy_m[:, 0].tolist())
+    assert list(first.y_m) == pytest.approx(want.xy_m[:, 1].tolist())
+    assert all(101 <= v <= 107 for m in got for v in m.vehicle_ids)
+    assert any(s > 0 for m in got for s in m.speed_mps), "the traffic drives"
+    ros_system.stop(driver)

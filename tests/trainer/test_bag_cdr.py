@@ -44,6 +44,8 @@ def _same(rosbags_msg: Any, rclpy_msg: Any, path: str = "") -> None:
 
 def test_rosbags_bytes_deserialise_with_rclpy(tmp_path: Path) -> None:
     ep = make_episode(0, ticks=2, features_dim=3, adversarial=True, done_at={0: 0})
+    ep.extra["traffic_ids"] = np.array([[101, 105], [105, 0]])  # 0: an empty slot
+    ep.extra["traffic_pose"] = np.arange(16, dtype=np.float64).reshape(2, 2, 4) * 0.5
     write_episodes(tmp_path / "bag", [ep], checkpoint_id="ck-1")
     store = bagio.typestore()
     seen: set[str] = set()
@@ -59,7 +61,7 @@ def test_rosbags_bytes_deserialise_with_rclpy(tmp_path: Path) -> None:
         _same(store.deserialize_cdr(back, raw.msgtype), theirs, raw.topic)
         seen.add(raw.msgtype)
     store_types = {bagio.T_STEP_INFO, bagio.T_STATE, bagio.T_FEATURES, bagio.T_CONTROL,
-                   bagio.T_IMAGE, bagio.T_CLOCK}
+                   bagio.T_IMAGE, bagio.T_CLOCK, bagio.T_TRAFFIC}
     assert store_types <= seen
     # AttackReport is not in episodes: round-trip one built by hand
     report = store.types[bagio.T_ATTACK_REPORT](
@@ -82,7 +84,7 @@ def test_type_hashes_equal_the_graphs() -> None:
     try:
         node = rclpy.create_node("hash_probe", context=ctx)
         names = [bagio.T_STEP_INFO, bagio.T_STATE, bagio.T_FEATURES, bagio.T_CONTROL,
-                 bagio.T_ATTACK_REPORT, bagio.T_IMAGE, bagio.T_CLOCK]
+                 bagio.T_ATTACK_REPORT, bagio.T_TRAFFIC, bagio.T_IMAGE, bagio.T_CLOCK]
         for i, name in enumerate(names):
             node.create_publisher(_rclpy_class(name), f"/hash_probe_{i}", 1)
         store = bagio.typestore()

@@ -17,6 +17,7 @@ def samples() -> dict[str, Any]:
         AttackReport,
         EncodedFeatures,
         StepInfo,
+        TrafficState,
         VehicleControl,
         VehicleState,
     )
@@ -75,7 +76,17 @@ def samples() -> dict[str, Any]:
     rep.duration_ms = 42.5
     rep.outcome, rep.shadow = AttackReport.OUTCOME_DELAYED, True
 
+    traffic = header(TrafficState(), 16)
+    traffic.episode, traffic.tick = 3, 41
+    traffic.vehicle_ids = [101, 104, 107]
+    traffic.x_m = [1.25, -30.5, 49.0]
+    traffic.y_m = [-1.75, 12.125, 0.5]
+    traffic.yaw_rad = [0.0, -1.5, 3.125]  # float32: exactly representable values
+    traffic.speed_mps = [7.0, 0.0, 3.5]
+    traffic.length_m, traffic.width_m = 4.5, 1.875
+
     return {
+        "TrafficState": traffic,
         "VehicleState": st,
         "VehicleControl": ctl,
         "EncodedFeatures": feat,

@@ -78,13 +78,16 @@ T_STATE = "rccmarl_msgs/msg/VehicleState"
 T_FEATURES = "rccmarl_msgs/msg/EncodedFeatures"
 T_CONTROL = "rccmarl_msgs/msg/VehicleControl"
 T_ATTACK_REPORT = "rccmarl_msgs/msg/AttackReport"
+T_TRAFFIC = "rccmarl_msgs/msg/TrafficState"
 
 TOPIC_CLOCK = "/clock"
 TOPIC_STEP_INFO = "/sim/step_info"
 TOPIC_ATTACK_REPORT = "/attacker/report"
+TOPIC_TRAFFIC = "/sim/traffic"
 
 LEAF_IMAGE = "camera/image_raw"
 LEAF_ADV_IMAGE = "camera/image_adversarial"
+LEAF_ATTACKED_IMAGE = "camera/image_attacked"  # the attacker's output the agents act on
 LEAF_STATE = "state"
 LEAF_FEATURES = "features"
 LEAF_CONTROL = "control"
@@ -93,6 +96,7 @@ LEAF_CONTROL = "control"
 VEHICLE_LEAF_TYPES: dict[str, str] = {
     LEAF_IMAGE: T_IMAGE,
     LEAF_ADV_IMAGE: T_IMAGE,
+    LEAF_ATTACKED_IMAGE: T_IMAGE,
     LEAF_STATE: T_STATE,
     LEAF_FEATURES: T_FEATURES,
     LEAF_CONTROL: T_CONTROL,
@@ -102,13 +106,14 @@ GLOBAL_TOPIC_TYPES: dict[str, str] = {
     TOPIC_CLOCK: T_CLOCK,
     TOPIC_STEP_INFO: T_STEP_INFO,
     TOPIC_ATTACK_REPORT: T_ATTACK_REPORT,
+    TOPIC_TRAFFIC: T_TRAFFIC,
 }
 
 _VEHICLE_TOPIC = re.compile(r"^/vehicle_(\d+)/(.+)$")
 
 #: The custom message types of the project, registered from their .msg files.
-RCCMARL_MSG_NAMES = ("AttackReport", "EncodedFeatures", "StepInfo", "VehicleControl",
-                     "VehicleState")
+RCCMARL_MSG_NAMES = ("AttackReport", "EncodedFeatures", "StepInfo", "TrafficState",
+                     "VehicleControl", "VehicleState")
 
 #: Offered QoS written into the bag's topic metadata: what the live system uses (reliable,
 #: volatile, keep last 100), so ``ros2 bag play`` republishes with the same contract.
@@ -417,6 +422,31 @@ def _extra(ep: EpisodeData, name: str, shape: tuple[int, ...], dtype: Any) -> np
     return arr
 
 
+def _traffic_extra(ep: EpisodeData) -> tuple[np.ndarray, np.ndarray] | None:
+    """``(traffic_ids (T, M), traffic_pose (T, M, 4))`` of an episode, or None without."""
+    if "traffic_ids" not in ep.extra:
+        return None
+    ids = np.asarray(ep.extra["traffic_ids"], dtype=np.int64)
+    if ids.ndim != 2 or ids.shape[0] != ep.num_ticks:
+        raise BagError(f"episode {ep.episode}: extra['traffic_ids'] has shape {ids.shape}, "
+                       f"expected ({ep.num_ticks}, M)")
+    pose = _extra(ep, "traffic_pose", (*ids.shape, 4), np.float64)
+    return ids, pose
+
+
+def make_traffic(store: Typestore, stamp_ns: int, episode: int, tick: int, ids: np.ndarray,
+                 pose: np.ndarray, length_m: float = 4.5, width_m: float = 1.8) -> Any:
+    """``rccmarl_msgs/TrafficState`` of one tick from padded rows (id 0 = empty slot); the body
+    size defaults to SimConfig's."""
+    keep = np.asarray(ids) > 0
+    p = np.asarray(pose, dtype=np.float64)[keep]
+    return store.types[T_TRAFFIC](
+        header=_header(store, stamp_ns, "world"), episode=episode, tick=tick,
+        vehicle_ids=np.asarray(ids, dtype=np.uint32)[keep], x_m=p[:, 0].copy(),
+        y_m=p[:, 1].copy(), yaw_rad=p[:, 2].astype(np.float32),
+        speed_mps=p[:, 3].astype(np.float32), length_m=length_m, width_m=width_m)
+
+
 def write_episodes(path: str | os.PathLike[str], episodes: Sequence[EpisodeData], *,
                    start_time_ns: int = 0, checkpoint_id: str = "",
                    chunk_size_bytes: int = 1024 * 1024, writer_name: str = "collector",
@@ -439,7 +469,10 @@ def write_episodes(path: str | os.PathLike[str], episodes: Sequence[EpisodeData]
     ``t - 1``. Action fields of rows with ``alive = False`` are not written (they read back as
     zeros). Optional extras written when present in ``episode.extra``: ``features`` (T, N, F)
     float32 (else the EncodedFeatures carry an empty vector, and the bag's custom data says
-    ``rccmarl.features: empty``), ``yaw_rad`` (T, N), ``pairwise_risk`` (T, N, N). Fields the
+    ``rccmarl.features: empty``), ``yaw_rad`` (T, N), ``pairwise_risk`` (T, N, N),
+    ``geometry`` (scalar), and the surrounding traffic ``traffic_ids`` (T, M) int (0 = empty
+    slot) with ``traffic_pose`` (T, M, 4) x_m, y_m, yaw_rad, speed_mps, written as
+    ``/sim/traffic`` at ticks ``t < T`` (before the step info, as the sim publishes it). Fields the
     schema does not hold (goal, length, route progress) are written as zeros.
     Log time of every message = its header stamp (sim time); the live recorder uses receive
     time instead, which the dataset does not rely on.
@@ -474,6 +507,7 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                        f"expected ({t_rows}, {n}, F)")
     yaw = _extra(ep, "yaw_rad", (t_rows, n), np.float64)
     pairwise = _extra(ep, "pairwise_risk", (t_rows, n, n), np.float32)
+    traffic = _traffic_extra(ep)
     types = store.types
     # done[t] per vehicle as the sim reports it at tick t (it stays done until the episode ends)
     done_at = np.zeros((t_rows + 1, n), dtype=bool)
@@ -504,6 +538,10 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                     status=int(ep.status[tick - 1, j]) if tick else 0,
                     done=bool(done_at[tick, j]))
                 bag.write(vehicle_topic(vid, LEAF_STATE), state, stamp)
+            if traffic is not None:
+                bag.write(TOPIC_TRAFFIC, make_traffic(store, stamp, int(ep.episode), tick,
+                                                      traffic[0][tick], traffic[1][tick]),
+                          stamp)
         prev = tick - 1
         info = types[T_STEP_INFO](
             header=_header(store, stamp, "world"), episode=int(ep.episode), tick=tick,

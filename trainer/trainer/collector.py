@@ -185,6 +185,11 @@ class Collector:
         rows: dict[str, list[npt.NDArray[Any]]] = {}
         adv_rows: list[npt.NDArray[np.uint8]] = []
         adv_mask: list[bool] = []
+        # what the episode videos show (trainer.render_episode) and the bag carries
+        view: dict[str, list[npt.NDArray[Any]]] = {"yaw_rad": [], "pairwise_risk": [],
+                                                   "traffic_ids": [], "traffic_pose": []}
+        traffic_fn = getattr(self.env, "traffic", None)
+        geometry = int(getattr(info, "geometry", 0))
         truncated = False
         tick = 0
         samples = 0
@@ -218,6 +223,11 @@ class Collector:
                 if alive[i]
             }
             p_tot, credit, p_sys = _risk_of(info, vids)
+            view["yaw_rad"].append(np.array([obs[v].yaw_rad for v in vids], np.float64))
+            view["pairwise_risk"].append(_pairwise_of(info, vids))
+            ids, pose = _traffic_of(traffic_fn)
+            view["traffic_ids"].append(ids)
+            view["traffic_pose"].append(pose)
             res = self.env.step(commands)
             next_obs = res.observations
             rows.setdefault("images", []).append(images)
@@ -277,6 +287,15 @@ class Collector:
         }
         if self.generate_adv:
             extra["adv_mask"] = np.array(adv_mask, dtype=bool)
+        extra["geometry"] = np.asarray(geometry)
+        extra["yaw_rad"] = np.stack(view["yaw_rad"])
+        extra["pairwise_risk"] = np.stack(view["pairwise_risk"])
+        if traffic_fn is not None:
+            width = max(len(r) for r in view["traffic_ids"])
+            extra["traffic_ids"] = np.stack([np.pad(r, (0, width - len(r)))
+                                             for r in view["traffic_ids"]])
+            extra["traffic_pose"] = np.stack([np.pad(r, ((0, width - len(r)), (0, 0)))
+                                              for r in view["traffic_pose"]])
         ep = EpisodeData(
             episode=self.episodes_done,
             seed=seed,
@@ -324,6 +343,24 @@ def _risk_of(
     p_tot = np.asarray(info.p_tot, dtype=np.float32)[order]
     credit = np.asarray(info.credit, dtype=np.float32)[order]
     return p_tot, credit, float(info.p_tot_system)
+
+
+def _pairwise_of(info: Any, vids: list[int]) -> npt.NDArray[np.float32]:
+    """The (N, N) P_risk matrix of the current tick in ``vids`` order (zeros without info)."""
+    n = len(vids)
+    if info is None or getattr(info, "pairwise_risk", None) is None:
+        return np.zeros((n, n), np.float32)
+    order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
+    return np.asarray(info.pairwise_risk, np.float32)[np.ix_(order, order)]
+
+
+def _traffic_of(traffic_fn: Any) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]:
+    """Traffic ids (M,) and poses (M, 4: x, y, yaw, speed) now; empty without traffic()."""
+    if traffic_fn is None:
+        return np.zeros(0, np.int64), np.zeros((0, 4), np.float64)
+    tr = traffic_fn()
+    pose = np.column_stack([tr.xy_m.reshape(-1, 2), tr.yaw_rad, tr.speed_mps])
+    return np.asarray(tr.vehicle_ids, np.int64), pose.astype(np.float64)
 
 
 def _rng_state(rng: np.random.Generator) -> dict[str, Any]:

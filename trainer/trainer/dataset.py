@@ -30,11 +30,13 @@ import numpy as np
 
 from trainer.bagio import (
     LEAF_ADV_IMAGE,
+    LEAF_ATTACKED_IMAGE,
     LEAF_CONTROL,
     LEAF_FEATURES,
     LEAF_IMAGE,
     LEAF_STATE,
     TOPIC_STEP_INFO,
+    TOPIC_TRAFFIC,
     BagError,
     expected_type,
     image_to_array,
@@ -107,17 +109,27 @@ class _Tables:
     features: dict[tuple[int, int, int], Any] = field(default_factory=dict)
     image: dict[tuple[int, int], np.ndarray | None] = field(default_factory=dict)
     adv: dict[tuple[int, int], np.ndarray | None] = field(default_factory=dict)
+    attacked: dict[tuple[int, int], np.ndarray | None] = field(default_factory=dict)
+    traffic: dict[tuple[int, int], Any] = field(default_factory=dict)
+    want_attacked: bool = False  # decode camera/image_attacked (for videos), else skip it
     counts: Counter[str] = field(default_factory=Counter)
     topics: set[str] = field(default_factory=set)
 
 
 def load_episodes(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str]], *,
-                  require_adversarial: bool = False) -> DatasetResult:
+                  require_adversarial: bool = False, attacked_frames: bool = False
+                  ) -> DatasetResult:
     """Read one or more bags (directories or .mcap/.db3 files) into episodes.
 
     With ``require_adversarial`` every bag must carry ``camera/image_adversarial`` for each
-    vehicle, and every alive row needs its adversarial frame. Raises :class:`BagError` naming
-    the file for a missing path, an empty, damaged or foreign bag, or missing required topics.
+    vehicle, and every alive row needs its adversarial frame. With ``attacked_frames`` the
+    frames the agents acted on under a live attack (``camera/image_attacked``) are kept too,
+    in ``extra["attacked_images"]`` (T, N, 80, 160, 3) with ``extra["attacked_valid"]``
+    (T, N); they are not needed for training, so they are skipped otherwise. The surrounding
+    traffic (``/sim/traffic``), when recorded, is in ``extra["traffic_ids"]`` (T, M; 0 = empty
+    slot) and ``extra["traffic_pose"]`` (T, M, 4: x_m, y_m, yaw_rad, speed_mps). Raises
+    :class:`BagError` naming the file for a missing path, an empty, damaged or foreign bag, or
+    missing required topics.
     """
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
@@ -125,7 +137,7 @@ def load_episodes(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str
     episodes: list[EpisodeData] = []
     for path in paths:
         report.files.append(str(path))
-        tables = _read_tables(Path(path), report)
+        tables = _read_tables(Path(path), report, attacked_frames)
         vids = _check_topics(Path(path), tables, require_adversarial)
         episodes += _build_episodes(Path(path), tables, vids, require_adversarial, report)
     for line in report.summary().splitlines()[1:]:
@@ -133,11 +145,11 @@ def load_episodes(paths: str | os.PathLike[str] | Sequence[str | os.PathLike[str
     return DatasetResult(episodes=episodes, report=report)
 
 
-def _read_tables(path: Path, report: DatasetReport) -> _Tables:
+def _read_tables(path: Path, report: DatasetReport, attacked_frames: bool = False) -> _Tables:
     """One pass over the bag: decode the rccmarl topics and index them."""
     bag = open_bag(path)
     store = typestore()
-    tables = _Tables()
+    tables = _Tables(want_attacked=attacked_frames)
     tables.topics.update(bag.topics)
     for raw in bag.messages():
         tables.topics.add(raw.topic)
@@ -145,6 +157,8 @@ def _read_tables(path: Path, report: DatasetReport) -> _Tables:
         want = expected_type(raw.topic)
         if want is None or raw.topic == "/clock" or raw.topic.startswith("/attacker/"):
             continue  # foreign topic, or one the join does not need
+        if not attacked_frames and raw.topic.endswith(LEAF_ATTACKED_IMAGE):
+            continue
         if raw.msgtype != want:
             report.undecodable[f"{raw.topic} (type {raw.msgtype}, expected {want})"] += 1
             continue
@@ -175,12 +189,20 @@ def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None
         else:
             tables.step[key2] = msg
         return
+    if topic == TOPIC_TRAFFIC:
+        key_t = (int(msg.episode), int(msg.tick))
+        if key_t in tables.traffic:
+            report.duplicates[topic] += 1
+        else:
+            tables.traffic[key_t] = msg
+        return
     parsed = parse_vehicle_topic(topic)
     if parsed is None:
         return
     vid, leaf = parsed
-    if leaf in (LEAF_IMAGE, LEAF_ADV_IMAGE):
-        table = tables.image if leaf == LEAF_IMAGE else tables.adv
+    if leaf in (LEAF_IMAGE, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE):
+        table = {LEAF_IMAGE: tables.image, LEAF_ADV_IMAGE: tables.adv,
+                 LEAF_ATTACKED_IMAGE: tables.attacked}[leaf]
         key_img = (vid, stamp_to_ns(msg.header.stamp))
         if key_img in table:
             report.duplicates[topic] += 1
@@ -385,6 +407,18 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
         "pairwise_risk": pairwise, "control_timed_out": ctrl_timeout,
         "neighbours_timed_out": neigh_timeout, "geometry": np.asarray(int(first.geometry)),
     }
+    extra.update(_traffic_rows(t, ep, ticks))
+    if t.attacked:
+        attacked = np.zeros((n_t, n, *IMAGE_SHAPE), np.uint8)
+        valid = np.zeros((n_t, n), bool)
+        for i, tick in enumerate(ticks):
+            for j, vid in enumerate(vids):
+                st = t.state[(vid, ep, tick)]
+                frame = t.attacked.get((vid, stamp_to_ns(st.header.stamp)))
+                if frame is not None:
+                    attacked[i, j], valid[i, j] = frame, True
+        if valid.any():
+            extra["attacked_images"], extra["attacked_valid"] = attacked, valid
     if feat_rows:
         dims = {v.shape[0] for v in feat_rows.values()}
         dim = max(dims)
@@ -403,3 +437,21 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
         extra=extra)
     data.validate()
     return data
+
+
+def _traffic_rows(t: _Tables, ep: int, ticks: range) -> dict[str, np.ndarray]:
+    """``traffic_ids`` (T, M) and ``traffic_pose`` (T, M, 4) of one episode; {} unrecorded."""
+    msgs = [t.traffic.get((ep, tick)) for tick in ticks]
+    if all(m is None for m in msgs):
+        return {}
+    width = max(len(m.vehicle_ids) for m in msgs if m is not None)
+    ids = np.zeros((len(msgs), width), np.int64)
+    pose = np.zeros((len(msgs), width, 4), np.float64)
+    for i, m in enumerate(msgs):
+        if m is None:
+            continue
+        cols = [m.x_m, m.y_m, m.yaw_rad, m.speed_mps]
+        k = min(len(m.vehicle_ids), *(len(c) for c in cols))  # a short array: keep what is whole
+        ids[i, :k] = np.asarray(m.vehicle_ids, np.int64)[:k]
+        pose[i, :k] = np.column_stack([np.asarray(c, np.float64)[:k] for c in cols])
+    return {"traffic_ids": ids, "traffic_pose": pose}

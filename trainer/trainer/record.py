@@ -31,8 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from trainer.bagio import (TOPIC_CLOCK, BagWriter, expected_type, is_rccmarl_topic,
-                           typestore, vehicle_topic)
+from trainer.bagio import (TOPIC_CLOCK, TOPIC_TRAFFIC, BagWriter, expected_type,
+                           is_rccmarl_topic, typestore, vehicle_topic)
 from trainer.errors import ConfigError
 
 __all__ = ["RecorderConfig", "Recorder", "main"]
@@ -97,8 +97,8 @@ class RecorderConfig:
 def _core_topics(vehicles: tuple[int, ...]) -> list[str]:
     """The topics every lockstep system publishes (see docs/architecture.md)."""
     leaves = ("camera/image_raw", "state", "features", "control")
-    return [TOPIC_CLOCK, "/sim/step_info"] + [vehicle_topic(v, leaf) for v in vehicles
-                                              for leaf in leaves]
+    return [TOPIC_CLOCK, "/sim/step_info", TOPIC_TRAFFIC] + [
+        vehicle_topic(v, leaf) for v in vehicles for leaf in leaves]
 
 
 def _import_msg(type_name: str) -> Any:
