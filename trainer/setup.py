@@ -28,6 +28,7 @@ setup(
             "bag_repair = trainer.convert:main",
             "live_eval = trainer.live_eval:main",
             "action_deviation = trainer.action_deviation:main",
+            "render_episode = trainer.render_episode:main",
         ],
     },
 )

@@ -54,7 +54,7 @@ class BirdseyeConfig:
     """Size of the bird's-eye panel: ``size_px`` square, showing +-``view_half_m`` metres."""
 
     size_px: int = 600
-    view_half_m: float = 55.0
+    view_half_m: float = 45.0
     legend: bool = True
 
     def __post_init__(self) -> None:
@@ -219,12 +219,16 @@ class BirdseyeRenderer:
             cv2.circle(img, c, r, _WHITE, 2, cv2.LINE_AA)
             _text(img, f"G{vid}", (c[0] + r + 2, c[1] + 5), 0.45, _WHITE)
         by_id = {m.vehicle_id: m for m in vehicles}
+        labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]] = []
         if pairwise_risk is not None:
-            self._draw_risk(img, by_id, np.asarray(pairwise_risk, float), list(risk_ids))
+            labels = self._draw_risk(img, by_id, np.asarray(pairwise_risk, float),
+                                     list(risk_ids))
         # Traffic first, agents on top; done vehicles under live ones.
         order = sorted(vehicles, key=lambda m: (m.is_agent, m.status == Status.ACTIVE))
         for m in order:
             self._draw_vehicle(img, m)
+        for text, org, color in labels:  # risk values stay readable over the vehicles
+            _text(img, text, org, 0.5, color, bold=True, style="box")
         if self.config.legend:
             self._draw_legend(img, any(not m.is_agent for m in vehicles))
         return img
@@ -259,10 +263,12 @@ class BirdseyeRenderer:
             _text(img, tag, (lx + tw + 4, ly), 0.5, tag_color, bold=True)
 
     def _draw_risk(self, img: np.ndarray, by_id: Mapping[int, VehicleMark], p: np.ndarray,
-                   ids: list[int]) -> None:
+                   ids: list[int]) -> list[tuple[str, tuple[int, int], tuple[int, int, int]]]:
+        """Draw the risk lines between live agents; return their labels (drawn last)."""
+        labels: list[tuple[str, tuple[int, int], tuple[int, int, int]]] = []
         n = len(ids)
         if p.shape != (n, n):
-            return
+            return labels
         for i in range(n):
             for j in range(i + 1, n):
                 a, b = by_id.get(ids[i]), by_id.get(ids[j])
@@ -275,26 +281,31 @@ class BirdseyeRenderer:
                 pa, pb = self._pt(a.x_m, a.y_m), self._pt(b.x_m, b.y_m)
                 cv2.line(img, pa, pb, (0, 0, 0), 3 + int(round(6 * risk)), cv2.LINE_AA)
                 cv2.line(img, pa, pb, color, 1 + int(round(6 * risk)), cv2.LINE_AA)
-                mid = ((pa[0] + pb[0]) // 2 + 6, (pa[1] + pb[1]) // 2 - 6)
-                _text(img, f"risk {risk:.2f}", mid, 0.5, color, bold=True)
+                # Label beside the middle of the line, pushed off it along its normal.
+                dx, dy = pb[0] - pa[0], pb[1] - pa[1]
+                norm = max(math.hypot(dx, dy), 1.0)
+                mx = (pa[0] + pb[0]) // 2 + int(round(-dy / norm * 16)) - 20
+                my = (pa[1] + pb[1]) // 2 + int(round(dx / norm * 16)) + 5
+                labels.append((f"{risk:.2f}", (mx, my), color))
+        return labels
 
     def _draw_legend(self, img: np.ndarray, with_traffic: bool) -> None:
         size = self.config.size_px
         h = 30
         y0 = size - h
-        img[y0:] = (0.25 * img[y0:] + 0.75 * np.array(_LEGEND_BG)).astype(np.uint8)
+        img[y0:] = (0.2 * img[y0:] + 0.8 * np.array(_LEGEND_BG)).astype(np.uint8)
         x = 8
         for vid, color in AGENT_COLORS.items():
             cv2.rectangle(img, (x, y0 + 9), (x + 18, y0 + 21), color, -1)
             cv2.rectangle(img, (x, y0 + 9), (x + 18, y0 + 21), _WHITE, 1)
             x += 22
-            x = _text(img, f"agent {vid}", (x, y0 + 20), 0.45, _WHITE) + 10
+            x = _text(img, f"agent {vid}", (x, y0 + 20), 0.45, _WHITE, style="plain") + 10
         if with_traffic:
             cv2.rectangle(img, (x, y0 + 9), (x + 18, y0 + 21), TRAFFIC_COLORS[1], -1)
             cv2.rectangle(img, (x, y0 + 9), (x + 18, y0 + 21), (20, 20, 20), 1)
-            x = _text(img, "traffic", (x + 22, y0 + 20), 0.45, _WHITE) + 10
+            x = _text(img, "traffic", (x + 22, y0 + 20), 0.45, _WHITE, style="plain") + 10
         cv2.line(img, (x, y0 + 15), (x + 24, y0 + 15), _risk_color(0.6), 4, cv2.LINE_AA)
-        x = _text(img, "pair risk", (x + 28, y0 + 20), 0.45, _WHITE) + 10
+        x = _text(img, "pairwise risk", (x + 28, y0 + 20), 0.45, _WHITE, style="plain") + 10
         # Scale bar: 10 m.
         bar = int(round(10 * self.config.px_per_m))
         xe = size - 10
@@ -302,7 +313,7 @@ class BirdseyeRenderer:
             cv2.line(img, (xe - bar, y0 + 15), (xe, y0 + 15), _WHITE, 2)
             for xx in (xe - bar, xe):
                 cv2.line(img, (xx, y0 + 10), (xx, y0 + 20), _WHITE, 2)
-            _text(img, "10 m", (xe - bar - 44, y0 + 20), 0.45, _WHITE)
+            _text(img, "10 m", (xe - bar - 44, y0 + 20), 0.45, _WHITE, style="plain")
         _text(img, "N", (size - 22, 22), 0.6, _WHITE, bold=True)
         cv2.arrowedLine(img, (size - 16, 48), (size - 16, 28), _WHITE, 2, cv2.LINE_AA,
                         tipLength=0.4)
@@ -315,18 +326,30 @@ def _risk_color(risk: float) -> tuple[int, int, int]:
 
 
 def _text(img: np.ndarray, text: str, org: tuple[int, int], scale: float,
-          color: tuple[int, int, int], bold: bool = False) -> int:
-    """Text with a dark outline (readable on any background); returns its right end (px)."""
+          color: tuple[int, int, int], bold: bool = False, style: str = "outline") -> int:
+    """Text at baseline ``org``; returns its right end (px).
+
+    ``style``: "outline" (a dark rim, readable on the map), "box" (on a dark translucent
+    box, for labels over busy pictures) or "plain" (on the dark panels around the views).
+    """
     if not text:
         return org[0]
     thick = 2 if bold else 1
-    cv2.putText(img, text, org, _FONT, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
+    (w, h), base = cv2.getTextSize(text, _FONT, scale, thick)
+    if style == "box":
+        x0, y0 = max(org[0] - 3, 0), max(org[1] - h - 4, 0)
+        x1, y1 = min(org[0] + w + 3, img.shape[1]), min(org[1] + base + 2, img.shape[0])
+        if x1 > x0 and y1 > y0:
+            img[y0:y1, x0:x1] = (img[y0:y1, x0:x1] * 0.3).astype(np.uint8)
+    elif style == "outline":
+        cv2.putText(img, text, org, _FONT, scale, (0, 0, 0), thick + 2, cv2.LINE_AA)
     cv2.putText(img, text, org, _FONT, scale, color, thick, cv2.LINE_AA)
-    (w, _), _ = cv2.getTextSize(text, _FONT, scale, thick)
     return org[0] + w
 
 
 def draw_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float = 0.5,
-              color: tuple[int, int, int] = _WHITE, bold: bool = False) -> int:
-    """Outlined text on an RGB image (for panels around the view); returns its right end."""
-    return _text(img, text, org, scale, color, bold)
+              color: tuple[int, int, int] = _WHITE, bold: bool = False,
+              style: str = "plain") -> int:
+    """Text on an RGB image for the panels around the view (styles as ``_text``); returns its
+    right end (px)."""
+    return _text(img, text, org, scale, color, bold, style)

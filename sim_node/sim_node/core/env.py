@@ -51,6 +51,11 @@ TRAFFIC_COLORS = ((230, 230, 230), (40, 160, 80), (30, 190, 200), (120, 60, 170)
                   (25, 25, 25), (160, 160, 40), (240, 120, 180))
 
 
+def agent_goal_s(route: Route, cfg: SimConfig) -> float:
+    """Arc length of an agent's goal on its route: ``goal_after_junction_m`` past the exit."""
+    return min(route.exit_s_m + cfg.goal_after_junction_m, route.length_m - 2.0)
+
+
 @dataclass
 class _Vehicle:
     vehicle_id: int
@@ -247,8 +252,7 @@ class IntersectionEnv:
         self._track(v, global_search=True)
         v.start_s_m = v.s_m
         if v.is_agent:
-            v.goal_s_m = min(v.route.exit_s_m + cfg.goal_after_junction_m,
-                             v.route.length_m - 2.0)
+            v.goal_s_m = agent_goal_s(v.route, cfg)
         else:
             v.goal_s_m = v.route.length_m - 3.0
 
