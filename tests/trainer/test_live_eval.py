@@ -49,7 +49,7 @@ def live_run(ckpt: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
 
     out = tmp_path_factory.mktemp("live") / "r"
     assert main(["--checkpoint", ckpt, "--label", "Tiny", "--conditions", "none,agent2",
-                 *_SHORT, "--out", str(out)]) == 0
+                 *_SHORT, "--videos", "1", "--out", str(out)]) == 0
     return out
 
 
@@ -76,6 +76,22 @@ def test_live_eval_bags_and_tables(live_run: Path) -> None:
     # the attack reached agent 2 only: the attacker's reports name it alone
     log = (live_run / "logs" / "Tiny_agent2" / "attacker.log").read_text()
     assert "targets [2]" in log and "attacked 0," not in log
+
+
+def test_live_eval_writes_episode_videos(live_run: Path) -> None:
+    """--videos 1: one video per condition from its bag, the attacked frames beside the clean
+    ones where the attacker was in the path."""
+    import cv2
+
+    widths = {}
+    for cond in ("none", "agent2"):
+        cap = cv2.VideoCapture(str(live_run / "videos" / f"Tiny_{cond}_episode0.mp4"))
+        assert cap.isOpened(), cond
+        assert int(cap.get(cv2.CAP_PROP_FRAME_COUNT)) == 20
+        widths[cond] = int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+        cap.release()
+    # the attacker relays camera/image_attacked in both conditions (pass-through in "none")
+    assert widths["none"] == widths["agent2"] >= 1500
 
 
 def test_action_deviation_from_replayed_bag(live_run: Path, ckpt: str, tmp_path: Path) -> None:

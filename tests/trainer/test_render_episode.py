@@ -190,3 +190,35 @@ def test_video_config_is_validated(bad) -> None:
 
     with pytest.raises(TrainerError, match=next(iter(bad))):
         VideoConfig(**bad)
+
+
+def test_evaluate_writes_videos_of_the_first_episodes(tmp_path: Path) -> None:
+    """`evaluate --videos 1`: one video per method and condition, the attacked agent's
+    frames beside its clean ones, frame count = the episode's ticks."""
+    import json
+
+    import torch
+
+    from agent_node.checkpoint import save_checkpoint
+    from agent_node.model import UniversalPolicy
+    from test_ppo import TINY_MODEL
+    from trainer.evaluate import main as evaluate_main
+
+    torch.manual_seed(3)
+    ckpt = tmp_path / "tiny.pt"
+    save_checkpoint(ckpt, UniversalPolicy(TINY_MODEL), method="init")
+    out = tmp_path / "eval"
+    assert evaluate_main(["--checkpoints", str(ckpt), "--labels", "Tiny", "--episodes", "2",
+                          "--max-ticks", "6", "--iterations", "1", "--conditions",
+                          "none,agent2", "--videos", "1", "--no-progress", "--threads", "1",
+                          "--out", str(out)]) == 0
+    res = json.loads((out / "results.json").read_text())
+    videos = sorted(p.name for p in (out / "videos").iterdir())
+    assert videos == ["Tiny_agent2_seed0.mp4", "Tiny_none_seed0.mp4"]
+    sizes = {}
+    for cond in ("none", "agent2"):
+        frames = _read_video(out / "videos" / f"Tiny_{cond}_seed0.mp4")
+        ticks = res["methods"]["Tiny"]["conditions"][cond]["episodes"][0]["ticks"]
+        assert len(frames) == ticks
+        sizes[cond] = frames[0].shape
+    assert sizes["agent2"][1] > sizes["none"][1], "attacked panel only under attack"

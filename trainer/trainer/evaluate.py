@@ -175,14 +175,21 @@ class _Runner:
         self.env.close()
 
     @torch.no_grad()
-    def episode(self, seed: int, targets: tuple[int, ...], deviation: bool) -> EpisodeMetrics:
-        """Run one episode with ``targets`` (agent indices) attacked every tick."""
+    def episode(self, seed: int, targets: tuple[int, ...], deviation: bool,
+                video: Path | None = None, video_label: str = "") -> EpisodeMetrics:
+        """Run one episode with ``targets`` (agent indices) attacked every tick; with ``video``
+        also write its video there (trainer.video)."""
         from agent_node.model import images_to_tensor, raw_to_command
         from attacker_node.bim import bim_attack, quantize_to_uint8
         from sim_node.core.env import VehicleCommand
 
         model = self.model
         obs = self.env.reset(seed=seed)
+        rec = None
+        if video is not None:
+            from trainer.video import EpisodeRecorder
+
+            rec = EpisodeRecorder(self.env)
         vids = sorted(obs)
         n = len(vids)
         returns = np.zeros(n)
@@ -205,6 +212,7 @@ class _Runner:
             feats_clean = model.encode(x, numeric)
             feats = feats_clean
             sel = [i for i in targets if i < n and alive[i]]
+            attacked = None
             if sel and self.attack.iterations > 0 and self.attack.eps > 0:
                 start = time.perf_counter()
                 s = torch.tensor(sel, dtype=torch.long)
@@ -215,6 +223,8 @@ class _Runner:
                 feats = feats_clean.clone()
                 feats[s] = model.encode(x_adv, numeric[s])
                 self.attack_s += time.perf_counter() - start
+                attacked = images.copy()
+                attacked[sel] = adv_u8.numpy()
             out = model.heads(feats, feats[idx_t], mask_t)
             steer, throttle = raw_to_command(out.mean())
             if deviation:
@@ -233,7 +243,11 @@ class _Runner:
                 v: VehicleCommand(steer=float(steer[i]), throttle=float(throttle[i]))
                 for i, v in enumerate(vids) if alive[i]
             }
+            if rec is not None:
+                rec.before_step(obs, out.mean().double().numpy(), attacked)
             res_step = self.env.step(commands)
+            if rec is not None:
+                rec.after_step(res_step)
             returns += np.array([res_step.rewards.get(v, 0.0) if alive[i] else 0.0
                                  for i, v in enumerate(vids)])
             ticks += 1
@@ -242,6 +256,10 @@ class _Runner:
             if bool(getattr(info, "episode_done", False)) or all(obs[v].done for v in vids):
                 break
         statuses = [int(obs[v].status) for v in vids]
+        if rec is not None and video is not None:
+            from trainer.video import write_video
+
+            write_video(rec.episode(), video, label=video_label)
         return EpisodeMetrics(
             seed=seed,
             success=[s == _GOAL for s in statuses],
@@ -279,9 +297,16 @@ def _load_models(paths: list[str]) -> list[Any]:
 
 
 def evaluate_checkpoints(
-    paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True
+    paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
+    videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
-    """Run every checkpoint under every condition; return the raw results (``results.json``)."""
+    """Run every checkpoint under every condition; return the raw results (``results.json``).
+
+    ``videos`` > 0 writes a video of each of the first ``videos`` episodes per method and
+    condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``).
+    """
+    if videos and video_dir is not None:
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
     from tqdm import tqdm
 
     if len(labels) != len(paths):
@@ -302,9 +327,13 @@ def evaluate_checkpoints(
                 for cond in cfg.conditions:
                     start = time.perf_counter()
                     eps_list = []
-                    for seed in seeds:
+                    for i, seed in enumerate(seeds):
                         bar.set_postfix_str(f"{label}/{cond}")
-                        eps_list.append(runner.episode(seed, CONDITIONS[cond], cond == "all"))
+                        video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
+                                 if i < videos and video_dir is not None else None)
+                        eps_list.append(runner.episode(
+                            seed, CONDITIONS[cond], cond == "all", video,
+                            f"{label}: {_CONDITION_TITLES[cond]}"))
                         bar.update(1)
                     per_cond[cond] = eps_list
                     timing[f"{label}/{cond}"] = (time.perf_counter() - start) / len(seeds)
@@ -582,8 +611,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-ticks", type=int, default=None)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--videos", type=int, default=0, metavar="N",
+                        help="write a video of each of the first N episodes per method and "
+                        "condition into <out>/videos")
     parser.add_argument("--out", required=True, help="output directory")
     args = parser.parse_args(argv)
+    if args.videos < 0:
+        parser.error(f"--videos must be >= 0, got {args.videos}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
     conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
@@ -604,10 +638,17 @@ def main(argv: list[str] | None = None) -> int:
         if missing:
             raise TrainerError(f"--bags: method/condition pairs without bags: {missing}; "
                                "give every label a bag for every condition")
+        for label, bags, cond in zip(labels, args.bags, bag_conds):
+            for bag in bags if args.videos > 0 else []:
+                from trainer.render_episode import render_bag
+
+                render_bag(bag, Path(args.out) / "videos", max_episodes=args.videos,
+                           prefix=f"{_safe(label)}_{cond}_{Path(bag).name}_")
     else:
         labels = args.labels or [Path(p).stem for p in args.checkpoints]
         results = evaluate_checkpoints(args.checkpoints, labels, cfg,
-                                       progress=not args.no_progress)
+                                       progress=not args.no_progress, videos=args.videos,
+                                       video_dir=Path(args.out) / "videos")
     write_outputs(args.out, results)
     for key, sec in results["seconds_per_episode"].items():
         _LOG.info("%s: %.2f s per episode", key, sec)

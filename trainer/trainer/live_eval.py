@@ -286,9 +286,12 @@ class LiveEvalConfig:
     #: the sim's wait between seeing every agent and tick 0, in which the recorder subscribes
     #: to the agents' topics (1.0 s lost whole topics on a loaded 2-core machine)
     settle_s: float = 3.0
+    videos: int = 0  # videos of the first N episodes per method and condition, <out>/videos
 
     def __post_init__(self) -> None:
         self.eval_config()  # validates conditions, episodes, max_ticks
+        if self.videos < 0:
+            raise TrainerError(f"--videos must be >= 0, got {self.videos}")
         if not self.checkpoints:
             raise TrainerError("no checkpoint given; pass --checkpoint A.pt")
         if len(self.labels) != len(self.checkpoints):
@@ -418,6 +421,13 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     results["seconds_per_episode"] = {key: t["episodes_s"] / cfg.episodes
                                       for key, t in timing.items()}
     results["wall_s"] = timing
+    if cfg.videos:
+        from trainer.render_episode import render_bag
+
+        for label in cfg.labels:
+            for cond in cfg.conditions:
+                render_bag(cfg.bag_path(label, cond), Path(cfg.out) / "videos",
+                           max_episodes=cfg.videos, prefix=f"{_safe(label)}_{cond}_")
     for label in cfg.labels:
         for cond in cfg.conditions:
             got = [e.ticks for e in results["methods"][label]["conditions"][cond]]
@@ -454,6 +464,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--control-timeout-s", type=float, default=10.0)
     parser.add_argument("--settle-s", type=float, default=3.0,
                         help="the sim's wait between seeing the agents and tick 0")
+    parser.add_argument("--videos", type=int, default=0, metavar="N",
+                        help="write a video of each of the first N episodes per method and "
+                        "condition into <out>/videos (from the recorded bags)")
     parser.add_argument("--out", required=True, help="output directory")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -466,7 +479,8 @@ def main(argv: list[str] | None = None) -> int:
             conditions=tuple(c.strip() for c in args.conditions.split(",") if c.strip()),
             max_ticks=args.max_ticks, domain_id=args.domain_id,
             start_timeout_s=args.start_timeout_s, neighbour_timeout_s=args.neighbour_timeout_s,
-            control_timeout_s=args.control_timeout_s, settle_s=args.settle_s)
+            control_timeout_s=args.control_timeout_s, settle_s=args.settle_s,
+            videos=args.videos)
         ser = run_live_eval(cfg)
     except TrainerError as exc:
         _LOG.error("%s", exc)

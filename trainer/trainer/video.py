@@ -87,6 +87,9 @@ class VideoSummary:
 
 
 def _signed(x: float, digits: int = 2) -> str:
+    """``+0.12`` / ``-0.12``; values that round to zero print as ``+0.00``, never ``-0.00``."""
+    if abs(x) < 0.5 * 10.0 ** -digits:
+        x = 0.0
     return f"{x:+.{digits}f}"
 
 
