@@ -1,6 +1,6 @@
 """Benchmark: ticks/s of sim_node.intersection_v0 (PettingZoo ParallelEnv) beside the core's.
 
-Run: ``python benchmarks/bench_pettingzoo.py [--scenario S1] [--episodes 6]`` (with sim_node/
+Run: ``python benchmarks/bench_pettingzoo.py [--scenarios S1,S2] [--episodes 6]`` (with sim_node/
 importable, e.g. after ``source ros_ws/env.sh``). Both drive the same episodes (seeds 0..E-1)
 with the same pre-drawn actions (small steering noise, throttle 0.6-0.9), all 3 cameras
 rendered, episodes interleaved (core, then PettingZoo, per seed) so that a busy machine slows
@@ -59,21 +59,16 @@ def run_pettingzoo(env: intersection_v0.IntersectionParallelEnv, seed: int, tabl
     return ticks, time.perf_counter() - start
 
 
-def main() -> None:
-    """Run both, interleaved, and print ticks/s and the ratio."""
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--scenario", default="S1", choices=["S1", "S2"])
-    parser.add_argument("--episodes", type=int, default=6)
-    parser.add_argument("--max-ticks", type=int, default=300)
-    args = parser.parse_args()
-    core = IntersectionEnv(SimConfig(scenario=args.scenario, max_ticks=args.max_ticks))
-    env = intersection_v0.parallel_env(scenario=args.scenario, max_ticks=args.max_ticks)
+def bench(scenario: str, episodes: int, max_ticks: int) -> None:
+    """Run both on one scenario, interleaved, and print ticks/s and the ratio."""
+    core = IntersectionEnv(SimConfig(scenario=scenario, max_ticks=max_ticks))
+    env = intersection_v0.parallel_env(scenario=scenario, max_ticks=max_ticks)
     totals = {"core": [0, 0.0], "pettingzoo": [0, 0.0]}
     try:
-        run_core(core, 0, _actions(0, args.max_ticks))  # warm-up: layouts, caches
-        run_pettingzoo(env, 0, _actions(0, args.max_ticks))
-        for seed in range(args.episodes):
-            table = _actions(seed, args.max_ticks)
+        run_core(core, 0, _actions(0, max_ticks))  # warm-up: layouts, caches
+        run_pettingzoo(env, 0, _actions(0, max_ticks))
+        for seed in range(episodes):
+            table = _actions(seed, max_ticks)
             for name, result in (("core", run_core(core, seed, table)),
                                  ("pettingzoo", run_pettingzoo(env, seed, table))):
                 totals[name][0] += result[0]
@@ -84,10 +79,23 @@ def main() -> None:
     if totals["core"][0] != totals["pettingzoo"][0]:
         raise SystemExit(f"the two ran different episodes: {totals}")
     rate = {k: t / s for k, (t, s) in totals.items()}
-    print(f"scenario {args.scenario}, {args.episodes} episodes, {totals['core'][0]} ticks each")
+    print(f"scenario {scenario}, {episodes} episodes, {totals['core'][0]} ticks each")
     print(f"  IntersectionEnv (core)       {rate['core']:8.1f} ticks/s")
     print(f"  intersection_v0 (PettingZoo) {rate['pettingzoo']:8.1f} ticks/s")
     print(f"  ratio pettingzoo / core      {rate['pettingzoo'] / rate['core']:8.3f}")
+
+
+def main() -> None:
+    """Benchmark every scenario asked for."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--scenarios", default="S1,S2", help="comma-separated: S1,S2")
+    parser.add_argument("--episodes", type=int, default=6)
+    parser.add_argument("--max-ticks", type=int, default=300)
+    args = parser.parse_args()
+    for scenario in (s.strip() for s in args.scenarios.split(",") if s.strip()):
+        if scenario not in ("S1", "S2"):
+            parser.error(f"--scenarios: unknown scenario {scenario!r}; use S1 and/or S2")
+        bench(scenario, args.episodes, args.max_ticks)
 
 
 if __name__ == "__main__":
