@@ -10,6 +10,12 @@
    80x160x3 images, the same number of samples, epochs and minibatch size, both timed on a
    filled rollout buffer only. Ends with ``ppo update vs stable-baselines3`` (ours / theirs,
    samples/s). stable-baselines3 is a pinned reference dependency (ros_ws/requirements.txt).
+4. Data-parallel training (``torchrun``, gloo on loopback): samples/s of a MAPPO run with 1
+   and with 2 ranks side by side (each rank collects ``--episodes`` episodes per iteration
+   with one thread), from the runs' ``iteration_time_s`` after the first iteration. On 2
+   cores the gain is bounded: two ranks with one thread each use the same two cores one
+   rank with two threads would, and the all-reduce and the wait for the slower rank's
+   collection come on top. Ends with ``2-rank/1-rank samples/s ratio``.
 
 Run: ``python benchmarks/bench_train.py [--episodes 4] [--ticks 120] [--threads 2]`` after
 ``source ros_ws/env.sh`` (the source folders on PYTHONPATH, as pytest.ini lists them). Never
@@ -175,18 +181,64 @@ def sb3_comparison(args: argparse.Namespace) -> None:
     print(f"ppo update vs stable-baselines3: {ours / theirs:.2f}")
 
 
+def ranks_comparison(args: argparse.Namespace) -> None:
+    """Section 4: the same short MAPPO run with 1 and 2 data-parallel ranks."""
+    import csv
+    import os
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+
+    rates: dict[int, float] = {}
+    for ranks in (1, 2):
+        out = tempfile.mkdtemp(prefix=f"bench_train_{ranks}rank_")
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        env = dict(os.environ, MASTER_ADDR="127.0.0.1", GLOO_SOCKET_IFNAME="lo",
+                   OMP_NUM_THREADS="1")
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", str(ranks),
+               "--master-addr", "127.0.0.1", "--master-port", str(port), "-m",
+               "trainer.train", "--method", "mappo", "--iterations", str(args.rank_iterations),
+               "--episodes-per-iter", str(args.episodes), "--max-ticks", str(args.ticks),
+               "--critic-warmup", "0", "--threads", "1", "--no-progress", "--overwrite",
+               "--out", out]
+        res = subprocess.run(cmd, env=env, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise SystemExit(f"bench_train: the {ranks}-rank run failed: "
+                             f"{res.stderr.strip().splitlines()[-1:]}")
+        with open(os.path.join(out, "curves.csv"), newline="") as fh:
+            rows = list(csv.DictReader(fh))[1:]  # the first iteration includes start-up
+        samples = sum(float(r["samples"]) for r in rows)
+        wall = sum(float(r["iteration_time_s"]) for r in rows)
+        rates[ranks] = samples / wall
+        print(f"data-parallel MAPPO, {ranks} rank(s) x 1 thread: {samples:.0f} samples in "
+              f"{wall:6.2f} s = {rates[ranks]:7.1f} samples/s")
+    print(f"2-rank/1-rank samples/s ratio: {rates[2] / rates[1]:.2f}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--ticks", type=int, default=120, help="max ticks per episode")
     parser.add_argument("--episodes", type=int, default=4)
     parser.add_argument("--sb3-frames", type=int, default=400, help="ticks in the SB3 batch")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rank-iterations", type=int, default=3,
+                        help="iterations of each data-parallel run (the first is not timed)")
+    parser.add_argument("--sections", default="iteration,sb3,ranks",
+                        help="comma-separated subset of iteration, sb3, ranks")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     print(f"threads {args.threads}, {args.episodes} episodes x <= {args.ticks} ticks, S1, "
           f"shipped policy")
-    iteration_throughput(args)
-    sb3_comparison(args)
+    sections = set(args.sections.split(","))
+    if "iteration" in sections:
+        iteration_throughput(args)
+    if "sb3" in sections:
+        sb3_comparison(args)
+    if "ranks" in sections:
+        ranks_comparison(args)
 
 
 if __name__ == "__main__":

@@ -108,13 +108,19 @@ class Dist:
 SINGLE = Dist()
 
 
-def init_from_env(timeout_s: float = 60.0) -> Dist:
+def init_from_env(timeout_s: float | None = None) -> Dist:
     """Join the process group torchrun describes in the environment, or return :data:`SINGLE`.
 
     Raises :class:`TrainerError` with one line for an inconsistent world (a non-integer or
     out-of-range ``RANK``/``WORLD_SIZE``) or a rendezvous that cannot be reached in
-    ``timeout_s``.
+    ``timeout_s`` (default ``RCCMARL_DIST_TIMEOUT_S`` from the environment, else 1800 s: a rank
+    waits that long for the others, e.g. while rank 0 writes a checkpoint).
     """
+    if timeout_s is None:
+        try:
+            timeout_s = float(os.environ.get("RCCMARL_DIST_TIMEOUT_S", "1800"))
+        except ValueError:
+            raise TrainerError("RCCMARL_DIST_TIMEOUT_S must be a number of seconds") from None
     raw_world, raw_rank = os.environ.get("WORLD_SIZE"), os.environ.get("RANK")
     if raw_world is None and raw_rank is None:
         return SINGLE

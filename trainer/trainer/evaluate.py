@@ -48,6 +48,7 @@ from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 
 from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
                          unique_labels)
+from trainer.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import TrainerError
 from trainer.ppo import neighbour_slots
 from trainer.schema import pre_action_risk
@@ -306,11 +307,16 @@ def _load_models(paths: list[str]) -> list[Any]:
 def evaluate_checkpoints(
     paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
     videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
+    world: Dist = SINGLE,
 ) -> dict[str, Any]:
     """Run every checkpoint under every condition; return the raw results (``results.json``).
 
     ``videos`` > 0 writes a video of each of the first ``videos`` episodes per method and
-    condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``).
+    condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``). With several
+    ranks (``torchrun``), rank r runs the episodes ``i`` with ``i % world_size == r`` of every
+    condition and the metrics are gathered in episode order: an episode depends only on its
+    seed, so the results equal a one-process run's (``seconds_per_episode`` is the wall time
+    of the condition over its episode count).
     """
     if videos and video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
@@ -335,6 +341,8 @@ def evaluate_checkpoints(
                     start = time.perf_counter()
                     eps_list = []
                     for i, seed in enumerate(seeds):
+                        if i % world.world_size != world.rank:
+                            continue
                         bar.set_postfix_str(f"{label}/{cond}")
                         video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
                                  if i < videos and video_dir is not None else None)
@@ -342,6 +350,11 @@ def evaluate_checkpoints(
                             seed, CONDITIONS[cond], cond == "all", video,
                             f"{label}: {_CONDITION_TITLES[cond]}"))
                         bar.update(1)
+                    if world.active:
+                        # rank r holds episodes r, r + W, ...: interleave them back in order
+                        parts = world.gather(eps_list)
+                        eps_list = [parts[i % world.world_size][i // world.world_size]
+                                    for i in range(len(seeds))]
                     per_cond[cond] = eps_list
                     timing[f"{label}/{cond}"] = (time.perf_counter() - start) / len(seeds)
             finally:
@@ -630,7 +643,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("give --checkpoints or --bags")
     if args.labels is not None and len(set(args.labels)) != len(args.labels):
         parser.error(f"--labels must be unique, got {args.labels}")
-    prepare_output(args.out, overwrite=args.overwrite)
+    if os.environ.get("RANK", "0") == "0":  # one rank decides (torchrun)
+        prepare_output(args.out, overwrite=args.overwrite)
     if args.videos < 0:
         parser.error(f"--videos must be >= 0, got {args.videos}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
@@ -661,9 +675,15 @@ def main(argv: list[str] | None = None) -> int:
                            prefix=f"{_safe(label)}_{cond}_{Path(bag).name}_")
     else:
         labels = args.labels or unique_labels(args.checkpoints)
-        results = evaluate_checkpoints(args.checkpoints, labels, cfg,
-                                       progress=not args.no_progress, videos=args.videos,
-                                       video_dir=Path(args.out) / "videos")
+        world = init_from_env()
+        try:
+            results = evaluate_checkpoints(
+                args.checkpoints, labels, cfg, progress=not args.no_progress and world.is_main,
+                videos=args.videos, video_dir=Path(args.out) / "videos", world=world)
+        finally:
+            world.close()
+        if not world.is_main:
+            return 0
     write_outputs(args.out, results)
     for key, sec in results["seconds_per_episode"].items():
         _LOG.info("%s: %.2f s per episode", key, sec)

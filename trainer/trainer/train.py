@@ -22,6 +22,7 @@ import argparse
 import logging
 import math
 import os
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -292,6 +293,7 @@ class Trainer:
     def step(self) -> dict[str, float]:
         """One iteration: experience -> batch -> PPO update -> log -> checkpoint."""
         cfg = self.cfg
+        started = time.perf_counter()
         lr = cfg.learning_rate(self.iteration)
         for group in self.optimizer.param_groups:
             group["lr"] = lr
@@ -317,6 +319,7 @@ class Trainer:
         stats["mean_risk"] = float(np.mean([x for r in per_rank for x in r[2]]))
         stats["episodes"] = float(sum(len(r[0]) for r in per_rank))
         stats["samples"] = float(sum(r[3] for r in per_rank))
+        stats["iteration_time_s"] = time.perf_counter() - started
         self.iteration += 1
         self.history.append(stats)
         self.save(self.out_dir / "ckpt_last.pt")
@@ -331,7 +334,7 @@ class Trainer:
         "value_loss", "safety_loss", "entropy", "approx_kl", "clip_fraction", "kl_stop",
         "explained_variance", "warmup_explained_variance", "reg", "c1", "c_pi", "c2",
         "alpha", "beta", "attack_linf", "ernie_reg", "critic_only", "learning_rate",
-        "collect_time_s", "update_time_s",
+        "collect_time_s", "update_time_s", "iteration_time_s",
     )
 
     def _write_curve(self, stats: dict[str, float]) -> None:
