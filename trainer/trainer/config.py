@@ -39,8 +39,8 @@ class TrainConfig:
     Our choices (each explained in docs/training.md): ``gae_lambda`` 0.95, ``update_epochs``
     4, ``num_minibatches`` 4, ``ent_coef`` 0.001, ``vf_coef`` 0.5, ``safety_coef`` 0.5,
     ``max_grad_norm`` 0.5, ``target_kl`` 0.03, ``reward_scale`` 0.01, ``critic_warmup_iters``
-    2, ``risk_coef`` 0.5, ``omega`` 1.0 (CBF class-K gain, 1/s), ``reg_coef`` 1.0, ``mu_pi``
-    0.05, ``multiplier_max`` 10, the training attack (PGD, 2 steps, random start) and ERNIE's.
+    2, ``risk_coef`` 1.0, ``omega`` 1.0 (CBF class-K gain, 1/s), ``reg_coef`` 1.0, ``mu_pi``
+    0.5, ``multiplier_max`` 10, the training attack (PGD, 2 steps, random start) and ERNIE's.
     """
 
     method: str = "rccmarl"
@@ -75,11 +75,11 @@ class TrainConfig:
     # -- risk (eq. 12-15) -------------------------------------------------------------------
     credit_sign: str = "penalise"  # "penalise": the risk agent i adds is a cost; "as_printed"
     credit_coef: float = 1.0
-    risk_coef: float = 0.5  # weight of the normalised safety advantage beside the reward one
+    risk_coef: float = 1.0  # weight of S_t - S_theta in eq. 14's raw sum (1 = as printed)
     # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
     reg_coef: float = 1.0  # fixed weight of L_reg (eq. 21); alpha adds to it
     reg_eps: float = 1e-6  # inside the sqrt of eq. 21, for a finite gradient at KL = 0
-    mu_pi: float = 0.05  # bound on D = sqrt(0.5 KL(pi(s) || pi(s_A))): C_pi = mu_pi - D >= 0
+    mu_pi: float = 0.5  # bound on D = sqrt(0.5 KL(pi(s) || pi(s_A))): C_pi = mu_pi - D >= 0
     eps_safe: float = 0.1  # Table 1: safe-set threshold of C2 (S in [0, 1])
     omega: float = 1.0  # CBF gain (1/s)
     dt_s: float = 0.1  # tick length for the state derivative (10 Hz)

@@ -212,9 +212,11 @@ def risk_advantage(
 
     The credit of eq. 15 is inside ``S_t`` (:func:`safety_signal`), on the post-action state:
     added here as a separate per-row term, as eq. 14 prints it, it would be a function of the
-    state before the action only, which changes no policy gradient in expectation. Callers
-    normalise ``A`` and ``S_t - S_theta`` separately first (their scales differ by orders of
-    magnitude), so ``risk_coef`` is the relative weight of safety against reward.
+    state before the action only, which changes no policy gradient in expectation. The sum is
+    raw, as printed, with ``A`` from rewards scaled by ``TrainConfig.reward_scale`` so that
+    both terms are on the scale of one episode outcome; the caller normalises the sum.
+    (Normalising each term first blew tiny safety differences up to the reward's scale and
+    taught a run to stand still: docs/training.md.)
     """
     return advantages + risk_coef * safety_advantages
 

@@ -365,13 +365,14 @@ def ppo_update(
             dist = out.distribution()
             newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
             entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
-            mb_adv = _normalise(batch.advantages[mb_inds].reshape(-1), mb_valid, world)
+            mb_adv = batch.advantages[mb_inds].reshape(-1)
             if spec.risk:
+                # Eq. 14 as a raw sum: with rewards x reward_scale both are on the scale of
+                # one episode outcome (a collision: about -1 in each); normalised together.
                 mb_adv = losses.risk_advantage(
-                    mb_adv,
-                    _normalise(batch.safety_advantages[mb_inds].reshape(-1), mb_valid, world),
-                    cfg.risk_coef,
+                    mb_adv, batch.safety_advantages[mb_inds].reshape(-1), cfg.risk_coef
                 )
+            mb_adv = _normalise(mb_adv, mb_valid, world)
             c2_value = 0.0
             if spec.constraints:
                 # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
