@@ -16,6 +16,8 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
+    # colcon test runs pytest for packages with a pytest test dependency
+    extras_require={"test": ["pytest"]},
     description=(
         "rccmarl: agent node running the universal shared policy, and the policy model itself"
     ),

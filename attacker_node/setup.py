@@ -14,6 +14,8 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
+    # colcon test runs pytest for packages with a pytest test dependency
+    extras_require={"test": ["pytest"]},
     description="rccmarl: topic-level BIM attacker node and its attack core",
     license="Apache-2.0",
     entry_points={

@@ -20,5 +20,14 @@ rosidl_generate_interfaces(${PROJECT_NAME}
 # rccmarl_ros: helpers shared by the nodes' ROS shells (parameters from configs, clean exit)
 ament_python_install_package(rccmarl_ros)
 
+if(BUILD_TESTING)
+  # `colcon test` runs this package's tests with ctest: the suite's message tests (the one copy,
+  # which `make test` runs too), from the repository root so that its pytest.ini applies.
+  find_package(ament_cmake_pytest REQUIRED)
+  ament_add_pytest_test(messages "${CMAKE_CURRENT_SOURCE_DIR}/../tests/workspace/test_messages.py"
+    WORKING_DIRECTORY "${CMAKE_CURRENT_SOURCE_DIR}/.."
+    TIMEOUT 300)
+endif()
+
 ament_export_dependencies(rosidl_default_runtime)
 ament_package()

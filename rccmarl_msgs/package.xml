@@ -13,6 +13,7 @@
   <exec_depend>rclpy</exec_depend>
   <depend>std_msgs</depend>
   <exec_depend>rosidl_default_runtime</exec_depend>
+  <test_depend>ament_cmake_pytest</test_depend>
   <member_of_group>rosidl_interface_packages</member_of_group>
 
   <export>

@@ -101,6 +101,7 @@ if [ "$system_ros" = 0 ]; then
 fi
 cd "$WS"
 say "colcon build -> $WS/install"
+# BUILD_TESTING on (also over a cached OFF) so that `colcon test` finds rccmarl_msgs' tests.
 colcon build --base-paths "$REPO" --event-handlers console_cohesion- summary+ \
-  --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=OFF
+  --cmake-args -DPython3_EXECUTABLE="$VENV/bin/python" -DBUILD_TESTING=ON
 say "done. Now: source $WS/env.sh"

@@ -14,6 +14,8 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
+    # colcon test runs pytest for packages with a pytest test dependency
+    extras_require={"test": ["pytest"]},
     description="rccmarl: pybullet intersection simulator node and its pure simulation core",
     license="Apache-2.0",
     entry_points={

@@ -15,6 +15,7 @@
   <exec_depend>sim_node</exec_depend>
   <exec_depend>agent_node</exec_depend>
   <exec_depend>attacker_node</exec_depend>
+  <test_depend>python3-pytest</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

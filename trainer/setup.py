@@ -14,6 +14,8 @@ setup(
     ],
     install_requires=["setuptools"],
     zip_safe=True,
+    # colcon test runs pytest for packages with a pytest test dependency
+    extras_require={"test": ["pytest"]},
     description=(
         "rccmarl: bag recorder and player, dataset, in-process collector, trainers and evaluation"
     ),
