@@ -69,9 +69,9 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
         if f.name in exclude or not f.init:
             continue
         kind = hints[f.name]
-        default = f.default
+        default: Any = f.default
         if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
-            default = f.default_factory()
+            default = f.default_factory()  # type: ignore[operator]
         try:
             if typing.get_origin(kind) is tuple:
                 (item,) = {a for a in typing.get_args(kind) if a is not Ellipsis}
