@@ -42,7 +42,12 @@ __all__ = ["RunRequest", "add_verbs", "Graph"]
 #: discovery is taken as complete once the graph has not changed for this long
 QUIET_S = 0.5
 #: longest wait for a named node, topic or service to appear in the graph
-FIND_TIMEOUT_S = 10.0
+FIND_TIMEOUT_S = 5.0
+#: listings wait at least this long for discovery: with no daemon keeping the graph, a
+#: node whose process is busy (an agent acting) can take a second or two to be discovered
+SPIN_TIME_S = 1.5
+#: a listing that has seen no other node goes on waiting this long before it reports none
+EMPTY_WAIT_S = 5.0
 
 
 
@@ -127,15 +132,19 @@ class Graph:
                 tuple(sorted(self.services())))
 
     def settle(self, ready: Callable[[], bool] | None = None,
-               timeout_s: float = FIND_TIMEOUT_S) -> bool:
-        """Wait until ``ready()`` holds and the graph stayed unchanged for :data:`QUIET_S`.
+               timeout_s: float = FIND_TIMEOUT_S, min_s: float = 0.0,
+               quiet_s: float = QUIET_S) -> bool:
+        """Wait at least ``min_s``, then until ``ready()`` holds and the graph stayed
+        unchanged for ``quiet_s`` (each node's endpoints arrive separately, and a node on a
+        busy CPU answers discovery late).
 
         Without ``ready``: until any other node is seen. Returns whether ``ready`` held by
-        ``timeout_s`` (discovery may still be going on in a busy system then).
+        ``timeout_s`` (or ``min_s`` if longer; discovery may still go on in a busy system).
         """
         check = ready or (lambda: bool(self.nodes(include_hidden=True)))
-        deadline = time.monotonic() + timeout_s
-        last, since = None, time.monotonic()
+        start = time.monotonic()
+        deadline = start + max(timeout_s, min_s)
+        last, since = None, start
         while True:
             self.spin(0.05)
             now = time.monotonic()
@@ -143,14 +152,14 @@ class Graph:
             if snap != last:
                 last, since = snap, now
             ok = check()
-            if ok and now - since >= QUIET_S:
+            if ok and now - since >= quiet_s and now - start >= min_s:
                 return True
             if now >= deadline:
                 return ok
 
     def topic_type(self, topic: str) -> str:
         """The one type of ``topic`` in the graph, waiting for it to appear."""
-        self.settle(lambda: topic in self.topics())
+        self.settle(lambda: topic in self.topics(), quiet_s=0.0)
         types = self.topics().get(topic)
         if not types:
             raise CliError(f"Could not determine the type for the passed topic '{topic}': "
@@ -202,7 +211,7 @@ def _print(text: str) -> None:
 
 def _node_list(args: argparse.Namespace) -> Result:
     with _graph() as g:
-        g.settle(timeout_s=args.spin_time)
+        g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
         names = g.nodes(include_hidden=args.all)
     if args.count_nodes:
         _print(str(len(names)))
@@ -215,7 +224,7 @@ def _node_list(args: argparse.Namespace) -> Result:
 
 def _topic_list(args: argparse.Namespace) -> Result:
     with _graph() as g:
-        g.settle(timeout_s=args.spin_time)
+        g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
         topics = {n: t for n, t in g.topics().items()
                   if args.include_hidden_topics or not _hidden(n)}
     if args.count_topics:
@@ -235,7 +244,8 @@ def _endpoint_text(info: Any) -> str:
         f"Endpoint type: {info.endpoint_type.name}",
         "QoS profile:",
         f"  Reliability: {qos.reliability.name}",
-        f"  History (Depth): {qos.history.name} ({qos.depth})",
+        f"  History (Depth): {qos.history.name}"
+        + (f" ({qos.depth})" if qos.history.name == "KEEP_LAST" else ""),
         f"  Durability: {qos.durability.name}",
         "",
     ])
@@ -244,7 +254,8 @@ def _endpoint_text(info: Any) -> str:
 def _topic_info(args: argparse.Namespace) -> Result:
     topic = _absolute(args.topic_name)
     with _graph() as g:
-        g.settle(lambda: topic in g.topics(), timeout_s=args.spin_time)
+        g.settle(lambda: topic in g.topics(), timeout_s=2 * args.spin_time,
+                 min_s=args.spin_time / 2)
         types = g.topics().get(topic)
         if types is None:
             return f"Unknown topic '{topic}'"
@@ -313,7 +324,7 @@ def _topic_hz(args: argparse.Namespace) -> Result:
 
 def _service_list(args: argparse.Namespace) -> Result:
     with _graph() as g:
-        g.settle(timeout_s=args.spin_time)
+        g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
         services = {n: t for n, t in g.services().items()
                     if args.include_hidden_services or not _hidden(n)}
     if args.count_services:
@@ -354,7 +365,7 @@ def _parameter_client(g: Graph, node_name: str) -> Any:
     from rclpy.parameter_client import AsyncParameterClient
 
     name = _absolute(node_name)
-    if not g.settle(lambda: name in g.nodes(include_hidden=True)):
+    if not g.settle(lambda: name in g.nodes(include_hidden=True), quiet_s=0.0):
         raise CliError(f"Node not found: {name}")
     client = AsyncParameterClient(g.node, name)
     if not client.wait_for_services(timeout_sec=FIND_TIMEOUT_S):
@@ -367,7 +378,7 @@ def _param_list(args: argparse.Namespace) -> Result:
         if args.node_name:
             targets = [_absolute(args.node_name)]
         else:
-            g.settle(timeout_s=args.spin_time)
+            g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
             services = g.services()
             targets = [n for n in g.nodes() if f"{n}/list_parameters" in services]
         for name in targets:
@@ -470,8 +481,9 @@ def _bag_info(args: argparse.Namespace) -> Result:
 # --- the parsers -----------------------------------------------------------------------------
 
 def _spin_time(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--spin-time", type=float, default=2.0,
-                        help="Longest wait in seconds for discovery to see the graph")
+    parser.add_argument("--spin-time", type=float, default=SPIN_TIME_S,
+                        help="Spin time in seconds to wait for discovery (it goes on while "
+                        f"the graph still changes; default {SPIN_TIME_S})")
 
 
 def _qos(parser: argparse.ArgumentParser) -> None:
