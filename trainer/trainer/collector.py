@@ -361,8 +361,8 @@ def main(argv: list[str] | None = None) -> int:
 
     parser = argparse.ArgumentParser(
         prog="python -m trainer.collector",
-        description="Collect episodes in-process (no ROS) and write them as a rosbag2. "
-        "For the live ROS system, record a bag with `ros2 run trainer record` instead; "
+        description="Collect episodes and write them as a rosbag2: in-process (no ROS) by "
+        "default, or with --live through the ROS nodes (sim, agents, recorder); "
         "`python -m trainer.train --data BAG` learns from either.",
     )
     parser.add_argument("--checkpoint", default=None, help="policy (default: shipped one)")
