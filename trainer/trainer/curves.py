@@ -18,6 +18,7 @@ import argparse
 import csv
 import logging
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -60,7 +61,7 @@ def load_curve(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def plot_curves(runs: list[str | Path], out: str | Path, title: str = "") -> Path:
+def plot_curves(runs: Sequence[str | Path], out: str | Path, title: str = "") -> Path:
     """Draw the panels of :data:`PANELS` that any run has; return the PNG path."""
     import matplotlib
 

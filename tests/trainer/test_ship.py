@@ -1,0 +1,49 @@
+"""trainer.ship: a run becomes models/<scenario>/<method>/seed<k>.{pt,csv} + curves.png."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from agent_node.checkpoint import load_checkpoint
+from trainer.ship import main
+from trainer.train import Trainer
+
+from test_ppo import fake_episode, tiny_config
+
+
+def _run(tmp: Path, iterations: int, stop_after: int | None = None) -> Path:
+    cfg = tiny_config("risk_only", iterations=iterations, episodes_per_iter=1)
+    trainer = Trainer(cfg, tmp / "run", episodes=[fake_episode(0, ticks=4)], progress=False)
+    trainer.train(stop_after=stop_after)
+    return tmp / "run"
+
+
+def test_ships_a_finished_run(tmp_path: Path) -> None:
+    run = _run(tmp_path, 2)
+    assert main(["--run", str(run), "--seed", "3", "--models", str(tmp_path / "m")]) == 0
+    out = tmp_path / "m" / "S1" / "risk_only"
+    ck = load_checkpoint(out / "seed3.pt")
+    assert ck.method == "risk_only" and ck.meta["iteration"] == 2
+    assert "trainer_state" not in ck.meta  # a policy checkpoint, as the agent loads it
+    assert ck.checkpoint_id == load_checkpoint(run / "ckpt_last.pt").checkpoint_id
+    assert (out / "seed3.csv").read_text() == (run / "curves.csv").read_text()
+    assert (out / "curves.png").stat().st_size > 10_000
+
+
+def test_unfinished_run_needs_resumable(tmp_path: Path, capsys: pytest.CaptureFixture[str]
+                                        ) -> None:
+    run = _run(tmp_path, 3, stop_after=1)
+    models = str(tmp_path / "m")
+    assert main(["--run", str(run), "--seed", "0", "--models", models]) == 2
+    assert "at iteration 1 of 3" in capsys.readouterr().err
+    assert main(["--run", str(run), "--seed", "0", "--models", models, "--resumable"]) == 0
+    shipped = tmp_path / "m" / "S1" / "risk_only" / "seed0.pt"
+    assert load_checkpoint(shipped).meta["trainer_state"]["iteration"] == 1
+    # the shipped file resumes the run
+    cfg = tiny_config("risk_only", iterations=3, episodes_per_iter=1)
+    again = Trainer(cfg, tmp_path / "again", episodes=[fake_episode(0, ticks=4)],
+                    progress=False)
+    again.resume(shipped)
+    assert again.iteration == 1
