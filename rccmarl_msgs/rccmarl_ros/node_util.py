@@ -6,14 +6,23 @@ field's default and type, reads the values given with ``--ros-args -p name:=valu
 the config, so a bad value stops the node at start with the config's own message.
 :func:`run` wraps a node's main: Ctrl-C and SIGTERM shut it down with exit status 0, a bad
 parameter exits with status 2 and a one-line reason.
+
+Errors are mapped once, here, for every ``ros2 run`` executable: bad ROS arguments (an rcl
+parse error), a :class:`ParameterError` and any exception type the node names as a *user*
+error (``user_errors``: a missing file, a damaged bag) end the process with one line on stderr
+and exit status 2; anything else is a bug and keeps its traceback (status 1).
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import re
 import signal
 import sys
+import tempfile
+import threading
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
@@ -23,6 +32,23 @@ C = TypeVar("C")
 
 class ParameterError(Exception):
     """A ROS parameter given to a node is missing, of the wrong type, or invalid."""
+
+
+_TYPE_WORDS = {"INTEGER": "an integer", "DOUBLE": "a number", "STRING": "a string",
+               "BOOL": "a bool", "INTEGER_ARRAY": "a list of integers",
+               "DOUBLE_ARRAY": "a list of numbers", "STRING_ARRAY": "a list of strings",
+               "BOOL_ARRAY": "a list of bools", "BYTE_ARRAY": "a list of bytes"}
+
+
+def _override_message(name: str, exc: Exception) -> str:
+    """rclpy's text for a mistyped ``-p name:=value`` as one plain sentence."""
+    text = " ".join(str(exc).split())
+    match = re.search(r"to '(.*)' of type '(\w+)', expecting type '(\w+)'", text)
+    if match:
+        value, _got, want = match.groups()
+        return (f"parameter '{name}' must be {_TYPE_WORDS.get(want, want.lower())}, "
+                f"got {value!r}")
+    return f"parameter '{name}': {text}"
 
 
 def _coerce(name: str, value: Any, kind: Any) -> Any:
@@ -89,7 +115,7 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
             else:
                 raw = node.declare_parameter(f.name, default).value
         except Exception as exc:  # rclpy raises its own types for mismatched overrides
-            raise ParameterError(f"parameter '{f.name}': {exc}") from exc
+            raise ParameterError(_override_message(f.name, exc)) from exc
         values[f.name] = _coerce(f.name, raw, kind)
     try:
         return cls(**values)
@@ -161,34 +187,104 @@ def _raise_interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def run(make_node: Callable[[], Any], *, spin: Callable[[Any], None] | None = None,
-        args: list[str] | None = None) -> int:
-    """Init rclpy, build the node, spin until Ctrl-C / SIGTERM; return the exit status."""
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line, without rcl's source locations."""
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    return re.sub(r",? at /\S+:\d+", "", text)
+
+
+@contextlib.contextmanager
+def _stderr_captured() -> Any:
+    """Collect what C code writes to fd 2 meanwhile; yields a function returning it."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        captured: list[bytes] = []
+        try:
+            yield lambda: b"".join(captured)
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            captured.append(tmp.read())
+
+
+def init_ros(args: list[str] | None) -> None:
+    """``rclpy.init`` with own signal handling; a bad ``--ros-args`` becomes a
+    :class:`ParameterError` with rcl's reason (its own log lines are not repeated)."""
     import rclpy
-    from rclpy.executors import ExternalShutdownException
     from rclpy.signals import SignalHandlerOptions
 
+    failed: Exception | None = None
+    with _stderr_captured() as text:
+        try:
+            rclpy.init(args=args if args is not None else sys.argv,
+                       signal_handler_options=SignalHandlerOptions.NO)
+        except Exception as exc:  # noqa: BLE001 - rcl's parse errors come as RCLError
+            failed = exc
+    if failed is not None:
+        reason = one_line(failed).removeprefix("failed to initialize rcl: ")
+        raise ParameterError(f"bad ROS arguments: {reason}") from None
+    if text():
+        sys.stderr.buffer.write(text())  # init went fine: pass rcl's notes on
+        sys.stderr.flush()
+
+
+def _fatal(text: str) -> None:
+    print(f"[FATAL] {text}", file=sys.stderr, flush=True)
+
+
+def run(make_node: Callable[[], Any], *,
+        spin: Callable[[Any, threading.Event], int | None] | None = None,
+        args: list[str] | None = None,
+        user_errors: tuple[type[BaseException], ...] = (),
+        soft_stop: bool = False) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C / SIGTERM; return the exit status.
+
+    ``spin(node, stop)`` replaces the default loop and may return an exit status. With
+    ``soft_stop`` a signal only sets ``stop`` (the spin function ends at its next check: a
+    recorder never has a write cut in half); otherwise it raises KeyboardInterrupt in the
+    spinning thread. ``user_errors`` raised while building or spinning become one line and
+    status 2 (``RCCMARL_TRACEBACK=1`` shows the traceback), as bad parameters do. The node's
+    ``close()`` (if any) runs in every case.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    stop = threading.Event()
+    try:
+        init_ros(args)
+    except ParameterError as exc:
+        _fatal(str(exc))
+        return 2
     # Ctrl-C and SIGTERM raise KeyboardInterrupt in the spinning thread (rather than rclpy's
     # handler shutting the context down under us), so the node can still log its last words.
-    rclpy.init(args=args if args is not None else sys.argv,
-               signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    handler: Any = (lambda signum, frame: stop.set()) if soft_stop else _raise_interrupt
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
     node = None
     status = 0
     try:
         node = make_node()
         if spin is not None:
-            spin(node)
+            status = spin(node, stop) or 0
         else:
             # short waits: a Python signal handler only runs between them (rclpy.spin blocks
             # in C until the next callback, so Ctrl-C would wait for traffic)
-            while rclpy.ok():
+            while rclpy.ok() and not stop.is_set():
                 rclpy.spin_once(node, timeout_sec=0.1)
     except ParameterError as exc:
-        print(f"[FATAL] bad parameter: {exc}", file=sys.stderr, flush=True)
+        _fatal(f"bad parameter: {one_line(exc)}")
         status = 2
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except user_errors as exc:
+        if os.environ.get("RCCMARL_TRACEBACK"):
+            raise
+        _fatal(one_line(exc))
+        status = 2
     finally:
         if node is not None:
             close = getattr(node, "close", None)

@@ -50,6 +50,11 @@ class SimNode(Node):
         super().__init__("sim")
         self.config = declare_config(self, SimNodeConfig)
         cfg = self.config
+        # the key first: a missing key file is refused before the world is built
+        try:
+            self.auth = Authenticator.from_parameters(cfg.authenticate, cfg.auth_key_file)
+        except AuthError as exc:
+            raise ParameterError(str(exc)) from exc
         try:
             self.env = IntersectionEnv(SimConfig(
                 scenario=cfg.scenario, geometry=cfg.geometry, max_ticks=cfg.max_ticks,
@@ -58,10 +63,6 @@ class SimNode(Node):
             raise ParameterError(str(exc)) from exc
         self.agent_ids = tuple(self.env.agent_ids)
         self.gate = ControlGate(self.agent_ids, cfg.control_miss_limit)
-        try:
-            self.auth = Authenticator.from_parameters(cfg.authenticate, cfg.auth_key_file)
-        except AuthError as exc:
-            raise ParameterError(str(exc)) from exc
         self.watch = WriterWatch(cfg.trusted_writers)
         # guarded topics per vehicle: nobody but the system's own nodes may write them
         self.guarded = {k: [f"/vehicle_{k}/{leaf}" for leaf in
@@ -350,10 +351,10 @@ class SimNode(Node):
         self.env.close()
 
 
-def _spin(node: SimNode) -> None:
+def _spin(node: SimNode, stop: Any) -> None:
     import rclpy
 
-    while rclpy.ok() and not node.exit_requested:
+    while rclpy.ok() and not node.exit_requested and not stop.is_set():
         rclpy.spin_once(node, timeout_sec=0.1)
 
 

@@ -598,8 +598,8 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
 # --- reading ------------------------------------------------------------------------------------
 
 #: what a damaged-bag error tells the user to do
-REPAIR = ("repair it with `ros2 bag reindex BAG` (a ROS 2 install), or for MCAP move its "
-          "metadata.yaml away: then the readable chunks are recovered by streaming")
+REPAIR = ("repair it with `ros2 run trainer bag_repair BAG NEW_BAG` (copies every readable "
+          "chunk into a fresh bag), or `ros2 bag reindex BAG` on a ROS 2 install")
 
 @dataclass(frozen=True)
 class RawMessage:

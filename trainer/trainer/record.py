@@ -32,7 +32,6 @@ from __future__ import annotations
 import fnmatch
 import importlib
 import re
-import signal
 import sys
 import threading
 import time
@@ -43,7 +42,7 @@ from typing import Any
 from rccmarl_ros.writers import RECORDER_PENDING, RECORDER_READY
 from trainer.bagio import (TOPIC_CLOCK, BagWriter, deserialize, expected_type, is_rccmarl_topic,
                            parse_vehicle_topic, typestore, vehicle_topic)
-from trainer.errors import ConfigError
+from trainer.errors import ConfigError, TrainerError
 
 __all__ = ["RecorderConfig", "Recorder", "main"]
 
@@ -319,51 +318,48 @@ class Recorder:
         return "\n".join(lines)
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
-    import rclpy
-    from rclpy.executors import SingleThreadedExecutor
+def _make_node() -> Any:
+    """The recorder's node: parameters -> RecorderConfig -> Recorder (bag created)."""
     from rclpy.node import Node
-    from rclpy.signals import SignalHandlerOptions
 
     from rccmarl_ros.node_util import declare_config
 
-    # Own signal handling: SIGINT and SIGTERM both mean "close the bag properly and stop".
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    reason = ["signal"]
+    class RecorderNode(Node):
+        """One rclpy node owning the :class:`Recorder`; ``close`` prints the summary."""
 
-    def on_signal(signum: int, _frame: Any) -> None:
-        reason[0] = signal.Signals(signum).name
-        stop.set()
+        def __init__(self) -> None:
+            super().__init__("recorder")
+            self.recorder = Recorder(self, declare_config(self, RecorderConfig))
+            self.reason = "signal"
+            self.get_logger().info(f"recording into {self.recorder.cfg.output}")
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    node = Node("recorder")
-    try:
-        try:
-            cfg = declare_config(node, RecorderConfig)
-            recorder = Recorder(node, cfg)
-        except Exception as exc:  # noqa: BLE001 - any bad parameter stops the node at start
-            node.get_logger().fatal(f"bad parameter: {exc}")
-            print(f"record: {exc}", file=sys.stderr)
-            return 2
-        executor = SingleThreadedExecutor(context=node.context)
-        executor.add_node(node)
-        node.get_logger().info(f"recording into {cfg.output}")
-        while not stop.is_set() and rclpy.ok():
-            executor.spin_once(timeout_sec=0.05)
-            why = recorder.should_stop()
-            if why:
-                reason[0] = why
-                break
-        node.get_logger().info(f"stopping: {reason[0]}")
-        print(recorder.close(), flush=True)
-        return 0
-    finally:
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        def close(self) -> None:
+            self.get_logger().info(f"stopping: {self.reason}")
+            print(self.recorder.close(), flush=True)
+
+    return RecorderNode()
+
+
+def _record(node: Any, stop: threading.Event) -> int:
+    """Spin until a signal (soft stop: never inside a write), ``duration_s`` or idleness."""
+    import rclpy
+
+    while not stop.is_set() and rclpy.ok():
+        rclpy.spin_once(node, timeout_sec=0.05)
+        why = node.recorder.should_stop()
+        if why:
+            node.reason = why
+            break
+    return 0
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
+    from rccmarl_ros.node_util import run
+
+    # SIGINT and SIGTERM both mean "close the bag properly and stop"
+    return run(_make_node, spin=_record, args=args, soft_stop=True,
+               user_errors=(TrainerError, OSError))
 
 
 if __name__ == "__main__":

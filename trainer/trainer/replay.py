@@ -31,16 +31,14 @@ from __future__ import annotations
 
 import fnmatch
 import re
-import signal
-import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 from typing import Any
 
-from trainer.bagio import TOPIC_CLOCK, BagError, OpenedBag, RawMessage, open_bag
-from trainer.errors import ConfigError
+from trainer.bagio import REPAIR, TOPIC_CLOCK, BagError, OpenedBag, RawMessage, open_bag
+from trainer.errors import ConfigError, TrainerError
 from trainer.record import _import_msg
 
 __all__ = ["ReplayConfig", "Replayer", "main"]
@@ -117,7 +115,11 @@ class Replayer:
         if self.bag.recovered:  # no index: one pass to learn the topics of a truncated bag
             for raw in self.bag.messages():
                 topics.setdefault(raw.topic, raw.msgtype)
-            self.bag = open_bag(cfg.bag)
+            scanned, self.bag = self.bag, open_bag(cfg.bag)
+            if not topics:
+                notes = "; ".join(scanned.notes) or "no readable record"
+                raise BagError(f"{cfg.bag}: bag is damaged: not one message can be read "
+                               f"({notes}); {REPAIR}")
         self.types = {t: ty for t, ty in topics.items() if cfg.wants(t)}
         if not self.types:
             raise BagError(f"{cfg.bag}: none of its topics {sorted(topics)} is selected by "
@@ -204,80 +206,59 @@ class Replayer:
         return "\n".join(lines)
 
 
-def _declare_config(node: Any) -> ReplayConfig:
-    """Declare the ROS parameters from ReplayConfig's fields and build the config."""
-    from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import ParameterUninitializedException
-    from rclpy.parameter import Parameter
+def _make_node() -> Any:
+    """The player's node: parameters -> ReplayConfig -> Replayer (bag opened and checked)."""
+    from rclpy.node import Node
 
-    values: dict[str, Any] = {}
-    for f in fields(ReplayConfig):
-        if f.name in ("topics", "remap"):
-            node.declare_parameter(f.name, Parameter.Type.STRING_ARRAY)
-            try:
-                values[f.name] = tuple(node.get_parameter(f.name).value or ())
-            except ParameterUninitializedException:
-                values[f.name] = ()
-            continue
-        default: Any = f.default
-        node.declare_parameter(f.name, default, ParameterDescriptor(dynamic_typing=True))
-        value = node.get_parameter(f.name).value
-        if isinstance(default, bool) and not isinstance(value, bool):
-            raise ConfigError(f"{f.name}={value!r} must be true or false")
-        values[f.name] = type(default)(value)
-    return ReplayConfig(**values)
+    from rccmarl_ros.node_util import declare_config
+
+    node = Node("replay")
+    node.player = Replayer(node, declare_config(node, ReplayConfig))
+    return node
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run trainer replay`` (also ``python -m trainer.replay``)."""
-    import rclpy
+def _play(node: Any, stop: threading.Event) -> int:
+    """Spin the node's services on a thread; publish the bag; wait for acknowledgements."""
     from rclpy.duration import Duration
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.node import Node
-    from rclpy.signals import SignalHandlerOptions
 
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = threading.Event()
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    node = Node("replay")
+    player: Replayer = node.player
     executor = SingleThreadedExecutor(context=node.context)
     executor.add_node(node)
-    # Publishing needs no spinning, but the node's services (parameters) and graph do.
-    spinner = threading.Thread(target=_spin, args=(executor, stop), daemon=True)
+    # publishing needs no spinning, but the node's services (parameters) and graph do
+    done = threading.Event()
+    spinner = threading.Thread(target=_spin, args=(executor, done), daemon=True)
+    spinner.start()
     try:
-        try:
-            cfg = _declare_config(node)
-            player = Replayer(node, cfg)
-        except Exception as exc:  # noqa: BLE001 - any bad parameter or bag stops at start
-            node.get_logger().fatal(f"cannot start: {exc}")
-            print(f"replay: {exc}", file=sys.stderr)
-            return 2
-        spinner.start()
         player.wait_for_subscribers(stop)
         start = time.monotonic()
         try:
             player.run(stop)
-        except BagError as exc:
-            node.get_logger().error(str(exc))
+        except BagError:
             print(player.summary(time.monotonic() - start), flush=True)
-            return 1
+            raise  # one line by run(): the bag is damaged, and how to repair it
         wall = time.monotonic() - start
         # Reliable readers fetch the tail (as_fast: possibly most of the bag) before we go.
         for topic, pub in player.pubs.items():
-            if not pub.wait_for_all_acked(Duration(seconds=cfg.ack_timeout_s)):
+            if not pub.wait_for_all_acked(Duration(seconds=player.cfg.ack_timeout_s)):
                 player.unacked += 1
                 node.get_logger().warning(f"{topic}: not all acknowledged within "
-                                          f"{cfg.ack_timeout_s} s")
+                                          f"{player.cfg.ack_timeout_s} s")
         print(player.summary(wall), flush=True)
         return 0
     finally:
-        stop.set()
-        if spinner.is_alive():
-            spinner.join(timeout=1.0)
-        node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        done.set()
+        spinner.join(timeout=1.0)
+        executor.remove_node(node)
+
+
+def main(args: list[str] | None = None) -> int:
+    """Entry point of ``ros2 run trainer replay`` (also ``python -m trainer.replay``)."""
+    from rccmarl_ros.node_util import run
+
+    # SIGINT / SIGTERM stop the playback between two messages (soft stop)
+    return run(_make_node, spin=_play, args=args, soft_stop=True,
+               user_errors=(TrainerError, OSError))
 
 
 def _spin(executor: Any, stop: threading.Event) -> None:
@@ -289,4 +270,4 @@ def _spin(executor: Any, stop: threading.Event) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    raise SystemExit(main())

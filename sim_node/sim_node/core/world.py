@@ -8,13 +8,36 @@ candidate pairs, and ``getClosestPoints(distance=0)`` decides whether the boxes 
 
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
+from collections.abc import Iterator
 
 import numpy as np
-import pybullet
-from pybullet_utils.bullet_client import BulletClient
 
 from sim_node.core.layout import Box
+
+
+@contextlib.contextmanager
+def _fd2_silenced() -> Iterator[None]:
+    """Drop what C code writes to stderr meanwhile (pybullet's import prints its build time
+    there, which would be the first line of every one-line error of the sim)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
+with _fd2_silenced():
+    import pybullet
+    from pybullet_utils.bullet_client import BulletClient
 
 #: Where removed vehicles go: far below and away from the map, spaced so they never touch.
 _PARK_Z_M = -500.0
