@@ -15,6 +15,7 @@ reloaded by the ``reload_checkpoint`` service or by setting the ``checkpoint`` p
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -110,10 +111,17 @@ class AgentNode(Node):
             self._reject("camera image", exc)
             return
         key = stamp_key(msg.header.stamp)
+        why = self.exchange.admit(key)
+        if why:
+            self._reject("camera image", ConversionError(why))
+            return
         notice = self.camera.frame(key)
         if notice:
             self.get_logger().info(notice)
-        self.exchange.add_image(key, image)
+        if not self.exchange.add_image(key, image):
+            self._reject("camera image", ConversionError(
+                f"a second frame for stamp {key} ns (the first one is used)"))
+            return
         self.try_encode(key)
 
     def on_state(self, msg: VehicleState) -> None:
@@ -128,12 +136,17 @@ class AgentNode(Node):
         except ConversionError as exc:
             self._reject("state", exc)
             return
+        key = stamp_key(msg.header.stamp)
+        # only a state that is the next tick may start an episode or move the agent on
+        why = self.exchange.accept_state(key, time.monotonic())
+        if why:
+            self._reject("state", ConversionError(why))
+            return
         if self.episode != msg.episode:
             if self.episode is not None:
                 self.get_logger().info(f"episode {msg.episode} started")
             self.episode = msg.episode
-            self.exchange.reset(before=stamp_key(msg.header.stamp))
-        key = stamp_key(msg.header.stamp)
+            self.exchange.reset(before=key)
         if not msg.done:
             self.camera.state(key, time.monotonic())
         self.check_writers(key)
@@ -151,21 +164,30 @@ class AgentNode(Node):
             self._reject(where, ConversionError(why))
             return
         key = stamp_key(msg.header.stamp)
+        why = self.exchange.admit(key)
+        if why:
+            self._reject(where, ConversionError(why))
+            return
         xy = (float(msg.x_m), float(msg.y_m))
+        if not (math.isfinite(xy[0]) and math.isfinite(xy[1])):
+            self._reject(where, ConversionError("their position is not finite"))
+            return
         features = None
         if msg.done:
             pass  # a done neighbour is masked, never waited for
         elif msg.checkpoint_id != self.runner.checkpoint_id:
-            self.rejected += 1
-            self.get_logger().warning(
-                f"rejected features of vehicle {peer}: checkpoint {msg.checkpoint_id!r} is "
-                f"not this agent's {self.runner.checkpoint_id!r}",
-                throttle_duration_sec=5.0)
+            # not used, and not taken as a sign of life: the agent waits for (or times out
+            # on) this neighbour as if nothing came, and its control says so
+            self._reject(f"features of vehicle {peer}", ConversionError(
+                f"checkpoint {msg.checkpoint_id!r} is not this agent's "
+                f"{self.runner.checkpoint_id!r}"))
+            return
         else:
             try:
                 features = features_from_msg(msg, self.runner.feature_dim)
             except ConversionError as exc:
                 self._reject(where, exc)
+                return
         self.exchange.add_neighbour(key, peer, xy, features, bool(msg.done))
         self.try_act(key)
 

@@ -211,11 +211,22 @@ class TickExchange:
     Keys are the tick's header stamp in integer nanoseconds: simulation time never repeats
     across episodes, so a stamp names one tick of one episode. The node feeds arrivals in and
     asks what to do next; old ticks are forgotten so a long run keeps constant memory.
+
+    The newest accepted state is the *current* tick (:meth:`accept_state`). Frames and
+    neighbours' features are only admitted for the current tick or at most ``max_ahead_ns``
+    after it (:meth:`admit`), so a flood of stale or future stamps can neither fill the store
+    nor push the tick in progress out of it. A state older than the current one, a second
+    state for it, or one more than ``max_ahead_ns`` ahead is refused, unless no state was
+    accepted for ``reanchor_s`` (a restarted sim starts its clock again).
     """
 
     peers: tuple[int, ...]
     timeout_s: float
     keep_ticks: int = 8
+    max_ahead_ns: int = 1_000_000_000  # 10 ticks at 10 Hz
+    reanchor_s: float = 3.0
+    current: int | None = None
+    _current_wall_s: float = -math.inf
     _ticks: dict[int, _Tick] = field(default_factory=dict)
     # neighbours' features: stamp -> vehicle_id -> (xy, features, done)
     _neigh: dict[int, dict[int, tuple[tuple[float, float], object, bool]]] = field(
@@ -235,9 +246,44 @@ class TickExchange:
             while len(store) > self.keep_ticks:
                 del store[min(store)]
 
-    def add_image(self, key: int, image: npt.NDArray[np.uint8]) -> None:
-        """The camera frame of a tick arrived."""
-        self._tick(key).image = image
+    def accept_state(self, key: int, now_s: float) -> str:
+        """A well-formed state stamped ``key`` arrived at wall time ``now_s``: "" if it is the
+        new current tick (older ticks are forgotten), else why it is refused."""
+        if self.current is not None and now_s - self._current_wall_s < self.reanchor_s:
+            if key < self.current:
+                return (f"stale: stamp {key} ns is older than the current tick's "
+                        f"{self.current} ns")
+            if key == self.current:
+                return f"a second state for the current tick (stamp {key} ns)"
+            if key > self.current + self.max_ahead_ns:
+                return (f"from the future: stamp {key} ns is more than {self.max_ahead_ns} ns "
+                        f"after the current tick's {self.current} ns")
+        self.current = key
+        self._current_wall_s = now_s
+        for store in (self._ticks, self._neigh):
+            for old in [k for k in store if k < key]:
+                del store[old]
+        return ""
+
+    def admit(self, key: int) -> str:
+        """"" if a frame or neighbour message stamped ``key`` may be kept, else why not."""
+        if self.current is None:
+            return ""  # nothing to compare with yet: the store's size bounds it
+        if key < self.current:
+            return f"stale: stamp {key} ns is older than the current tick's {self.current} ns"
+        if key > self.current + self.max_ahead_ns:
+            return (f"from the future: stamp {key} ns is more than {self.max_ahead_ns} ns "
+                    f"after the current tick's {self.current} ns")
+        return ""
+
+    def add_image(self, key: int, image: npt.NDArray[np.uint8]) -> bool:
+        """The camera frame of a tick arrived; False (ignored) if the tick has one already
+        (the first frame of a tick is the one used, as the sim keeps the first control)."""
+        t = self._tick(key)
+        if t.image is not None:
+            return False
+        t.image = image
+        return True
 
     def add_state(self, key: int, state: object) -> None:
         """The state message of a tick arrived."""
@@ -259,9 +305,15 @@ class TickExchange:
 
     def add_neighbour(self, key: int, vehicle_id: int, xy: tuple[float, float],
                       features: object, done: bool) -> None:
-        """A neighbour's features for a tick arrived (``features`` None = unusable)."""
+        """A neighbour's usable features (or its done flag, ``features`` None) for a tick.
+
+        Only messages that passed every check come here: a rejected one is not evidence that
+        the neighbour is alive and must not replace what it really sent.
+        """
         self.absent.discard(vehicle_id)
-        self._neigh.setdefault(key, {})[vehicle_id] = (xy, features, done)
+        heard = self._neigh.setdefault(key, {})
+        if vehicle_id not in heard:  # the first authentic message of the tick is the one used
+            heard[vehicle_id] = (xy, features, done)
         self._forget_old()
 
     def ready(self, key: int, now_s: float) -> tuple[bool, bool]:

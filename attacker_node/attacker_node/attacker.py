@@ -136,6 +136,13 @@ class AttackerNode(Node):
     def on_state(self, vehicle_id: int, msg: VehicleState) -> None:
         """A state: the numeric features (and position, done) of its tick."""
         now = time.monotonic()
+        if int(msg.vehicle_id) != vehicle_id:
+            self.book.counters["bad_states"] += 1
+            self.get_logger().warning(
+                f"state on /vehicle_{vehicle_id}/state names vehicle {msg.vehicle_id}; ignored "
+                f"({self.book.counters['bad_states']} bad states so far)",
+                throttle_duration_sec=1.0)
+            return
         try:
             numeric, error = numeric_from_state(msg), ""
         except ConversionError as exc:
@@ -261,7 +268,8 @@ class AttackerNode(Node):
         self.get_logger().info(
             f"stopping: {self._counts()}; {c['late']} past the deadline, "
             f"{c['discarded_results']} attack results discarded, {c['duplicates']} duplicate "
-            f"frames, {c['attack_errors']} failed attacks, {self.reports} reports, "
+            f"frames or states, {c['bad_states']} bad states, {c['attack_errors']} failed "
+            f"attacks, {self.reports} reports, "
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 

@@ -431,7 +431,7 @@ class _Tick:
 
 COUNTERS = ("frames", "passed_untargeted", "attacked", "delayed", "passed_late",
             "passed_malformed", "passed_done", "late", "discarded_results", "duplicates",
-            "attack_errors")
+            "attack_errors", "bad_states")
 
 
 class AttackBook:
@@ -478,8 +478,19 @@ class AttackBook:
                   image: npt.NDArray[np.uint8] | None, error: str, now_s: float) -> list[Emit]:
         """A camera frame arrived: ``image`` decoded, or None with the ``error`` why not."""
         self.counters["frames"] += 1
-        tick = self._tick(key, now_s)
         targeted = vehicle_id in self.targets
+        if image is None and error:
+            # a malformed frame is passed on as it came (the agent rejects it), but it does
+            # not take the tick's slot: the real frame of that stamp is still attacked
+            lone = _Frame(msg, None, error, now_s, _Status.WAITING)
+            if not targeted:
+                self.counters["passed_untargeted"] += 1
+                return [self._pass(vehicle_id, key, lone, None, now_s,
+                                   f"vehicle {vehicle_id}: malformed frame passed on: {error}")]
+            return [self._pass(vehicle_id, key, lone, Outcome.PASSED_MALFORMED, now_s,
+                               f"vehicle {vehicle_id}: malformed frame passed on "
+                               f"unattacked: {error}")]
+        tick = self._tick(key, now_s)
         if vehicle_id in tick.frames:
             self.counters["duplicates"] += 1
             dup = _Frame(msg, image, error, now_s, _Status.WAITING)
@@ -501,14 +512,40 @@ class AttackBook:
         return emits
 
     def add_state(self, vehicle_id: int, key: int, state: StateInfo, now_s: float) -> list[Emit]:
-        """A vehicle's state arrived (the node calls :meth:`poll` afterwards)."""
-        self._tick(key, now_s).states[vehicle_id] = state
+        """A vehicle's state arrived (the node calls :meth:`poll` afterwards).
+
+        The first usable state of a vehicle's tick is kept: an unusable one (NaN) neither
+        replaces it nor, arriving first, stops a later usable one from being used.
+        """
+        tick = self._tick(key, now_s)
+        previous = tick.states.get(vehicle_id)
+        if state.numeric is None:
+            self.counters["bad_states"] += 1
+            if previous is not None:
+                return self._forget_old(now_s)
+        elif previous is not None and previous.numeric is not None:
+            self.counters["duplicates"] += 1
+            return self._forget_old(now_s)
+        tick.states[vehicle_id] = state
         return self._forget_old(now_s)
+
+    def _eviction_order(self) -> list[int]:
+        """Ticks to forget first: those without any state (frames only), farthest from the
+        newest tick with a state (a flood of stale or future stamps goes before the tick in
+        progress and the next tick's early frames), then the oldest."""
+        with_state = [k for k, t in self._ticks.items() if t.states]
+        anchor = max(with_state) if with_state else None
+        orphans = [k for k, t in self._ticks.items() if not t.states]
+        if anchor is not None:
+            orphans.sort(key=lambda k: -abs(k - anchor))
+        else:
+            orphans.sort()
+        return orphans + sorted(with_state)
 
     def _forget_old(self, now_s: float) -> list[Emit]:
         emits: list[Emit] = []
         while len(self._ticks) > self.keep_ticks:
-            key = min(self._ticks)
+            key = self._eviction_order()[0]
             for vid, frame in self._ticks[key].frames.items():
                 if frame.status is not _Status.DECIDED:
                     emits.append(self._pass(vid, key, frame, Outcome.PASSED_LATE, now_s,

@@ -299,3 +299,38 @@ def test_duplicate_stamp_is_passed_on() -> None:
     dup = FakeMsg(2, 100)
     (e,) = book.add_frame(2, 100, dup, image(2), "", 0.0)
     assert e.msg is dup and e.report is None and book.counters["duplicates"] == 1
+
+
+def test_a_malformed_frame_does_not_take_the_slot_of_the_real_one() -> None:
+    """Fuzzing: a malformed frame with the real frame's stamp is passed on as it came, and the
+    real frame that follows is still attacked, not passed on as a duplicate."""
+    book = AttackBook(cfg())
+    junk = FakeMsg(2, 100)
+    (e,) = book.add_frame(2, 100, junk, None, "image encoding is 'bgr8'", 0.0)
+    assert e.msg is junk and e.report.outcome is Outcome.PASSED_MALFORMED
+    msgs, _ = feed_tick(book, 100, 0.0)
+    (job,), _ = book.poll(0.0)
+    assert job.targets == (2,) and book.counters["duplicates"] == 0
+    (out,) = book.complete(job.job_id, [fake_result(2, image(2))], 1.0, 0.01)
+    assert out.msg is msgs[2] and out.report.outcome is Outcome.ATTACKED
+
+
+def test_an_unusable_state_neither_replaces_nor_blocks_a_usable_one() -> None:
+    book = AttackBook(cfg())
+    book.add_state(2, 100, state(2, numeric=None), 0.0)  # NaN state first
+    msgs, _ = feed_tick(book, 100, 0.0)  # then the real tick
+    book.add_state(2, 100, state(2, numeric=None), 0.0)  # and NaN after it
+    (job,), emits = book.poll(0.0)
+    assert job.targets == (2,) and not emits
+    assert book.counters["bad_states"] == 2
+
+
+def test_a_flood_of_future_frames_does_not_evict_the_tick_in_progress() -> None:
+    book = AttackBook(cfg(), keep_ticks=16)
+    msgs, _ = feed_tick(book, 100, 0.0)
+    flood = []
+    for i in range(200):
+        flood += book.add_frame(2, 10_000 + i, FakeMsg(2, 10_000 + i), image(2), "", 0.0)
+    assert all(e.msg.key >= 10_000 for e in flood), "only the junk is evicted"
+    (job,), _ = book.poll(0.0)
+    assert job.key == 100 and job.targets == (2,)
