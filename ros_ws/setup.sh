@@ -17,6 +17,11 @@ PYTHON="${RCCMARL_PYTHON:-python3}"
 say() { printf '[setup] %s\n' "$*"; }
 die() { printf '[setup] error: %s\n' "$*" >&2; exit 1; }
 
+[ $# -eq 0 ] || die "setup.sh takes no arguments (got: $*); configure it with RCCMARL_VENV and RCCMARL_PYTHON"
+if [ -e "$VENV" ] && [ ! -d "$VENV" ]; then
+  die "RCCMARL_VENV=$VENV exists and is not a directory; point it at a virtual environment folder (it is created if missing)"
+fi
+
 # --- tools a build needs: say which one is missing and how to get it -----------------------
 missing=()
 command -v "$PYTHON" >/dev/null 2>&1 || missing+=("$PYTHON (Python 3.10-3.12 with venv; Debian/Ubuntu: apt-get install python3 python3-venv python3-dev)")
