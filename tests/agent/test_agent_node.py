@@ -42,8 +42,17 @@ def collect_all(ros_system):
 
 def test_full_lockstep_system_completes_an_episode(ros_system):
     feats, ctls, infos = collect_all(ros_system)
-    sim = start_sim(ros_system, scenario="S1", max_ticks=30)
+    # Agents first, the sim last: the sim's start (tick 0) is then gated on the probe too.
+    # Started the other way round, an agent could pass its own "every reader matched" check
+    # before it had even discovered the probe's readers (under load discovery lags), subscribe
+    # to its state and let the sim tick while the probe was not yet matched: the probe missed
+    # a vehicle's first features. Now every probe subscription is matched with its writer
+    # (graph-based, no settle time) before the sim exists.
     agents = start_agents(ros_system)
+    for k in (1, 2, 3):
+        ros_system.wait_for_subscribers(f"/vehicle_{k}/state")  # the agent passed its check
+    sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": 30})
+    ros_system.wait_for_topic("/sim/step_info", timeout_s=60)
     assert sim.wait_exit(120) == 0
     steps = infos.snapshot()
     assert steps[-1].episode_done and not any(any(m.control_timed_out) for m in steps)
