@@ -43,6 +43,7 @@ from rccmarl_ros.node_util import ParameterError, declare_config, run
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+RELAY_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
 NAN = math.nan
 
 
@@ -66,7 +67,10 @@ class AttackerNode(Node):
         self.reports = 0
 
         out_topic = "camera/image_adversarial" if cfg.shadow else "camera/image_attacked"
-        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}", QOS)
+        # the relay passes on whatever comes in, junk included: a deep writer history keeps a
+        # slow reader (a recorder writing a 4K junk frame) from losing genuine frames to a flood
+        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}",
+                                                    RELAY_QOS)
                            for k in cfg.vehicle_ids}
         self.report_pub = self.create_publisher(AttackReport, "/attacker/report", QOS)
         # camera subscriptions come later (see AttackerConfig.output_wait_s)
