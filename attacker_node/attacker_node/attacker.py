@@ -43,6 +43,7 @@ from rccmarl_ros.node_util import ParameterError, declare_config, run
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+RELAY_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
 NAN = math.nan
 
 
@@ -66,7 +67,10 @@ class AttackerNode(Node):
         self.reports = 0
 
         out_topic = "camera/image_adversarial" if cfg.shadow else "camera/image_attacked"
-        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}", QOS)
+        # the relay passes on whatever comes in, junk included: a deep writer history keeps a
+        # slow reader (a recorder writing a 4K junk frame) from losing genuine frames to a flood
+        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}",
+                                                    RELAY_QOS)
                            for k in cfg.vehicle_ids}
         self.report_pub = self.create_publisher(AttackReport, "/attacker/report", QOS)
         # camera subscriptions come later (see AttackerConfig.output_wait_s)
@@ -136,6 +140,13 @@ class AttackerNode(Node):
     def on_state(self, vehicle_id: int, msg: VehicleState) -> None:
         """A state: the numeric features (and position, done) of its tick."""
         now = time.monotonic()
+        if int(msg.vehicle_id) != vehicle_id:
+            self.book.counters["bad_states"] += 1
+            self.get_logger().warning(
+                f"state on /vehicle_{vehicle_id}/state names vehicle {msg.vehicle_id}; ignored "
+                f"({self.book.counters['bad_states']} bad states so far)",
+                throttle_duration_sec=1.0)
+            return
         try:
             numeric, error = numeric_from_state(msg), ""
         except ConversionError as exc:
@@ -261,7 +272,8 @@ class AttackerNode(Node):
         self.get_logger().info(
             f"stopping: {self._counts()}; {c['late']} past the deadline, "
             f"{c['discarded_results']} attack results discarded, {c['duplicates']} duplicate "
-            f"frames, {c['attack_errors']} failed attacks, {self.reports} reports, "
+            f"frames or states, {c['bad_states']} bad states, {c['attack_errors']} failed "
+            f"attacks, {self.reports} reports, "
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 
