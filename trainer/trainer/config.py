@@ -93,6 +93,7 @@ class TrainConfig:
     attack_variant: str = DEFAULT_VARIANT
     adv_every_k_ticks: int = 1  # stored adversarial frames every k ticks (collector --adversarial)
     train_attack_steps: int = 2  # R-CCMARL: PGD steps (random start) per minibatch, fresh s_A
+    adv_fraction: float = 0.5  # R-CCMARL: share of a minibatch's ticks given a fresh s_A
     # -- ERNIE (adversarial regularisation of the policy's smoothness) -----------------------
     ernie_steps: int = 3  # projected gradient steps to find the worst perturbation
     ernie_step_size: float | None = None  # None: 2.5 * eps / steps (PGD rule)
@@ -149,6 +150,10 @@ class TrainConfig:
             value = getattr(self, name)
             if not (_finite(value) and value >= 0.0):
                 raise ConfigError(f"TrainConfig.{name} must be >= 0, got {value!r}")
+        if not (_finite(self.adv_fraction) and 0.0 < self.adv_fraction <= 1.0):
+            raise ConfigError(
+                f"TrainConfig.adv_fraction must be in (0, 1], got {self.adv_fraction!r}"
+            )
         if not _finite(self.eps_safe):
             raise ConfigError(f"TrainConfig.eps_safe must be finite, got {self.eps_safe!r}")
         for name in ("target_kl", "ernie_step_size"):

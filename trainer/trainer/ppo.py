@@ -404,26 +404,42 @@ def ppo_update(
                 return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
 
             if spec.constraints:
-                # Fresh s_A against the current policy (all agents attacked, neighbours'
-                # features from the attacked images), inside the evaluation's budget.
+                # Fresh s_A against the current policy (all agents of a tick attacked,
+                # neighbours' features from the attacked images), inside the evaluation's
+                # budget, on a random ``adv_fraction`` of the minibatch's ticks.
+                m_frames, n_agents = mb_idx.shape[0], mb_idx.shape[1]
+                k_frames = max(1, round(cfg.adv_fraction * m_frames))
+                if k_frames < m_frames:
+                    pick = torch.randperm(m_frames, generator=generator)[:k_frames].sort()[0]
+                else:
+                    pick = torch.arange(m_frames)
+                rows = (pick[:, None] * n_agents + torch.arange(n_agents)).reshape(-1)
+                sub_images, sub_numeric = mb_images[rows], mb_numeric[rows]
+                sub_idx, sub_mask, sub_valid = mb_idx[pick], mb_mask[pick], mb_valid[rows]
+
+                def sub_policy(x: torch.Tensor) -> PolicyOutput:
+                    return forward_frames(model, x, sub_numeric, sub_idx, sub_mask)[0]
+
+                clean_alpha, clean_beta = out.alpha[rows].detach(), out.beta[rows].detach()
                 adv_x = pgd_images(
-                    policy_fn, mb_images, out, intent_loss, cfg.attack_eps,
-                    cfg.train_attack_steps, None, generator,
+                    sub_policy, sub_images,
+                    PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
+                                 safety=out.safety[rows]),
+                    intent_loss, cfg.attack_eps, cfg.train_attack_steps, None, generator,
                 )
-                out_adv = policy_fn(adv_x)
+                out_adv = sub_policy(adv_x)
                 # The clean policy is the target (detached): the term pulls the attacked
                 # policy toward it, not the clean one toward the attacked (docs/training.md).
                 divergence = losses.masked_mean(
                     losses.kl_regulariser(
-                        out.alpha.detach(), out.beta.detach(), out_adv.alpha, out_adv.beta,
-                        cfg.reg_eps,
+                        clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps
                     ),
-                    mb_valid,
+                    sub_valid,
                 )
                 loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
-                c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()), n_local,
-                                                          world)
-                linf = float((adv_x - mb_images).abs().amax())
+                c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()),
+                                                          float(sub_valid.sum()), world)
+                linf = float((adv_x - sub_images).abs().amax())
                 log("reg", divergence)
                 log("c_pi", c_pi_value)
                 log("attack_linf", linf)
