@@ -588,6 +588,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rccmarl: PGD steps (after a random start) of the fresh s_A")
     p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
                    help="rccmarl: share of each minibatch's ticks given a fresh s_A")
+    p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
+                   help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
+    p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
+                   help="rccmarl: cap of the Lagrange multipliers alpha and beta")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
@@ -635,7 +639,8 @@ def main(argv: list[str] | None = None) -> int:
             update_epochs=args.epochs, num_minibatches=args.minibatches,
             credit_sign=args.credit_sign, critic_warmup_iters=args.critic_warmup,
             target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
-            adv_fraction=args.adv_fraction,
+            adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
+            multiplier_max=args.multiplier_max,
             num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
