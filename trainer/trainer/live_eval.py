@@ -285,7 +285,7 @@ class LiveEvalConfig:
     iterations: int = 20
     variant: str = DEFAULT_VARIANT
     loss: str = "intent"
-    conditions: tuple[str, ...] = ("none", "all")
+    conditions: tuple[str, ...] = tuple(CONDITIONS)  # all five, as trainer.evaluate
     max_ticks: int | None = None
     domain_id: int | None = None  # first domain; condition k uses domain_id + k
     start_timeout_s: float = 120.0  # for every node to log its readiness line
@@ -458,8 +458,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", nargs="+", required=True, type=existing_file,
                         help="policy checkpoint(s)")
     parser.add_argument("--label", nargs="+", default=None, help="one name per checkpoint")
-    parser.add_argument("--conditions", default="none,all",
-                        help=f"comma-separated subset of {','.join(CONDITIONS)}")
+    parser.add_argument("--conditions", default=",".join(CONDITIONS),
+                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)")
     parser.add_argument("--episodes", type=positive_int, default=3)
     parser.add_argument("--scenario", default="S1")
     parser.add_argument("--seed", type=int, default=0)
