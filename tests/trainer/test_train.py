@@ -127,9 +127,55 @@ def test_behaviour_clone_tiny(tmp_path: Path) -> None:
     from test_ppo import TINY_MODEL
 
     result = behaviour_clone(tmp_path / "bc.pt", samples=9, epochs=1, dagger_rounds=1,
-                             max_ticks=3, model_config=TINY_MODEL, num_threads=1)
+                             max_ticks=3, model_config=TINY_MODEL, num_threads=1,
+                             tb_dir=tmp_path / "tb")
     assert np.isfinite(result["nll"])
-    assert load_checkpoint(tmp_path / "bc.pt").method == "bc"
+    ckpt = load_checkpoint(tmp_path / "bc.pt")
+    assert ckpt.method == "bc" and ckpt.meta["final_nll"] == result["nll"]
+    # 3 agents x 3 ticks = 9 samples: each round's episode reaches its time limit
+    assert result["goal_rate_round0"] == 0.0 and result["goal_rate_round1"] == 0.0
+    scalars = _tb_scalars(tmp_path / "tb")
+    for tag in ("bc/nll", "bc/mean_abs_error", "bc/goal_rate", "bc/agents_ended", "bc/samples"):
+        assert [step for step, _ in scalars[tag]] == [0, 1], tag
+    assert scalars["bc/nll"][-1][1] == pytest.approx(result["nll"])
+    assert scalars["bc/agents_ended"][0][1] == 3.0
+
+
+def _tb_scalars(tb_dir: Path) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(tb_dir))
+    events.Reload()
+    return {tag: [(e.step, e.value) for e in events.Scalars(tag)]
+            for tag in events.Tags()["scalars"]}
+
+
+@pytest.mark.slow
+def test_behaviour_clone_round_without_an_ended_agent(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """A round that stops before any agent ends logs that, not a goal rate of nan."""
+    pytest.importorskip("pybullet")
+    from trainer.train import behaviour_clone
+
+    from test_ppo import TINY_MODEL
+
+    caplog.set_level("INFO", logger="trainer.train")
+    result = behaviour_clone(tmp_path / "bc.pt", samples=3, epochs=1, dagger_rounds=0,
+                             max_ticks=5, model_config=TINY_MODEL, num_threads=1,
+                             tb_dir=tmp_path / "tb")
+    assert "goal_rate_round0" not in result and result["agents_ended"] == 0.0
+    assert "no agent ended" in caplog.text and "nan" not in caplog.text
+    assert "bc/goal_rate" not in _tb_scalars(tmp_path / "tb")
+
+
+def test_cli_bc_writes_tensorboard_under_out(tmp_path: Path,
+                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    import trainer.train as train_mod
+
+    seen: dict[str, object] = {}
+    monkeypatch.setattr(train_mod, "behaviour_clone", lambda path, **kw: seen.update(kw) or {})
+    assert main(["--method", "bc", "--out", str(tmp_path / "bc")]) == 0
+    assert seen["tb_dir"] == tmp_path / "bc" / "tb"
 
 
 @pytest.mark.slow

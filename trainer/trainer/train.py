@@ -393,9 +393,10 @@ def _clone_rollouts(
     """
     from sim_node.core.autopilot import drive
     from sim_node.core.env import VehicleCommand
+    from sim_node.core.reward import Status
 
     target = data.samples + samples
-    episodes = goals = agents = 0
+    episodes = goals = ended = 0
     while data.samples < target:
         obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
         vids = sorted(obs)
@@ -437,11 +438,13 @@ def _clone_rollouts(
             res = env.step(commands)
             obs = res.observations
             if res.info.episode_done or data.samples >= target:
-                if res.info.episode_done:
-                    goals += int(np.sum(np.asarray(res.info.statuses) == 1))
-                    agents += len(vids)
+                # Count every agent that ended, also in an episode cut short by the sample
+                # target: a round rarely finishes its last episode.
+                statuses = np.asarray(res.info.statuses)
+                goals += int(np.sum(statuses == Status.GOAL))
+                ended += int(np.sum(statuses != Status.ACTIVE))
                 break
-    return {"episodes": float(episodes), "goal_rate": goals / agents if agents else float("nan")}
+    return {"episodes": float(episodes), "agents_ended": float(ended), "goals": float(goals)}
 
 
 def _clone_fit(
@@ -503,6 +506,7 @@ def behaviour_clone(
     model_config: ModelConfig | None = None,
     num_threads: int = 2,
     sim_overrides: dict[str, Any] | None = None,
+    tb_dir: str | Path | None = None,
 ) -> dict[str, float]:
     """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
 
@@ -512,6 +516,9 @@ def behaviour_clone(
     the policy's Beta mean drives, the autopilot labels the states the policy reaches, and the
     policy is refit on everything collected. Each round adds ``samples`` agent-ticks and runs
     ``epochs`` epochs of Beta log-likelihood maximisation (neighbour slots as at run time).
+    With ``tb_dir`` it writes TensorBoard scalars per round (``bc/nll``,
+    ``bc/mean_abs_error``, ``bc/goal_rate`` over the agents that ended, ``bc/agents_ended``,
+    ``bc/samples``) as the PPO runs do under ``<out>/tb``.
     """
     from sim_node.core.config import SimConfig
     from sim_node.core.env import IntersectionEnv
@@ -531,19 +538,39 @@ def behaviour_clone(
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
     data = _CloneData()
     result: dict[str, float] = {}
+    writer = None
+    if tb_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(tb_dir))
     try:
         for round_ in range(dagger_rounds + 1):
             roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
                                    None if round_ == 0 else model)
             nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle)
             driver = "autopilot" if round_ == 0 else "policy"
-            _LOG.info("bc round %d/%d (%s drove, goal rate %.2f) | %d samples | nll %.4f | "
-                      "mean-action abs error %.4f", round_, dagger_rounds, driver,
-                      roll["goal_rate"], data.samples, nll, mae)
-            result = {"nll": nll, "mean_abs_error": mae, "samples": float(data.samples),
-                      f"goal_rate_round{round_}": roll["goal_rate"], **result}
+            ended = int(roll["agents_ended"])
+            # A round can end before any agent does (few samples, long episodes): say so
+            # rather than log a rate of nothing.
+            goals = (f"goal rate {roll['goals'] / ended:.2f} of {ended} agents that ended"
+                     if ended else "no agent ended")
+            _LOG.info("bc round %d/%d (%s drove, %s) | %d samples | nll %.4f | "
+                      "mean-action abs error %.4f", round_, dagger_rounds, driver, goals,
+                      data.samples, nll, mae)
+            round_stats = {"nll": nll, "mean_abs_error": mae, "samples": float(data.samples),
+                           "agents_ended": float(ended)}
+            if ended:
+                round_stats["goal_rate"] = roll["goals"] / ended
+                result[f"goal_rate_round{round_}"] = round_stats["goal_rate"]
+            result.update({k: v for k, v in round_stats.items() if k != "goal_rate"})
+            if writer is not None:
+                for key, value in round_stats.items():
+                    writer.add_scalar(f"bc/{key}", value, round_)
+                writer.flush()
     finally:
         env.close()
+        if writer is not None:
+            writer.close()
     ckpt_id = save_checkpoint(
         out_path, model, method="bc",
         extra={"samples": data.samples, "epochs": epochs, "dagger_rounds": dagger_rounds,
@@ -620,6 +647,7 @@ def main(argv: list[str] | None = None) -> int:
                 epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
                 scenario=args.scenario,
                 max_ticks=args.max_ticks, num_threads=args.threads,
+                tb_dir=Path(args.out) / "tb",
             )
             return 0
         model_config = ModelConfig()
