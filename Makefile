@@ -1,7 +1,9 @@
 # The two commands a new user needs (see README.md):
 #   make demo   install if needed, then run one full multi-node episode with the default policy
 #   make test   install if needed, then run the whole test suite
+# make demo DEMO_BAGS=DIR puts the demo's bag into DIR (default: the checkout's bags/).
 SHELL := /bin/bash
+DEMO_BAGS ?= bags
 
 .PHONY: install demo test test-fast bench clean
 
@@ -9,7 +11,7 @@ install:
 	bash ros_ws/setup.sh
 
 demo: install
-	source ros_ws/env.sh && bash scripts/demo.sh
+	source ros_ws/env.sh && DEMO_BAGS='$(DEMO_BAGS)' bash scripts/demo.sh
 
 test: install
 	source ros_ws/env.sh && python -m pytest $(PYTEST_ARGS)

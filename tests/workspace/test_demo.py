@@ -1,0 +1,61 @@
+"""``make demo`` / ``scripts/demo.sh``: where the bag goes (DEMO_BAGS), without a full run.
+
+``--dry-run`` prints the commands the script would start (the same arrays it runs), so the
+bag path and every node's command line are checked here; the commands themselves are checked
+against the code by the docs test's ``ros2 run`` check.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from test_readme_commands import check_ros2_run
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def dry_run(env: dict[str, str], cwd: Path = REPO) -> list[str]:
+    out = subprocess.run(["bash", str(REPO / "scripts/demo.sh"), "--dry-run"], cwd=cwd,
+                         env={**os.environ, **env}, capture_output=True, text=True,
+                         timeout=30, check=True)
+    return out.stdout.splitlines()
+
+
+def test_demo_bag_goes_into_demo_bags(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    lines = dry_run({"DEMO_BAGS": str(tmp_path / "x"), "CHECKPOINT": "runs/bc/ckpt_last.pt"})
+    bag = lines[-1].removeprefix("bag: ")
+    assert re.fullmatch(re.escape(str(tmp_path / "x")) + r"/demo_S1_\d{8}_\d{6}", bag)
+    commands = [shlex.split(line) for line in lines if line.startswith("ros2 run")]
+    assert len(commands) == 5 and f"output:={bag}" in commands[0]
+    for tokens in commands:
+        check_ros2_run(tokens, monkeypatch)
+    assert all("checkpoint:=runs/bc/ckpt_last.pt" in t for t in commands[2:])
+    assert not (tmp_path / "x").exists()  # a dry run makes nothing
+
+
+def test_demo_default_and_relative_bags(tmp_path: Path) -> None:
+    assert dry_run({"DEMO_BAGS": ""})[-1].startswith(f"bag: {REPO}/bags/demo_S1_")
+    # relative to the caller's directory (make runs in the checkout: bags/ = the default)
+    assert dry_run({"DEMO_BAGS": "out"}, cwd=tmp_path)[-1].startswith("bag: out/demo_S1_")
+
+
+def test_make_demo_passes_demo_bags() -> None:
+    def recipe(*args: str) -> str:
+        out = subprocess.run(["make", "-n", "demo", *args], cwd=REPO, capture_output=True,
+                             text=True, timeout=30, check=True)
+        return out.stdout.splitlines()[-1]
+
+    assert "DEMO_BAGS='/tmp/elsewhere' bash scripts/demo.sh" in recipe("DEMO_BAGS=/tmp/elsewhere")
+    assert "DEMO_BAGS='bags' bash scripts/demo.sh" in recipe()
+
+
+def test_demo_refuses_an_unknown_argument() -> None:
+    out = subprocess.run(["bash", str(REPO / "scripts/demo.sh"), "--nope"], cwd=REPO,
+                         capture_output=True, text=True, timeout=30)
+    assert out.returncode == 2 and "--dry-run" in out.stderr
