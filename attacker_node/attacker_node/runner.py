@@ -434,6 +434,11 @@ COUNTERS = ("frames", "passed_untargeted", "attacked", "delayed", "passed_late",
             "attack_errors", "bad_states")
 
 
+#: Frames without any state stamped farther than this from the newest tick with a state are
+#: junk (the agent refuses frames more than 1 s from its current tick the same way).
+_JUNK_WINDOW_NS = 1_000_000_000
+
+
 class AttackBook:
     """Per-frame state machine of the attacker; keys are header stamps in nanoseconds.
 
@@ -530,17 +535,20 @@ class AttackBook:
         return self._forget_old(now_s)
 
     def _eviction_order(self) -> list[int]:
-        """Ticks to forget first: those without any state (frames only), farthest from the
-        newest tick with a state (a flood of stale or future stamps goes before the tick in
-        progress and the next tick's early frames), then the oldest."""
+        """Ticks to forget first: junk stamps (frames only, more than ``_JUNK_WINDOW_NS`` from
+        the newest tick with a state; farthest first), then every other tick oldest first.
+
+        A flood of stale or future stamps goes before the tick in progress, while the next
+        tick's early frames (their state has not arrived yet) are kept like any live tick.
+        """
         with_state = [k for k, t in self._ticks.items() if t.states]
         anchor = max(with_state) if with_state else None
-        orphans = [k for k, t in self._ticks.items() if not t.states]
-        if anchor is not None:
-            orphans.sort(key=lambda k: -abs(k - anchor))
-        else:
-            orphans.sort()
-        return orphans + sorted(with_state)
+        if anchor is None:
+            return sorted(self._ticks)
+        junk = [k for k, t in self._ticks.items()
+                if not t.states and abs(k - anchor) > _JUNK_WINDOW_NS]
+        junk.sort(key=lambda k: -abs(k - anchor))
+        return junk + sorted(k for k in self._ticks if k not in junk)
 
     def _forget_old(self, now_s: float) -> list[Emit]:
         emits: list[Emit] = []

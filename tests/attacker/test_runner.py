@@ -325,12 +325,42 @@ def test_an_unusable_state_neither_replaces_nor_blocks_a_usable_one() -> None:
     assert book.counters["bad_states"] == 2
 
 
+TICK_NS = 100_000_000  # stamps are nanoseconds, 10 Hz
+
+
 def test_a_flood_of_future_frames_does_not_evict_the_tick_in_progress() -> None:
     book = AttackBook(cfg(), keep_ticks=16)
-    msgs, _ = feed_tick(book, 100, 0.0)
+    now_key = 100 * TICK_NS
+    msgs, _ = feed_tick(book, now_key, 0.0)
     flood = []
+    future = now_key + 100 * 10**9  # the fuzzer's stamps, 100 s ahead
     for i in range(200):
-        flood += book.add_frame(2, 10_000 + i, FakeMsg(2, 10_000 + i), image(2), "", 0.0)
-    assert all(e.msg.key >= 10_000 for e in flood), "only the junk is evicted"
+        key = future + i
+        flood += book.add_frame(2, key, FakeMsg(2, key), image(2), "", 0.0)
+    assert all(e.msg.key >= future for e in flood), "only the junk is evicted"
     (job,), _ = book.poll(0.0)
-    assert job.key == 100 and job.targets == (2,)
+    assert job.key == now_key and job.targets == (2,)
+
+
+def test_next_ticks_early_frames_are_not_taken_for_junk(engine: AttackEngine) -> None:
+    """In lockstep a tick's frames arrive before its states; past keep_ticks ticks that new
+    tick must not be the one evicted (a regression: every tick after the 16th was passed on
+    clean, 'still unattacked after 16 newer ticks')."""
+    book = AttackBook(cfg(), keep_ticks=16)
+    emits = []
+    for t in range(40):
+        key = t * TICK_NS
+        for k in (1, 2, 3):
+            emits += book.add_frame(k, key, FakeMsg(k, key), image(k), "", float(t))
+        jobs, more = book.poll(float(t))
+        emits += more
+        for k in (1, 2, 3):
+            emits += book.add_state(k, key, state(k), float(t))
+        jobs, more = book.poll(float(t))
+        emits += more
+        for job in jobs:
+            results = engine.attack_tick(list(job.targets), job.vehicles)
+            emits += book.complete(job.job_id, results, 5.0, float(t) + 0.01)
+    late = [e for e in emits if e.report is not None
+            and e.report.outcome is Outcome.PASSED_LATE]
+    assert not late, [(e.vehicle_id, e.msg.key // TICK_NS) for e in late]
