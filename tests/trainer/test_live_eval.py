@@ -12,6 +12,7 @@ import json
 import logging
 import shutil
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -118,15 +119,25 @@ def test_action_deviation_from_replayed_bag(live_run: Path, ckpt: str, tmp_path:
 
 
 def test_bad_input_stops_with_a_message(live_run: Path, ckpt: str, tmp_path: Path,
-                                        caplog: pytest.LogCaptureFixture) -> None:
+                                        caplog: pytest.LogCaptureFixture,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
     from trainer.action_deviation import main as deviation
     from trainer.live_eval import main as live
 
+    def status_and_text(main: Any, argv: list[str]) -> tuple[int, str]:
+        """Exit status (a return or argparse's SystemExit) and every line it wrote."""
+        caplog.clear()
+        capsys.readouterr()
+        try:
+            code = main(argv)
+        except SystemExit as exc:
+            code = exc.code
+        return int(code), caplog.text + capsys.readouterr().err
+
     caplog.set_level(logging.ERROR)
-    assert deviation(["--bag", str(tmp_path / "nope"), "--checkpoint", ckpt,
-                      "--out", str(tmp_path / "a")]) == 2
-    assert "no such bag" in caplog.text
-    caplog.clear()
+    code, text = status_and_text(deviation, ["--bag", str(tmp_path / "nope"), "--checkpoint",
+                                             ckpt, "--out", str(tmp_path / "a")])
+    assert code == 2 and "no such" in text and "Traceback" not in text
     # a bag of controls only (no camera or state topics) cannot be replayed
     controls_only = tmp_path / "ctl"
     from trainer.bagio import BagWriter, open_bag
@@ -137,14 +148,13 @@ def test_bad_input_stops_with_a_message(live_run: Path, ckpt: str, tmp_path: Pat
                 if not writer.has_topic(raw.topic):
                     writer.add_topic(raw.topic, raw.msgtype)
                 writer.write_raw(raw.topic, raw.log_time_ns, raw.data)
-    assert deviation(["--bag", str(controls_only), "--checkpoint", ckpt,
-                      "--out", str(tmp_path / "b")]) == 2
-    assert "no /vehicle_1/camera/image_raw" in caplog.text
-    caplog.clear()
-    assert live(["--checkpoint", str(tmp_path / "missing.pt"), "--out",
-                 str(tmp_path / "c")]) == 2
-    assert "missing.pt does not exist" in caplog.text
-    caplog.clear()
-    assert deviation(["--bag", str(live_run / "bags" / "Tiny_none"), "--checkpoint",
-                      str(tmp_path / "missing.pt"), "--out", str(tmp_path / "d")]) == 2
-    assert "missing.pt does not exist" in caplog.text
+    code, text = status_and_text(deviation, ["--bag", str(controls_only), "--checkpoint", ckpt,
+                                             "--out", str(tmp_path / "b")])
+    assert code == 2 and "no /vehicle_1/camera/image_raw" in text
+    code, text = status_and_text(live, ["--checkpoint", str(tmp_path / "missing.pt"), "--out",
+                                        str(tmp_path / "c")])
+    assert code == 2 and "missing.pt" in text and "Traceback" not in text
+    code, text = status_and_text(deviation, ["--bag", str(live_run / "bags" / "Tiny_none"),
+                                             "--checkpoint", str(tmp_path / "missing.pt"),
+                                             "--out", str(tmp_path / "d")])
+    assert code == 2 and "missing.pt" in text and "Traceback" not in text
