@@ -192,8 +192,9 @@ def test_readme_random_actions_example_runs() -> None:
     exec(compile(_readme_block("pettingzoo-random"), "README.md", "exec"), scope)
     env = scope["env"]
     assert env.agents == []  # ran to the end of the episode
-    frame = scope["frame"]
-    assert isinstance(frame, np.ndarray) and frame.ndim == 3
+    assert len(_readme_block("pettingzoo-random").strip().splitlines()) == 5
+    frame = env.render()  # what the README says it returns
+    assert isinstance(frame, np.ndarray) and frame.shape == (600, 600, 3)
 
 
 def test_readme_training_example_runs(capsys) -> None:
