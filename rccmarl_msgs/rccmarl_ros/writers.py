@@ -57,7 +57,7 @@ class WriterWatch:
     """Strangers per guarded topic: ``update`` with the graph's writers of each tick."""
 
     trusted: tuple[str, ...] = DEFAULT_TRUSTED
-    _seen: set[tuple[str, str]] = field(default_factory=set)
+    _seen: set[tuple[str, str, str]] = field(default_factory=set)
     current: dict[str, list[Writer]] = field(default_factory=dict)
 
     def update(self, topic: str, vehicle_id: int | None, writers: Iterable[Writer]
@@ -65,8 +65,10 @@ class WriterWatch:
         """Record the writers of ``topic`` now; return the strangers not reported before."""
         strangers = [w for w in writers if not is_trusted(w.node, vehicle_id, self.trusted)]
         self.current[topic] = strangers
-        new = [w for w in strangers if (topic, w.gid or w.node) not in self._seen]
-        self._seen.update((topic, w.gid or w.node) for w in new)
+        # Keyed by the name too: DDS may announce a writer before its node's name
+        # (``_NODE_NAME_UNKNOWN_``); it is reported then, and again once the name is known.
+        new = [w for w in strangers if (topic, w.gid, w.node) not in self._seen]
+        self._seen.update((topic, w.gid, w.node) for w in new)
         return new
 
     def count(self, topics: Iterable[str]) -> int:

@@ -51,7 +51,10 @@ def test_full_lockstep_system_completes_an_episode(ros_system):
     agents = start_agents(ros_system)
     for k in (1, 2, 3):
         ros_system.wait_for_subscribers(f"/vehicle_{k}/state")  # the agent passed its check
-    sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": 30})
+    # step_info_subscribers: tick 0 waits for the probe's step-info reader too (else a
+    # 0.5 s episode can end before that reader is matched: CI saw none of the 31 step infos)
+    sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": 30,
+                                                      "step_info_subscribers": 1})
     ros_system.wait_for_topic("/sim/step_info", timeout_s=60)
     assert sim.wait_exit(120) == 0
     steps = infos.snapshot()

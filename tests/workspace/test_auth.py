@@ -111,3 +111,15 @@ def test_writer_watch_tells_strangers_from_the_systems_own_nodes():
                                                                           watch.trusted)
     watch.update("/vehicle_2/control", 2, writers[:1])
     assert watch.count(["/vehicle_2/control"]) == 0 and watch.total_seen == 1
+
+
+def test_a_writer_announced_before_its_name_is_reported_again_with_it() -> None:
+    # DDS can list an endpoint before its node's name: the sim saw the probe as
+    # _NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_ first in a CI run
+    watch = WriterWatch()
+    unknown = Writer("_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_", "0a0b")
+    named = Writer("/harness_probe", "0a0b")
+    assert watch.update("/vehicle_2/control", 2, [unknown]) == [unknown]
+    assert watch.update("/vehicle_2/control", 2, [named]) == [named]
+    assert watch.update("/vehicle_2/control", 2, [named]) == []
+    assert watch.count(["/vehicle_2/control"]) == 1

@@ -47,9 +47,13 @@ def test_demo_default_and_relative_bags(tmp_path: Path) -> None:
 
 def test_make_demo_passes_demo_bags() -> None:
     def recipe(*args: str) -> str:
+        # Under `make test` the outer make's flags (-w: "Entering directory" lines) leak in.
+        env = {k: v for k, v in os.environ.items()
+               if k not in ("MAKEFLAGS", "MAKELEVEL", "MFLAGS", "MAKEOVERRIDES")}
         out = subprocess.run(["make", "-n", "demo", *args], cwd=REPO, capture_output=True,
-                             text=True, timeout=30, check=True)
-        return out.stdout.splitlines()[-1]
+                             text=True, timeout=30, check=True, env=env)
+        return "\n".join(line for line in out.stdout.splitlines()
+                         if "scripts/demo.sh" in line)
 
     assert "DEMO_BAGS='/tmp/elsewhere' bash scripts/demo.sh" in recipe("DEMO_BAGS=/tmp/elsewhere")
     assert "DEMO_BAGS='bags' bash scripts/demo.sh" in recipe()

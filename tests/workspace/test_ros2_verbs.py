@@ -101,6 +101,12 @@ def test_topic_info(live):
     assert out.returncode == 0, out.stderr
     subs = live.probe.node.count_subscribers("/vehicle_1/control")
     assert subs >= 1, "the sim subscribes to every vehicle's control"
+    for _ in range(3):
+        # A fresh CLI process discovers the graph on its own: on a loaded machine a reader
+        # may still be unknown to it after the spin time; ask again rather than flake.
+        if out.stdout.splitlines()[-1:] == [f"Subscription count: {subs}"]:
+            break
+        out = ros2(live, "topic", "info", "/vehicle_1/control", *WHOLE_GRAPH)
     assert out.stdout.splitlines() == ["Type: rccmarl_msgs/msg/VehicleControl",
                                        "Publisher count: 1", f"Subscription count: {subs}"]
     assert verbose.stdout.startswith("Type: rccmarl_msgs/msg/StepInfo\nPublisher count: 1\n\n"
