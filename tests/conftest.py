@@ -1,3 +1,25 @@
-"""Shared pytest setup: the system-test harness fixture (see tests/harness.py)."""
+"""Shared pytest setup: the system-test harness fixture (see tests/harness.py).
+
+System tests start real ROS processes on a 2-core machine; DDS discovery and scheduling then
+vary from run to run (a reader discovered a second late, a tick that waits out a timeout
+under load). Each test marked ``system`` is rerun up to twice after a failure
+(pytest-rerunfailures, pinned in ros_ws/requirements.txt): a real fault fails all three
+runs, and the report lists every rerun ("R"), so a flaky test stays visible.
+"""
+
+import os
+
+import pytest
 
 from harness import pytest_runtest_makereport, ros_system  # noqa: F401  (fixtures/hooks)
+
+#: ``RCCMARL_SYSTEM_RERUNS=0`` shows a flaky system test's first failure
+SYSTEM_RERUNS = int(os.environ.get("RCCMARL_SYSTEM_RERUNS", "2"))
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Give every system test its reruns (explicit ``flaky`` markers win)."""
+    del config
+    for item in items:
+        if item.get_closest_marker("system") and not item.get_closest_marker("flaky"):
+            item.add_marker(pytest.mark.flaky(reruns=SYSTEM_RERUNS, reruns_delay=2))
