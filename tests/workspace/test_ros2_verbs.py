@@ -231,7 +231,8 @@ def test_param_list_get_and_set_at_run_time(live):
 def test_bag_record_info_and_play(live):
     from rccmarl_msgs.msg import StepInfo
 
-    bag = live.workdir / "bag_cli"
+    # a fresh name per attempt: a rerun (tests/conftest.py) finds the last attempt's bag
+    bag = live.workdir / f"bag_cli_{time.monotonic_ns()}"
     rec = live.start_command(["ros2", "bag", "record", "-o", str(bag), "/sim/step_info"],
                              name="bag_record")
     rec.wait_for_log("recording into")
