@@ -37,7 +37,7 @@ from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
-from rccmarl_ros.writers import WriterWatch, writers_from_infos
+from rccmarl_ros.writers import WriterWatch, new_strangers
 
 #: lockstep keeps one tick in flight; the depth only absorbs bursts (no loss at 300 Hz)
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -287,13 +287,7 @@ class AgentNode(Node):
         topics = [(self.camera_topic, self.config.vehicle_id)]
         topics += [(f"/vehicle_{p}/features", p) for p in self.config.peers]
         for topic, vid in topics:
-            try:
-                infos = self.get_publishers_info_by_topic(topic)
-            except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
-                self.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
-                                          throttle_duration_sec=5.0)
-                continue
-            for w in self.watch.update(topic, vid, writers_from_infos(infos)):
+            for w in new_strangers(self, self.watch, topic, vid):
                 self.get_logger().error(
                     f"foreign writer on {topic}: node {w.node} (gid {w.gid[:24]}) is not one of "
                     f"{list(self.config.trusted_writers)}"

@@ -10,11 +10,14 @@ stopped by the message tags (:mod:`rccmarl_ros.auth`). Pure: fed plain tuples, n
 
 from __future__ import annotations
 
+from typing import Any
+
 import fnmatch
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
-__all__ = ["DEFAULT_TRUSTED", "Writer", "WriterWatch", "is_trusted", "writers_from_infos"]
+__all__ = ["DEFAULT_TRUSTED", "Writer", "WriterWatch", "is_trusted", "new_strangers",
+           "writers_from_infos"]
 
 #: node names (globs; ``{k}`` = the vehicle of the topic) allowed to write the guarded topics
 DEFAULT_TRUSTED = ("/sim", "/attacker", "/driver", "/vehicle_{k}/agent")
@@ -86,3 +89,20 @@ class WriterWatch:
 # while any recorder is pending, so a recorded episode holds every message from tick 0.
 RECORDER_PENDING = "/rccmarl/recorder/pending"
 RECORDER_READY = "/rccmarl/recorder/ready"
+
+
+def new_strangers(node: Any, watch: WriterWatch, topic: str, vehicle_id: int | None
+                  ) -> list[Writer]:
+    """Query ``node``'s graph for ``topic``'s writers; return the strangers not reported yet.
+
+    ``node`` is an rclpy Node (duck-typed: ``get_publishers_info_by_topic``,
+    ``get_logger``). A failing graph query is logged (throttled) and yields none: it must not
+    stop a tick. Shared by the sim (controls) and the agents (camera, neighbours' features).
+    """
+    try:
+        infos = node.get_publishers_info_by_topic(topic)
+    except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
+        node.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
+                                  throttle_duration_sec=5.0)
+        return []
+    return watch.update(topic, vehicle_id, writers_from_infos(infos))

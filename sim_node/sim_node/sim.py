@@ -34,7 +34,7 @@ from rccmarl_msgs.srv import ResetEpisode
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
 from rccmarl_ros.writers import (RECORDER_PENDING, RECORDER_READY, WriterWatch,
-                                 writers_from_infos)
+                                 new_strangers)
 from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
                               traffic_msg)
 from sim_node.core.config import SCENARIOS, SimConfig
@@ -183,13 +183,7 @@ class SimNode(Node):
         counts = []
         for vid in self.agent_ids:
             for topic in self.guarded[vid]:
-                try:
-                    infos = self.get_publishers_info_by_topic(topic)
-                except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
-                    self.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
-                                              throttle_duration_sec=5.0)
-                    continue
-                for w in self.watch.update(topic, vid, writers_from_infos(infos)):
+                for w in new_strangers(self, self.watch, topic, vid):
                     self.get_logger().error(
                         f"foreign writer on {topic}: node {w.node} (gid {w.gid[:24]}) is not "
                         f"one of {list(self.config.trusted_writers)}; "
