@@ -65,8 +65,11 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   ROS_DOMAIN_ID=$(( $(printf '%s' "$RCCMARL_REPO" | cksum | cut -d' ' -f1) % 100 + 1 ))
   export ROS_DOMAIN_ID
 fi
-# Faster initial discovery announcements (see fastdds_profile.xml), unless the user has one.
+# rccmarl's Fast DDS profile (fastdds_profile.xml: UDP on loopback instead of shared memory, so
+# a hung or killed reader cannot stall a writer; faster discovery), unless the user has one.
+# Fast DDS 2.x (Jazzy's) reads only FASTRTPS_DEFAULT_PROFILES_FILE, 3.x FASTDDS_...: set both.
 if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
+  export FASTRTPS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
   export FASTDDS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
 fi
 # Message authentication (docs/security.md): the run's key file, made once per checkout unless

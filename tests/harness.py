@@ -309,6 +309,10 @@ class RosSystem:
         self._signal_group(node, signal.SIGKILL)
         node.proc.wait(timeout=5.0)
 
+    def pause(self, node: NodeProcess) -> None:
+        """SIGSTOP a process group: a hung node (alive, matched, reading nothing)."""
+        self._signal_group(node, signal.SIGSTOP)
+
     @staticmethod
     def _signal_group(node: NodeProcess, sig: int) -> None:
         try:

@@ -68,6 +68,7 @@ class AgentNode(Node):
         self.log_throttle = Throttle(1.0)
         self.ticks_acted = 0
         self.ticks_timed_out = 0
+        self._last_missing: list[int] = []  # who was absent the last time one was
 
         self.features_pub = self.create_publisher(EncodedFeatures, "features", QOS)
         self.control_pub = self.create_publisher(VehicleControl, "control", QOS)
@@ -243,10 +244,14 @@ class AgentNode(Node):
         if timed_out:
             self.ticks_timed_out += 1
             missing = sorted(self.exchange.absent)
-            self.get_logger().warning(
-                f"tick {state.tick}: acted without features of vehicle(s) {missing} "
-                f"(no message within {self.config.neighbour_timeout_s:.2f} s)",
-                throttle_duration_sec=2.0)
+            text = (f"tick {state.tick}: acted without features of vehicle(s) {missing} "
+                    f"(no message within {self.config.neighbour_timeout_s:.2f} s)")
+            if missing != self._last_missing:
+                # A new set of absent neighbours is always told; repeats at most every 2 s.
+                self._last_missing = missing
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().warning(text, throttle_duration_sec=2.0)
 
     def publishers_matched(self) -> None:
         """Timer until ready: subscribe to the state once ``features`` and ``control`` have

@@ -22,6 +22,10 @@ __all__ = ["METHODS", "TrainConfig"]
 #: PPO-family training methods (``--method``); "bc" (behaviour cloning) is separate.
 METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
 CREDIT_SIGNS: tuple[str, ...] = ("penalise", "as_printed")
+#: How eq. 21 compares pi(s) and pi(s_A): "paper" the full KL of the two Betas, "mean" the KL
+#: with the attacked Beta given the clean one's concentration (only the mean action may move;
+#: docs/training.md says why).
+REG_FORMS: tuple[str, ...] = ("paper", "mean")
 
 
 @dataclass(frozen=True)
@@ -78,6 +82,7 @@ class TrainConfig:
     risk_coef: float = 1.0  # weight of S_t - S_theta in eq. 14's raw sum (1 = as printed)
     # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
     reg_coef: float = 1.0  # fixed weight of L_reg (eq. 21); alpha adds to it
+    reg_form: str = "paper"  # REG_FORMS: what D compares (full KL, or the mean action only)
     reg_eps: float = 1e-6  # inside the sqrt of eq. 21, for a finite gradient at KL = 0
     mu_pi: float = 0.5  # bound on D = sqrt(0.5 KL(pi(s) || pi(s_A))): C_pi = mu_pi - D >= 0
     eps_safe: float = 0.1  # Table 1: safe-set threshold of C2 (S in [0, 1])
@@ -114,6 +119,7 @@ class TrainConfig:
                 "(behaviour cloning is `python -m trainer.train --method bc`)"
             )
         _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
+        _choice("reg_form", self.reg_form, REG_FORMS)
         _choice("attack_variant", self.attack_variant, VARIANTS)
         for name in (
             "iterations", "episodes_per_iter", "memory_size", "update_epochs",

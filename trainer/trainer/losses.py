@@ -351,6 +351,26 @@ def kl_regulariser(
     return torch.sqrt(0.5 * kl + eps) - math.sqrt(eps)
 
 
+def mean_kl_regulariser(
+    alpha_clean: torch.Tensor,
+    beta_clean: torch.Tensor,
+    alpha_adv: torch.Tensor,
+    beta_adv: torch.Tensor,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """Eq. 21 on the mean action only: the attacked Beta re-made with the clean concentration.
+
+    ``m = a / (a + b)`` is each Beta's mean and ``k = a + b`` its concentration; the attacked
+    distribution becomes ``Beta(m_adv k_clean, (1 - m_adv) k_clean)`` with ``k_clean``
+    detached, so the term is 0 exactly when the attacked mean equals the clean one and cannot
+    be lowered by widening the attacked distribution (which the full KL rewards). Same
+    ``sqrt(0.5 KL + eps) - sqrt(eps)`` form as :func:`kl_regulariser`.
+    """
+    k_clean = (alpha_clean + beta_clean).detach()
+    m_adv = alpha_adv / (alpha_adv + beta_adv)
+    return kl_regulariser(alpha_clean, beta_clean, m_adv * k_clean, (1.0 - m_adv) * k_clean, eps)
+
+
 def dual_ascent(multiplier: float, constraint: float, lr: float, upper: float) -> float:
     """Eq. 35, one projected step: ``clip(m - lr * C, 0, upper)`` (the Lagrangian's slope is -C).
 

@@ -37,7 +37,7 @@ from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
 from trainer import losses
 from trainer.cli import guarded, prepare_output
-from trainer.config import CREDIT_SIGNS, METHODS, TrainConfig
+from trainer.config import CREDIT_SIGNS, METHODS, REG_FORMS, TrainConfig
 from trainer.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
@@ -615,6 +615,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="rccmarl: PGD steps (after a random start) of the fresh s_A")
     p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
                    help="rccmarl: share of each minibatch's ticks given a fresh s_A")
+    p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
+                   help="rccmarl: fixed weight of the KL regulariser (alpha adds to it)")
+    p.add_argument("--reg-form", default=TrainConfig.reg_form, choices=REG_FORMS,
+                   help="rccmarl: the regulariser compares the full policies (paper) or "
+                        "only their mean actions (mean)")
     p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
                    help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
     p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
@@ -668,6 +673,7 @@ def main(argv: list[str] | None = None) -> int:
             credit_sign=args.credit_sign, critic_warmup_iters=args.critic_warmup,
             target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
             adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
+            reg_coef=args.reg_coef, reg_form=args.reg_form,
             multiplier_max=args.multiplier_max,
             num_threads=args.threads, model=model_config,
         )
