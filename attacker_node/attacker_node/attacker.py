@@ -40,6 +40,7 @@ from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, Attac
     StateInfo
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
 from rccmarl_ros.node_util import ParameterError, declare_config, run
+from rccmarl_ros.throttle import KindThrottle
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
@@ -53,6 +54,7 @@ class AttackerNode(Node):
     def __init__(self) -> None:
         super().__init__("attacker")
         self.config = declare_config(self, AttackerConfig)
+        self._warn_throttle = KindThrottle(period_s=1.0)  # each kind of problem told, repeats 1/s
         cfg = self.config
         try:
             self.engine = AttackEngine(cfg)
@@ -211,9 +213,8 @@ class AttackerNode(Node):
     def execute(self, emits: list[Emit]) -> None:
         """Publish what the book decided, in order, and log its warnings."""
         for e in emits:
-            if e.warning:
-                self.get_logger().warning(
-                    f"{e.warning} ({self._counts()})", throttle_duration_sec=1.0)
+            if e.warning and self._warn_throttle.allow(e.warning, time.monotonic()):
+                self.get_logger().warning(f"{e.warning} ({self._counts()})")
             if e.publish:
                 if e.image is None:
                     self.image_pubs[e.vehicle_id].publish(e.msg)  # unchanged, same bytes

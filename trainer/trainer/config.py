@@ -26,6 +26,8 @@ CREDIT_SIGNS: tuple[str, ...] = ("penalise", "as_printed")
 #: with the attacked Beta given the clean one's concentration (only the mean action may move;
 #: docs/training.md says why).
 REG_FORMS: tuple[str, ...] = ("paper", "mean")
+#: What R-CCMARL's training attack maximises (attacker_node.bim.LOSSES names).
+TRAIN_ATTACK_LOSSES: tuple[str, ...] = ("kl", "intent")
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,9 @@ class TrainConfig:
     attack_variant: str = DEFAULT_VARIANT
     adv_every_k_ticks: int = 1  # stored adversarial frames every k ticks (collector --adversarial)
     train_attack_steps: int = 2  # R-CCMARL: PGD steps (random start) per minibatch, fresh s_A
+    # R-CCMARL: the loss the fresh s_A maximises: "kl" = D itself (eq. 21's max over the ball,
+    # symmetric), "intent" = the evaluation attacker's (throttle up; biased, docs/training.md)
+    train_attack_loss: str = "kl"
     adv_fraction: float = 0.5  # R-CCMARL: share of a minibatch's ticks given a fresh s_A
     # -- ERNIE (adversarial regularisation of the policy's smoothness) -----------------------
     ernie_steps: int = 3  # projected gradient steps to find the worst perturbation
@@ -120,6 +125,7 @@ class TrainConfig:
             )
         _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
         _choice("reg_form", self.reg_form, REG_FORMS)
+        _choice("train_attack_loss", self.train_attack_loss, TRAIN_ATTACK_LOSSES)
         _choice("attack_variant", self.attack_variant, VARIANTS)
         for name in (
             "iterations", "episodes_per_iter", "memory_size", "update_epochs",

@@ -28,7 +28,7 @@ import torch
 from torch import nn
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
-from attacker_node.bim import intent_loss
+from attacker_node.bim import LOSSES as ATTACK_LOSSES
 from sim_node.core.reward import Status
 from trainer import losses
 from trainer.config import TrainConfig
@@ -425,7 +425,8 @@ def ppo_update(
                     sub_policy, sub_images,
                     PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
                                  safety=out.safety[rows]),
-                    intent_loss, cfg.attack_eps, cfg.train_attack_steps, None, generator,
+                    ATTACK_LOSSES[cfg.train_attack_loss], cfg.attack_eps,
+                    cfg.train_attack_steps, None, generator,
                 )
                 out_adv = sub_policy(adv_x)
                 # The clean policy is the target (detached): the term pulls the attacked

@@ -37,7 +37,7 @@ from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
 from trainer import losses
 from trainer.cli import guarded, prepare_output
-from trainer.config import CREDIT_SIGNS, METHODS, REG_FORMS, TrainConfig
+from trainer.config import CREDIT_SIGNS, METHODS, REG_FORMS, TRAIN_ATTACK_LOSSES, TrainConfig
 from trainer.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import ConfigError, TrainerError
 from trainer.methods import get_method
@@ -613,6 +613,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="stop an epoch before a step whose approx-KL exceeds 1.5x this")
     p.add_argument("--train-attack-steps", type=int, default=TrainConfig.train_attack_steps,
                    help="rccmarl: PGD steps (after a random start) of the fresh s_A")
+    p.add_argument("--train-attack-loss", default=TrainConfig.train_attack_loss,
+                   choices=TRAIN_ATTACK_LOSSES,
+                   help="rccmarl: what the fresh s_A maximises: kl (the regulariser's own D) "
+                        "or intent (the evaluation attacker's loss)")
     p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
                    help="rccmarl: share of each minibatch's ticks given a fresh s_A")
     p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
@@ -674,6 +678,7 @@ def main(argv: list[str] | None = None) -> int:
             target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
             adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
             reg_coef=args.reg_coef, reg_form=args.reg_form,
+            train_attack_loss=args.train_attack_loss,
             multiplier_max=args.multiplier_max,
             num_threads=args.threads, model=model_config,
         )

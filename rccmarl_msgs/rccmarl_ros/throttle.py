@@ -1,0 +1,41 @@
+"""Warning throttling by kind of problem, not by call site (pure; the nodes log what it allows).
+
+rclpy's ``throttle_duration_sec`` throttles per line of code: when two different problems are
+reported from the same line within the period, the second is never seen (a priming tick's
+"attack did not finish" hid a later "its state did not arrive"). Here a warning's *kind* is its
+text with the changing numbers (ticks, stamps, counts) blanked, vehicle ids kept: a new kind is
+always let through, a repeat of a kind at most once per ``period_s``.
+"""
+
+from __future__ import annotations
+
+import re
+
+_NUMBER = re.compile(r"(?<!vehicle )(?<!vehicle\(s\) \[)\b\d+(?:\.\d+)?\b")
+
+
+def warning_kind(text: str) -> str:
+    """``text`` with every number blanked except a vehicle id after "vehicle "."""
+    return _NUMBER.sub("#", text)
+
+
+class KindThrottle:
+    """``allow(text, now_s)``: True for a new kind, or a kind last allowed >= period_s ago."""
+
+    def __init__(self, period_s: float = 1.0, max_kinds: int = 256) -> None:
+        if not period_s >= 0.0:
+            raise ValueError(f"period_s must be >= 0, got {period_s!r}")
+        self.period_s = period_s
+        self.max_kinds = max_kinds
+        self._last: dict[str, float] = {}
+
+    def allow(self, text: str, now_s: float) -> bool:
+        kind = warning_kind(text)
+        last = self._last.get(kind)
+        if last is not None and now_s - last < self.period_s:
+            return False
+        if last is None and len(self._last) >= self.max_kinds:
+            # bounded memory: forget the kind allowed longest ago
+            del self._last[min(self._last, key=self._last.__getitem__)]
+        self._last[kind] = now_s
+        return True
