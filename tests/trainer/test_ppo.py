@@ -199,3 +199,35 @@ def test_unknown_method_lists_valid_ones() -> None:
         TrainConfig(method="sac")
     with pytest.raises(ConfigError, match="rccmarl"):
         get_method("sac")
+
+
+def test_kl_training_attack_finds_worse_states_than_its_random_start() -> None:
+    """The default training attack climbs the regulariser's own KL from its random start."""
+    from attacker_node.bim import kl_loss
+
+    torch.manual_seed(0)
+    cfg = tiny_config("rccmarl")
+    assert cfg.train_attack_loss == "kl"
+    model = UniversalPolicy(TINY_MODEL)
+    for p in model.actor.parameters():
+        torch.nn.init.normal_(p, std=0.5)
+    batch = ppo.build_batch([fake_episode(0)], cfg)
+    x = torch.from_numpy(batch.images[:2].reshape(-1, 80, 160, 3)).permute(0, 3, 1, 2) / 255.0
+    num = batch.numeric[:2].reshape(-1, 5)
+    idx, mask = batch.neigh_idx[:2], batch.neigh_mask[:2]
+
+    def policy_fn(img: torch.Tensor) -> ppo.PolicyOutput:
+        return ppo.forward_frames(model, img, num, idx, mask)[0]
+
+    with torch.no_grad():
+        clean = policy_fn(x)
+
+    def kl_at(steps: int) -> float:
+        adv = pgd_images(policy_fn, x, clean, kl_loss, 0.1, steps, None,
+                         torch.Generator().manual_seed(0))  # same random start for both
+        assert float((adv - x).abs().max()) <= 0.1 + 1e-6
+        with torch.no_grad():
+            out = policy_fn(adv)
+        return float(losses.beta_kl(clean.alpha, clean.beta, out.alpha, out.beta).mean())
+
+    assert kl_at(2) > kl_at(0) > 0.0
