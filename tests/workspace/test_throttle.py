@@ -1,4 +1,4 @@
-"""rccmarl_ros.throttle: a new kind of warning is always told, repeats of a kind at most 1/period."""
+"""rccmarl_ros.throttle: a new kind of warning is always told, a repeat at most 1/period."""
 
 from __future__ import annotations
 
@@ -8,9 +8,8 @@ from rccmarl_ros.throttle import KindThrottle, warning_kind
 
 
 def test_kind_blanks_ticks_and_values_but_keeps_vehicle_ids():
-    a = "vehicle 2 tick 1: the attack did not finish within deadline_s=0.05; clean frame passed on"
-    b = "vehicle 2 tick 140: the attack did not finish within deadline_s=0.05; clean frame passed on"
-    c = "vehicle 3 tick 140: the attack did not finish within deadline_s=0.05; clean frame passed on"
+    tail = ": the attack did not finish within deadline_s=0.05; clean frame passed on"
+    a, b, c = "vehicle 2 tick 1" + tail, "vehicle 2 tick 140" + tail, "vehicle 3 tick 140" + tail
     assert warning_kind(a) == warning_kind(b) != warning_kind(c)
     assert warning_kind("acted without features of vehicle(s) [3] (no message within 0.10 s)") \
         == "acted without features of vehicle(s) [3] (no message within # s)"
