@@ -18,7 +18,8 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   DEPENDENCIES std_msgs
 )
 
-# rccmarl_ros: helpers shared by the nodes' ROS shells (parameters from configs, clean exit)
+# rccmarl_ros: the wire contract (topics, QoS, frame ids, image codec, statuses, actions) and
+# the helpers shared by the nodes' ROS shells (parameters from configs, clean exit)
 ament_python_install_package(rccmarl_ros)
 
 if(BUILD_TESTING)

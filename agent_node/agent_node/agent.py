@@ -21,7 +21,6 @@ from typing import Any
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
@@ -35,12 +34,12 @@ from agent_node.convert import (
 from agent_node.runner import AgentConfig, CameraWatch, PolicyRunner, TickExchange
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
+from rccmarl_ros import contract as wire
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
 from rccmarl_ros.writers import WriterWatch, new_strangers
 
-#: lockstep keeps one tick in flight; the depth only absorbs bursts (no loss at 300 Hz)
-QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+QOS = wire.rclpy_qos()
 
 
 class AgentNode(Node):
@@ -70,9 +69,9 @@ class AgentNode(Node):
         self.ticks_timed_out = 0
         self._last_missing: list[int] = []  # who was absent the last time one was
 
-        self.features_pub = self.create_publisher(EncodedFeatures, "features", QOS)
-        self.control_pub = self.create_publisher(VehicleControl, "control", QOS)
-        self.create_subscription(Image, "camera/image_raw", self.on_image, QOS)
+        self.features_pub = self.create_publisher(EncodedFeatures, wire.LEAF_FEATURES, QOS)
+        self.control_pub = self.create_publisher(VehicleControl, wire.LEAF_CONTROL, QOS)
+        self.create_subscription(Image, wire.LEAF_IMAGE, self.on_image, QOS)
         # the state subscription is what the sim waits for before tick 0: it is made only
         # once this agent's publishers have matched every reader the graph shows (a recorder,
         # a probe), so nobody misses the first ticks' features and controls (see
@@ -83,18 +82,18 @@ class AgentNode(Node):
         self.match_timer = self.create_timer(0.05, self.publishers_matched)
         for peer in self.config.peers:
             self.create_subscription(
-                EncodedFeatures, f"/vehicle_{peer}/features",
+                EncodedFeatures, wire.vehicle_topic(peer, wire.LEAF_FEATURES),
                 lambda msg, peer=peer: self.on_neighbour(peer, msg), QOS)
-        self.create_service(ReloadCheckpoint, "reload_checkpoint", self.on_reload)
+        self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
         self.add_on_set_parameters_callback(self.on_parameters)
         # timeouts are checked on a short timer; arrivals are handled in their callbacks
         self.create_timer(0.005, self.check_timeouts)
-        self.camera_topic = self.resolve_topic_name("camera/image_raw")
+        self.camera_topic = self.resolve_topic_name(wire.LEAF_IMAGE)
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
             f"({self.runner.loaded.method}), peers {list(self.config.peers)}, "
             f"{'deterministic' if self.config.deterministic else 'stochastic'}, "
-            f"camera topic {self.resolve_topic_name('camera/image_raw')}")
+            f"camera topic {self.camera_topic}")
 
     # --- inputs --------------------------------------------------------------------------
     def _reject(self, what: str, exc: Exception) -> None:
@@ -156,7 +155,7 @@ class AgentNode(Node):
 
     def on_neighbour(self, peer: int, msg: EncodedFeatures) -> None:
         """A neighbour's features: usable if authentic, same model, right length, finite."""
-        where = f"features on /vehicle_{peer}/features"
+        where = f"features on {wire.vehicle_topic(peer, wire.LEAF_FEATURES)}"
         if msg.vehicle_id != peer:
             self._reject(where, ConversionError(f"they name vehicle {msg.vehicle_id}"))
             return
@@ -274,7 +273,8 @@ class AgentNode(Node):
                 f"readers of {short} not matched after {self.config.match_timeout_s:g} s; "
                 "starting anyway (they may miss the first ticks)")
         self.match_timer.cancel()
-        self.state_sub = self.create_subscription(VehicleState, "state", self.on_state, QOS)
+        self.state_sub = self.create_subscription(VehicleState, wire.LEAF_STATE, self.on_state,
+                                                  QOS)
 
     def check_timeouts(self) -> None:
         """Timer: act on ticks whose neighbour wait has run out; notice a silent camera."""
@@ -290,7 +290,7 @@ class AgentNode(Node):
             return
         self.last_checked_key = key
         topics = [(self.camera_topic, self.config.vehicle_id)]
-        topics += [(f"/vehicle_{p}/features", p) for p in self.config.peers]
+        topics += [(wire.vehicle_topic(p, wire.LEAF_FEATURES), p) for p in self.config.peers]
         for topic, vid in topics:
             for w in new_strangers(self, self.watch, topic, vid):
                 self.get_logger().error(

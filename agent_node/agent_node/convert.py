@@ -13,6 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from agent_node.errors import AgentError
+from rccmarl_ros.contract import ImageError, decode_image, encode_image
 
 #: order of the paper's 5 numeric features in VehicleState (docs/architecture.md)
 NUMERIC_FIELDS = ("throttle", "velocity_mps", "steer", "center_offset_m", "heading_error_rad")
@@ -29,33 +30,24 @@ def stamp_key(stamp: object) -> int:
 
 def image_from_msg(msg: object, height: int, width: int) -> npt.NDArray[np.uint8]:
     """``sensor_msgs/Image`` rgb8 of the expected size -> uint8 (H, W, 3) array (a copy)."""
-    enc = msg.encoding  # type: ignore[attr-defined]
-    if enc != "rgb8":
-        raise ConversionError(f"image encoding is {enc!r}, expected 'rgb8'")
-    h, w, step = msg.height, msg.width, msg.step  # type: ignore[attr-defined]
-    if (h, w) != (height, width):
-        raise ConversionError(f"image is {w}x{h}, expected {width}x{height} (width x height)")
-    if step < w * 3:
-        raise ConversionError(f"image step {step} is shorter than a row ({w * 3} bytes)")
-    data = msg.data  # type: ignore[attr-defined]
-    if len(data) != step * h:
-        raise ConversionError(f"image has {len(data)} data bytes, expected step*height = "
-                              f"{step * h}")
-    rows = np.frombuffer(data, dtype=np.uint8).reshape(h, step)
-    return np.ascontiguousarray(rows[:, : w * 3].reshape(h, w, 3))
+    try:
+        return decode_image(msg, height, width)
+    except ImageError as exc:
+        raise ConversionError(str(exc)) from None
 
 
 def fill_image_msg(msg: object, image: npt.NDArray[np.uint8]) -> object:
     """Write a uint8 (H, W, 3) RGB array into ``msg`` (sensor_msgs/Image rgb8); return it."""
-    h, w, c = image.shape
-    if c != 3 or image.dtype != np.uint8:
-        raise ConversionError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
-    msg.height, msg.width = h, w  # type: ignore[attr-defined]
-    msg.encoding = "rgb8"  # type: ignore[attr-defined]
-    msg.is_bigendian = 0  # type: ignore[attr-defined]
-    msg.step = w * 3  # type: ignore[attr-defined]
+    try:
+        fields = encode_image(image)
+    except ImageError as exc:
+        raise ConversionError(str(exc)) from None
+    msg.height, msg.width = fields.height, fields.width  # type: ignore[attr-defined]
+    msg.encoding = fields.encoding  # type: ignore[attr-defined]
+    msg.is_bigendian = fields.is_bigendian  # type: ignore[attr-defined]
+    msg.step = fields.step  # type: ignore[attr-defined]
     # array('B') takes rclpy's fast path for uint8[] (a list would be checked per element)
-    msg.data = array.array("B", np.ascontiguousarray(image).tobytes())  # type: ignore
+    msg.data = array.array("B", fields.data)  # type: ignore[attr-defined]
     return msg
 
 

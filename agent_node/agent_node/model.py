@@ -35,6 +35,7 @@ import torch.nn.functional as nnf
 from torch import nn
 
 from agent_node.errors import ModelError
+from rccmarl_ros import contract as wire
 
 __all__ = [
     "NUMERIC_FEATURES",
@@ -203,13 +204,14 @@ class PolicyOutput:
 
 
 def raw_to_command(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Map raw actions ``(..., 2)`` in [0, 1] to ``(steer [-1, 1], throttle [0, 1])``."""
-    return 2.0 * raw[..., 0] - 1.0, raw[..., 1]
+    """Map raw actions ``(..., 2)`` in [0, 1] to ``(steer [-1, 1], throttle [0, 1])`` (the
+    wire contract's mapping, :func:`rccmarl_ros.contract.raw_to_command`)."""
+    return wire.raw_to_command(raw[..., 0], raw[..., 1])
 
 
 def command_to_raw(steer: torch.Tensor, throttle: torch.Tensor) -> torch.Tensor:
     """Inverse of :func:`raw_to_command`: ``(...,)`` commands -> raw ``(..., 2)``."""
-    return torch.stack(((steer + 1.0) * 0.5, throttle), dim=-1)
+    return torch.stack(wire.command_to_raw(steer, throttle), dim=-1)
 
 
 def images_to_tensor(images: npt.NDArray[np.uint8]) -> torch.Tensor:

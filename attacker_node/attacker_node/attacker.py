@@ -29,7 +29,6 @@ import traceback
 from typing import Any
 
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
@@ -39,11 +38,12 @@ from attacker_node.errors import AttackError
 from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, AttackJob, Emit, \
     StateInfo
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
+from rccmarl_ros import contract as wire
 from rccmarl_ros.node_util import ParameterError, declare_config, run
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
-QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
-RELAY_QOS = QoSProfile(depth=500, reliability=ReliabilityPolicy.RELIABLE)
+QOS = wire.rclpy_qos()
+RELAY_QOS = wire.rclpy_qos(wire.RELAY_QOS)
 NAN = math.nan
 
 
@@ -66,22 +66,22 @@ class AttackerNode(Node):
         self.foreign_ids: set[tuple[int, str]] = set()
         self.reports = 0
 
-        out_topic = "camera/image_adversarial" if cfg.shadow else "camera/image_attacked"
+        out_topic = wire.LEAF_ADV_IMAGE if cfg.shadow else wire.LEAF_ATTACKED_IMAGE
         # the relay passes on whatever comes in, junk included: a deep writer history keeps a
         # slow reader (a recorder writing a 4K junk frame) from losing genuine frames to a flood
-        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/{out_topic}",
+        self.image_pubs = {k: self.create_publisher(Image, wire.vehicle_topic(k, out_topic),
                                                     RELAY_QOS)
                            for k in cfg.vehicle_ids}
-        self.report_pub = self.create_publisher(AttackReport, "/attacker/report", QOS)
+        self.report_pub = self.create_publisher(AttackReport, wire.TOPIC_ATTACK_REPORT, QOS)
         # camera subscriptions come later (see AttackerConfig.output_wait_s)
         self.cameras_subscribed = False
         self.output_deadline = time.monotonic() + cfg.output_wait_s
         self.camera_timer = self.create_timer(0.02, self.subscribe_cameras)
         for k in cfg.vehicle_ids:
             if cfg.targets:
-                self.create_subscription(VehicleState, f"/vehicle_{k}/state",
+                self.create_subscription(VehicleState, wire.vehicle_topic(k, wire.LEAF_STATE),
                                          lambda msg, k=k: self.on_state(k, msg), QOS)
-            self.create_subscription(EncodedFeatures, f"/vehicle_{k}/features",
+            self.create_subscription(EncodedFeatures, wire.vehicle_topic(k, wire.LEAF_FEATURES),
                                      lambda msg, k=k: self.on_features(k, msg), QOS)
 
         # attacks run on one worker thread; results come back through a guard condition, so
@@ -117,7 +117,7 @@ class AttackerNode(Node):
                 f"no reader on the output topic of vehicle(s) {waiting} after "
                 f"{self.config.output_wait_s:g} s; relaying anyway")
         for k in self.config.vehicle_ids:
-            self.create_subscription(Image, f"/vehicle_{k}/camera/image_raw",
+            self.create_subscription(Image, wire.vehicle_topic(k, wire.LEAF_IMAGE),
                                      lambda msg, k=k: self.on_image(k, msg), QOS)
         self.cameras_subscribed = True
         self.camera_timer.cancel()
@@ -143,8 +143,9 @@ class AttackerNode(Node):
         if int(msg.vehicle_id) != vehicle_id:
             self.book.counters["bad_states"] += 1
             self.get_logger().warning(
-                f"state on /vehicle_{vehicle_id}/state names vehicle {msg.vehicle_id}; ignored "
-                f"({self.book.counters['bad_states']} bad states so far)",
+                f"state on {wire.vehicle_topic(vehicle_id, wire.LEAF_STATE)} names vehicle "
+                f"{msg.vehicle_id}; ignored ({self.book.counters['bad_states']} bad states so "
+                "far)",
                 throttle_duration_sec=1.0)
             return
         try:

@@ -9,12 +9,10 @@ from typing import Any
 import numpy as np
 
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
+from rccmarl_ros.contract import FRAME_ID, encode_image
 from sensor_msgs.msg import Image
 from sim_node.core.env import AgentObservation, StepInfoData, TrafficData, VehicleCommand
 from sim_node.core.errors import SimError
-
-FRAME_ID = "map"
-
 
 def stamp_of(time_s: float) -> tuple[int, int]:
     """Simulation time in seconds -> (sec, nanosec), rounded to the nanosecond."""
@@ -29,13 +27,14 @@ def _set_header(msg: Any, sec: int, nanosec: int) -> None:
 
 
 def image_msg(obs: AgentObservation, sec: int, nanosec: int) -> Image:
-    """The agent's camera frame as sensor_msgs/Image rgb8."""
+    """The agent's camera frame as sensor_msgs/Image rgb8 (the contract's codec)."""
     msg = Image()
     _set_header(msg, sec, nanosec)
-    h, w, _ = obs.image.shape
-    msg.height, msg.width, msg.encoding, msg.is_bigendian, msg.step = h, w, "rgb8", 0, w * 3
+    fields = encode_image(obs.image)
+    msg.height, msg.width, msg.encoding = fields.height, fields.width, fields.encoding
+    msg.is_bigendian, msg.step = fields.is_bigendian, fields.step
     # array('B') takes rclpy's fast path for uint8[] (a bytes/list value is checked per item)
-    msg.data = array.array("B", np.ascontiguousarray(obs.image).tobytes())
+    msg.data = array.array("B", fields.data)
     return msg
 
 

@@ -13,15 +13,15 @@ import math
 from dataclasses import dataclass
 
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 
 from rccmarl_msgs.msg import VehicleControl, VehicleState
+from rccmarl_ros import contract as wire
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, declare_config, run
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 
-QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+QOS = wire.rclpy_qos()
 
 
 @dataclass(frozen=True)
@@ -61,8 +61,9 @@ class DriverNode(Node):
             raise ParameterError(str(exc)) from exc
         self.pubs = {}
         for vid in self.config.vehicle_ids:
-            self.pubs[vid] = self.create_publisher(VehicleControl, f"/vehicle_{vid}/control", QOS)
-            self.create_subscription(VehicleState, f"/vehicle_{vid}/state",
+            self.pubs[vid] = self.create_publisher(
+                VehicleControl, wire.vehicle_topic(vid, wire.LEAF_CONTROL), QOS)
+            self.create_subscription(VehicleState, wire.vehicle_topic(vid, wire.LEAF_STATE),
                                      lambda msg, vid=vid: self.on_state(vid, msg), QOS)
         self.get_logger().info(f"driving vehicles {list(self.config.vehicle_ids)}")
 
@@ -77,7 +78,7 @@ class DriverNode(Node):
         out.header = msg.header
         out.vehicle_id, out.episode, out.tick = vid, msg.episode, msg.tick
         out.steer, out.throttle = cmd.steer, cmd.throttle
-        out.raw_action = [(cmd.steer + 1.0) / 2.0, cmd.throttle]
+        out.raw_action = list(wire.command_to_raw(cmd.steer, cmd.throttle))
         out.deterministic = True
         out.checkpoint_id = "rule-based"
         self.auth.sign("control", out)

@@ -25,16 +25,15 @@ import time
 from typing import Any
 
 from rclpy.node import Node
-from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ResetEpisode
+from rccmarl_ros import contract as wire
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
-from rccmarl_ros.writers import (RECORDER_PENDING, RECORDER_READY, WriterWatch,
-                                 new_strangers)
+from rccmarl_ros.writers import WriterWatch, new_strangers
 from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
                               traffic_msg)
 from sim_node.core.config import SCENARIOS, SimConfig
@@ -42,7 +41,7 @@ from sim_node.core.env import IntersectionEnv, Status
 from sim_node.core.errors import SimError
 from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcome
 
-QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE)
+QOS = wire.rclpy_qos()
 
 
 class SimNode(Node):
@@ -67,25 +66,28 @@ class SimNode(Node):
         self.gate = ControlGate(self.agent_ids, cfg.control_miss_limit)
         self.watch = WriterWatch(cfg.trusted_writers)
         # guarded topics per vehicle: nobody but the system's own nodes may write them
-        self.guarded = {k: [f"/vehicle_{k}/{leaf}" for leaf in
-                            ("control", "features", "camera/image_raw", "camera/image_attacked")]
+        self.guarded = {k: [wire.vehicle_topic(k, leaf) for leaf in
+                            (wire.LEAF_CONTROL, wire.LEAF_FEATURES, wire.LEAF_IMAGE,
+                             wire.LEAF_ATTACKED_IMAGE)]
                         for k in self.agent_ids}
         self.rejected_by: dict[int, int] = {k: 0 for k in self.agent_ids}
         self.neigh_flags: dict[int, bool] = {}  # neighbours_timed_out of the tick's controls
         self.unresponsive_last: list[bool] = [False] * len(self.agent_ids)
         self.neigh_last: list[bool] = [False] * len(self.agent_ids)
         self.latest: dict[int, Any] = {}  # realtime: latest command per vehicle
-        self.image_pubs = {k: self.create_publisher(Image, f"/vehicle_{k}/camera/image_raw", QOS)
+        self.image_pubs = {k: self.create_publisher(Image, wire.vehicle_topic(k, wire.LEAF_IMAGE),
+                                                    QOS)
                            for k in self.agent_ids}
-        self.state_pubs = {k: self.create_publisher(VehicleState, f"/vehicle_{k}/state", QOS)
+        self.state_pubs = {k: self.create_publisher(VehicleState,
+                                                    wire.vehicle_topic(k, wire.LEAF_STATE), QOS)
                            for k in self.agent_ids}
         for k in self.agent_ids:
-            self.create_subscription(VehicleControl, f"/vehicle_{k}/control",
+            self.create_subscription(VehicleControl, wire.vehicle_topic(k, wire.LEAF_CONTROL),
                                      lambda msg, k=k: self.on_control(k, msg), QOS)
-        self.info_pub = self.create_publisher(StepInfo, "/sim/step_info", QOS)
-        self.traffic_pub = self.create_publisher(TrafficState, "/sim/traffic", QOS)
-        self.clock_pub = self.create_publisher(Clock, "/clock", QOS)
-        self.create_service(ResetEpisode, "/sim/reset_episode", self.on_reset)
+        self.info_pub = self.create_publisher(StepInfo, wire.TOPIC_STEP_INFO, QOS)
+        self.traffic_pub = self.create_publisher(TrafficState, wire.TOPIC_TRAFFIC, QOS)
+        self.clock_pub = self.create_publisher(Clock, wire.TOPIC_CLOCK, QOS)
+        self.create_service(ResetEpisode, wire.SERVICE_RESET_EPISODE, self.on_reset)
 
         self.episodes_done = 0
         self.next_seed = cfg.seed
@@ -232,8 +234,8 @@ class SimNode(Node):
         """A vehicle's control: check it, hand it to the gate; step when the tick is complete."""
         reason = ""
         if msg.vehicle_id != topic_vehicle:
-            reason = (f"control on /vehicle_{topic_vehicle}/control names unknown vehicle id "
-                      f"{msg.vehicle_id}")
+            topic = wire.vehicle_topic(topic_vehicle, wire.LEAF_CONTROL)
+            reason = f"control on {topic} names unknown vehicle id {msg.vehicle_id}"
         else:
             try:
                 command = command_from_msg(msg)
@@ -242,7 +244,8 @@ class SimNode(Node):
         if not reason:
             why = self.auth.check("control", msg)
             if why:
-                reason = f"control on /vehicle_{topic_vehicle}/control rejected: {why}"
+                reason = (f"control on {wire.vehicle_topic(topic_vehicle, wire.LEAF_CONTROL)} "
+                          f"rejected: {why}")
         if not reason:
             if self.config.mode == "realtime":
                 self.latest[topic_vehicle] = command
@@ -271,7 +274,7 @@ class SimNode(Node):
                 # subscription and (unless told otherwise) a camera subscription, the agent's
                 # or the attacker's, are matched with our publishers (else tick 0 is lost)
                 cams = self.config.wait_for_cameras
-                ready = all(self.count_publishers(f"/vehicle_{k}/control") > 0
+                ready = all(self.count_publishers(wire.vehicle_topic(k, wire.LEAF_CONTROL)) > 0
                             and self.state_pubs[k].get_subscription_count() > 0
                             and (not cams or self.image_pubs[k].get_subscription_count() > 0)
                             for k in self.agent_ids)
@@ -303,11 +306,12 @@ class SimNode(Node):
 
     def recorders_ready(self) -> bool:
         """No recorder in the graph is still matching the publishers it must record."""
-        pending = self.count_subscribers(RECORDER_PENDING)
+        pending = self.count_subscribers(wire.RECORDER_PENDING)
         if pending and self.ready_at is None:
             self.get_logger().info(
                 f"waiting for {pending} recorder(s) to match every publisher "
-                f"({self.count_subscribers(RECORDER_READY)} ready)", throttle_duration_sec=2.0)
+                f"({self.count_subscribers(wire.RECORDER_READY)} ready)",
+                throttle_duration_sec=2.0)
         return pending == 0
 
     def own_publishers_matched(self) -> bool:

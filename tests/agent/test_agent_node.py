@@ -79,7 +79,7 @@ def test_full_lockstep_system_completes_an_episode(ros_system):
 
 
 def _lose_neighbour_3(ros_system, lose):
-    """S1 for 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, its last live tick."""
+    """S1 for 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, its last live tick"""
     feats, ctls, infos = collect_all(ros_system)
     sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=0.5)
     agents = start_agents(ros_system, neighbour_timeout_s=0.1)

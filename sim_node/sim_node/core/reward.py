@@ -2,20 +2,11 @@
 
 from __future__ import annotations
 
-from enum import IntEnum
-
+from rccmarl_ros.contract import Status
 from sim_node.core.config import SimConfig
 
-
-class Status(IntEnum):
-    """Vehicle status; the numbers equal VehicleState.STATUS_* on the wire."""
-
-    ACTIVE = 0
-    GOAL = 1
-    COLLISION_VEHICLE = 2
-    COLLISION_OTHER = 3
-    OFF_ROUTE = 4
-    TIME_LIMIT = 5
+__all__ = ["Status", "angle_factor", "deviation_factor", "step_reward", "terminal_reward",
+           "velocity_factor"]
 
 
 def velocity_factor(v_mps: float, cfg: SimConfig) -> float:
