@@ -84,13 +84,6 @@ class WriterWatch:
         return len(self._seen)
 
 
-# Graph markers of the recorder (trainer record): a subscription on PENDING while it has not
-# matched every publisher it must record, replaced by one on READY once it has. The sim waits
-# while any recorder is pending, so a recorded episode holds every message from tick 0.
-RECORDER_PENDING = "/rccmarl/recorder/pending"
-RECORDER_READY = "/rccmarl/recorder/ready"
-
-
 def new_strangers(node: Any, watch: WriterWatch, topic: str, vehicle_id: int | None
                   ) -> list[Writer]:
     """Query ``node``'s graph for ``topic``'s writers; return the strangers not reported yet.

@@ -8,6 +8,7 @@ import torch
 
 from agent_node.model import ModelConfig, UniversalPolicy
 from attacker_node.bim import intent_loss
+from rccmarl_ros.contract import Status
 from trainer import losses, ppo
 from trainer.config import METHODS, TrainConfig
 from trainer.errors import ConfigError
@@ -94,7 +95,7 @@ def test_terminal_row_cbf_uses_the_absorbing_safety() -> None:
     h = float(ep.safety[3, 0])
     expect = (0.0 - h) / cfg.dt_s + cfg.omega * (h - cfg.eps_safe)
     assert float(batch.cbf[3, 0]) == pytest.approx(expect, rel=1e-5)
-    ep.status[3, 0] = ppo.STATUS_GOAL
+    ep.status[3, 0] = Status.GOAL
     batch = ppo.build_batch([ep], cfg)
     expect = (1.0 - h) / cfg.dt_s + cfg.omega * (h - cfg.eps_safe)
     assert float(batch.cbf[3, 0]) == pytest.approx(expect, rel=1e-5)

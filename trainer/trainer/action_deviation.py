@@ -40,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from rccmarl_ros import contract as wire
 
 from trainer.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.cli import existing_file, guarded, prepare_output
@@ -124,9 +125,10 @@ def _controls(messages: Iterable[Any], store: Any, topics: dict[str, str],
     out: dict[tuple[int, int], Control] = {}
     for raw in messages:
         topics.setdefault(raw.topic, raw.msgtype)
-        if state_times is not None and raw.topic == "/vehicle_1/state":
+        if state_times is not None and raw.topic == wire.vehicle_topic(1, wire.LEAF_STATE):
             state_times.append(raw.log_time_ns)
-        if not (raw.topic.startswith("/vehicle_") and raw.topic.endswith("/control")):
+        parsed = wire.parse_vehicle_topic(raw.topic)
+        if parsed is None or parsed[1] != wire.LEAF_CONTROL:
             continue
         try:
             m = deserialize(raw.data, raw.msgtype)
@@ -156,8 +158,8 @@ def _read_clean(bag: str) -> _CleanBag:
     topics = dict(opened.topics)
     times: list[int] = []
     controls = _controls(opened.messages(), typestore(), topics, times)
-    cams = [f"/vehicle_{k}/camera/image_raw" for k in AGENT_IDS]
-    states = [f"/vehicle_{k}/state" for k in AGENT_IDS]
+    cams = [wire.vehicle_topic(k, wire.LEAF_IMAGE) for k in AGENT_IDS]
+    states = [wire.vehicle_topic(k, wire.LEAF_STATE) for k in AGENT_IDS]
     missing = [t for t in cams + states if t not in topics]
     if missing:
         raise BagError(f"{bag}: cannot replay it: no {', '.join(missing)} (found "
@@ -199,7 +201,8 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
     with NodeGroup(out / "logs", domain) as group:
         rec = group.start("record", "trainer", "record",
                           params={"output": str(bag), "discovery_period_s": 0.1,
-                                  "topics": ["/vehicle_*/control", "/attacker/report"],
+                                  "topics": [wire.vehicle_topic_glob(wire.LEAF_CONTROL),
+                                             wire.TOPIC_ATTACK_REPORT],
                                   "stop_when_idle_s": float(idle)})
         att = group.start("attacker", "attacker_node", "attacker",
                           params=attacker_params(AGENT_IDS, cfg.checkpoint, cfg.eps,
@@ -208,21 +211,24 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
         agents = agent_nodes(group, cfg.checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s)
         group.wait_ready([(rec, READY_RECORDER), (att, READY_ATTACKER)]
                          + [(a, READY_AGENT) for a in agents]
-                         + [(rec, f"recording /vehicle_{k}/control") for k in AGENT_IDS],
+                         + [(rec, f"recording {wire.vehicle_topic(k, wire.LEAF_CONTROL)}")
+                            for k in AGENT_IDS],
                          cfg.start_timeout_s)
         # every endpoint the replayed ticks go through must be matched before the first one
         needs = []
         for k in AGENT_IDS:
-            needs += [(f"/vehicle_{k}/camera/image_attacked", 1, 1),
-                      (f"/vehicle_{k}/camera/image_raw", 0, 1), (f"/vehicle_{k}/state", 0, 2),
-                      (f"/vehicle_{k}/features", 1, len(AGENT_IDS) - 1),
-                      (f"/vehicle_{k}/control", 1, 1)]
+            needs += [(wire.vehicle_topic(k, wire.LEAF_ATTACKED_IMAGE), 1, 1),
+                      (wire.vehicle_topic(k, wire.LEAF_IMAGE), 0, 1),
+                      (wire.vehicle_topic(k, wire.LEAF_STATE), 0, 2),
+                      (wire.vehicle_topic(k, wire.LEAF_FEATURES), 1, len(AGENT_IDS) - 1),
+                      (wire.vehicle_topic(k, wire.LEAF_CONTROL), 1, 1)]
         wait_for_graph(domain, needs, cfg.start_timeout_s, watch=[rec, att, *agents])
         n_ticks = len({c.stamp_ns for c in clean.controls.values()})
         play = group.start("replay", "trainer", "replay",
                            params={"bag": str(Path(cfg.bag).resolve()), "mode": "timed",
                                    "rate": float(rate), "clock": False,
-                                   "topics": ["/vehicle_*/camera/image_raw", "/vehicle_*/state"],
+                                   "topics": [wire.vehicle_topic_glob(wire.LEAF_IMAGE),
+                                              wire.vehicle_topic_glob(wire.LEAF_STATE)],
                                    "wait_for_subscribers_s": 10.0})
         rc = group.wait_exit(play, 60.0 + 3.0 * n_ticks * tick_wall, watch=[rec, att, *agents])
         if rc != 0:

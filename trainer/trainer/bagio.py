@@ -22,7 +22,6 @@ from __future__ import annotations
 import functools
 import logging
 import os
-import re
 import struct
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
@@ -44,10 +43,24 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from rccmarl_ros import contract as wire
+from rccmarl_ros.contract import (GLOBAL_TOPIC_TYPES, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE,
+                                  LEAF_CONTROL, LEAF_FEATURES, LEAF_IMAGE, LEAF_STATE,
+                                  T_ATTACK_REPORT, T_CLOCK, T_CONTROL, T_FEATURES, T_IMAGE,
+                                  T_STATE, T_STEP_INFO, T_TRAFFIC, TOPIC_ATTACK_REPORT,
+                                  TOPIC_CLOCK, TOPIC_STEP_INFO, TOPIC_TRAFFIC,
+                                  VEHICLE_LEAF_TYPES, expected_type, is_rccmarl_topic,
+                                  parse_vehicle_topic, vehicle_topic)
 from trainer.errors import TrainerError
 from trainer.schema import IMAGE_SHAPE, EpisodeData, pre_action_risk
 
 __all__ = [
+    # the wire contract's names, re-exported for the bag readers
+    "GLOBAL_TOPIC_TYPES", "LEAF_ADV_IMAGE", "LEAF_ATTACKED_IMAGE", "LEAF_CONTROL",
+    "LEAF_FEATURES", "LEAF_IMAGE", "LEAF_STATE", "T_ATTACK_REPORT", "T_CLOCK", "T_CONTROL",
+    "T_FEATURES", "T_IMAGE", "T_STATE", "T_STEP_INFO", "T_TRAFFIC", "TOPIC_ATTACK_REPORT",
+    "TOPIC_CLOCK", "TOPIC_STEP_INFO", "TOPIC_TRAFFIC", "VEHICLE_LEAF_TYPES", "expected_type",
+    "is_rccmarl_topic",
     "BagError",
     "BagWriter",
     "deserialize",
@@ -70,59 +83,20 @@ class BagError(TrainerError):
     """A bag is missing, empty, damaged, foreign, or lacks the topics the reader needs."""
 
 
-# --- names: topics and types (docs/architecture.md, "Bags") ---------------------------------
-
-T_CLOCK = "rosgraph_msgs/msg/Clock"
-T_IMAGE = "sensor_msgs/msg/Image"
-T_STEP_INFO = "rccmarl_msgs/msg/StepInfo"
-T_STATE = "rccmarl_msgs/msg/VehicleState"
-T_FEATURES = "rccmarl_msgs/msg/EncodedFeatures"
-T_CONTROL = "rccmarl_msgs/msg/VehicleControl"
-T_ATTACK_REPORT = "rccmarl_msgs/msg/AttackReport"
-T_TRAFFIC = "rccmarl_msgs/msg/TrafficState"
-
-TOPIC_CLOCK = "/clock"
-TOPIC_STEP_INFO = "/sim/step_info"
-TOPIC_ATTACK_REPORT = "/attacker/report"
-TOPIC_TRAFFIC = "/sim/traffic"
-
-LEAF_IMAGE = "camera/image_raw"
-LEAF_ADV_IMAGE = "camera/image_adversarial"
-LEAF_ATTACKED_IMAGE = "camera/image_attacked"  # the attacker's output the agents act on
-LEAF_STATE = "state"
-LEAF_FEATURES = "features"
-LEAF_CONTROL = "control"
-
-#: Type of every per-vehicle topic, by its name below ``/vehicle_k/``.
-VEHICLE_LEAF_TYPES: dict[str, str] = {
-    LEAF_IMAGE: T_IMAGE,
-    LEAF_ADV_IMAGE: T_IMAGE,
-    LEAF_ATTACKED_IMAGE: T_IMAGE,
-    LEAF_STATE: T_STATE,
-    LEAF_FEATURES: T_FEATURES,
-    LEAF_CONTROL: T_CONTROL,
-}
-#: Type of every system-wide topic.
-GLOBAL_TOPIC_TYPES: dict[str, str] = {
-    TOPIC_CLOCK: T_CLOCK,
-    TOPIC_STEP_INFO: T_STEP_INFO,
-    TOPIC_ATTACK_REPORT: T_ATTACK_REPORT,
-    TOPIC_TRAFFIC: T_TRAFFIC,
-}
-
-_VEHICLE_TOPIC = re.compile(r"^/vehicle_(\d+)/(.+)$")
+# --- names: topics and types, QoS (the wire contract, rccmarl_ros.contract) ------------------
 
 #: The custom message types of the project, registered from their .msg files.
 RCCMARL_MSG_NAMES = ("AttackReport", "EncodedFeatures", "StepInfo", "TrafficState",
                      "VehicleControl", "VehicleState")
 
-#: Offered QoS written into the bag's topic metadata: what the live system uses (reliable,
-#: volatile, keep last 100), so ``ros2 bag play`` republishes with the same contract.
+#: Offered QoS written into the bag's topic metadata: what the live system uses
+#: (:data:`rccmarl_ros.contract.QOS`), so ``ros2 bag play`` republishes with the same contract.
 LIVE_QOS = Qos(
     history=QosHistory.KEEP_LAST,
-    depth=100,
-    reliability=QosReliability.RELIABLE,
-    durability=QosDurability.VOLATILE,
+    depth=wire.QOS.depth,
+    reliability=QosReliability.RELIABLE if wire.QOS.reliable else QosReliability.BEST_EFFORT,
+    durability=(QosDurability.TRANSIENT_LOCAL if wire.QOS.transient_local
+                else QosDurability.VOLATILE),
     deadline=QosTime(sec=0, nsec=0),
     lifespan=QosTime(sec=0, nsec=0),
     liveliness=QosLiveliness.AUTOMATIC,
@@ -132,36 +106,6 @@ LIVE_QOS = Qos(
 
 #: Nanoseconds per tick at the project's fixed 10 Hz.
 DT_NS = 100_000_000
-
-
-def vehicle_topic(vehicle_id: int, leaf: str) -> str:
-    """Absolute topic of one vehicle, e.g. ``vehicle_topic(2, "state") == "/vehicle_2/state"``."""
-    return f"/vehicle_{int(vehicle_id)}/{leaf}"
-
-
-def parse_vehicle_topic(topic: str) -> tuple[int, str] | None:
-    """``"/vehicle_2/state"`` -> ``(2, "state")``; None for a topic outside any vehicle."""
-    m = _VEHICLE_TOPIC.match(topic)
-    if m is None:
-        return None
-    return int(m.group(1)), m.group(2)
-
-
-def expected_type(topic: str) -> str | None:
-    """The message type the project publishes on ``topic``, or None for a foreign topic."""
-    if topic in GLOBAL_TOPIC_TYPES:
-        return GLOBAL_TOPIC_TYPES[topic]
-    parsed = parse_vehicle_topic(topic)
-    if parsed is not None:
-        return VEHICLE_LEAF_TYPES.get(parsed[1])
-    return None
-
-
-def is_rccmarl_topic(topic: str) -> bool:
-    """True for ``/sim/...``, ``/vehicle_k/...`` and ``/attacker/...`` topics (not ``/clock``,
-    which every ROS system has)."""
-    return (topic.startswith("/sim/") or topic.startswith("/attacker/")
-            or _VEHICLE_TOPIC.match(topic) is not None)
 
 
 # --- typestore --------------------------------------------------------------------------------
@@ -414,7 +358,7 @@ class BagWriter:
 
 # --- message construction (rosbags objects, same field values as the live nodes) ---------------
 
-def _header(store: Typestore, stamp_ns: int, frame_id: str) -> Any:
+def _header(store: Typestore, stamp_ns: int, frame_id: str = wire.FRAME_ID) -> Any:
     time_t = store.types["builtin_interfaces/msg/Time"]
     header_t = store.types["std_msgs/msg/Header"]
     return header_t(stamp=time_t(sec=int(stamp_ns // 1_000_000_000),
@@ -433,23 +377,23 @@ def make_clock(store: Typestore, stamp_ns: int) -> Any:
                                               nanosec=int(stamp_ns % 1_000_000_000)))
 
 
-def make_image(store: Typestore, stamp_ns: int, image: np.ndarray, frame_id: str) -> Any:
-    """``sensor_msgs/Image`` rgb8 from a ``(80, 160, 3)`` uint8 array (step = 3 * width)."""
-    arr = np.ascontiguousarray(image, dtype=np.uint8)
-    height, width = int(arr.shape[0]), int(arr.shape[1])
+def make_image(store: Typestore, stamp_ns: int, image: np.ndarray,
+               frame_id: str = wire.FRAME_ID) -> Any:
+    """``sensor_msgs/Image`` rgb8 from a ``(80, 160, 3)`` uint8 array (the contract's codec)."""
+    fields = wire.encode_image(np.asarray(image, dtype=np.uint8))
     return store.types[T_IMAGE](
-        header=_header(store, stamp_ns, frame_id), height=height, width=width,
-        encoding="rgb8", is_bigendian=0, step=3 * width, data=arr.reshape(-1))
+        header=_header(store, stamp_ns, frame_id), height=fields.height, width=fields.width,
+        encoding=fields.encoding, is_bigendian=fields.is_bigendian, step=fields.step,
+        data=np.frombuffer(fields.data, dtype=np.uint8).copy())
 
 
 def image_to_array(msg: Any) -> np.ndarray | None:
     """``sensor_msgs/Image`` -> ``(80, 160, 3)`` uint8 copy, or None if it is not 160x80 rgb8."""
-    h, w, c = IMAGE_SHAPE
-    if (msg.encoding != "rgb8" or msg.height != h or msg.width != w
-            or msg.step < w * c or len(msg.data) < msg.step * h):
+    h, w, _ = IMAGE_SHAPE
+    try:
+        return wire.decode_image(msg, h, w)
+    except wire.ImageError:
         return None
-    rows = np.asarray(msg.data, dtype=np.uint8)[: msg.step * h].reshape(h, msg.step)
-    return rows[:, : w * c].reshape(h, w, c).copy()
 
 
 # --- write_episodes --------------------------------------------------------------------------
@@ -484,7 +428,7 @@ def make_traffic(store: Typestore, stamp_ns: int, episode: int, tick: int, ids: 
     keep = np.asarray(ids) > 0
     p = np.asarray(pose, dtype=np.float64)[keep]
     return store.types[T_TRAFFIC](
-        header=_header(store, stamp_ns, "world"), episode=episode, tick=tick,
+        header=_header(store, stamp_ns), episode=episode, tick=tick,
         vehicle_ids=np.asarray(ids, dtype=np.uint32)[keep], x_m=p[:, 0].copy(),
         y_m=p[:, 1].copy(), yaw_rad=p[:, 2].astype(np.float32),
         speed_mps=p[:, 3].astype(np.float32), length_m=length_m, width_m=width_m)
@@ -570,22 +514,20 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
         if not last:
             for j, vid in enumerate(vids):
                 bag.write(vehicle_topic(vid, LEAF_IMAGE),
-                          make_image(store, stamp, ep.images[tick, j], f"vehicle_{vid}/camera"),
-                          stamp)
+                          make_image(store, stamp, ep.images[tick, j]), stamp)
                 if ep.adv_images is not None:
                     bag.write(vehicle_topic(vid, LEAF_ADV_IMAGE),
-                              make_image(store, stamp, ep.adv_images[tick, j],
-                                         f"vehicle_{vid}/camera"), stamp)
+                              make_image(store, stamp, ep.adv_images[tick, j]), stamp)
                 num = ep.numeric[tick, j]
                 state = types[T_STATE](
-                    header=_header(store, stamp, "world"), vehicle_id=vid,
+                    header=_header(store, stamp), vehicle_id=vid,
                     episode=int(ep.episode), tick=tick,
                     throttle=float(num[0]), velocity_mps=float(num[1]), steer=float(num[2]),
                     center_offset_m=float(num[3]), heading_error_rad=float(num[4]),
                     x_m=float(ep.positions[tick, j, 0]), y_m=float(ep.positions[tick, j, 1]),
                     yaw_rad=float(yaw[tick, j]), length_m=0.0, width_m=0.0,
                     goal_x_m=0.0, goal_y_m=0.0, distance_to_goal_m=0.0, route_progress=0.0,
-                    status=int(ep.status[tick - 1, j]) if tick else 0,
+                    status=int(ep.status[tick - 1, j]) if tick else int(wire.Status.ACTIVE),
                     done=bool(done_at[tick, j]))
                 bag.write(vehicle_topic(vid, LEAF_STATE), state, stamp)
             if traffic is not None:
@@ -594,7 +536,7 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                           stamp)
         prev = tick - 1
         info = types[T_STEP_INFO](
-            header=_header(store, stamp, "world"), episode=int(ep.episode), tick=tick,
+            header=_header(store, stamp), episode=int(ep.episode), tick=tick,
             scenario=str(ep.scenario), geometry=int(ep.extra.get("geometry", 0)),
             seed=int(ep.seed), vehicle_ids=np.asarray(vids, dtype=np.uint32),
             reward=(ep.rewards[prev] if tick else np.zeros(n)).astype(np.float32),
@@ -617,15 +559,16 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                 continue
             fvec = (np.zeros(0, np.float32) if feat_arr is None else feat_arr[tick, j])
             bag.write(vehicle_topic(vid, LEAF_FEATURES), types[T_FEATURES](
-                header=_header(store, stamp, "world"), vehicle_id=vid, episode=int(ep.episode),
+                header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
                 tick=tick, checkpoint_id=checkpoint_id, x_m=float(ep.positions[tick, j, 0]),
                 y_m=float(ep.positions[tick, j, 1]), done=False,
                 features=np.ascontiguousarray(fvec, dtype=np.float32),
                 auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
             raw = np.asarray(ep.raw_actions[tick, j], dtype=np.float32)
+            steer, throttle = wire.raw_to_command(raw[0], raw[1])
             bag.write(vehicle_topic(vid, LEAF_CONTROL), types[T_CONTROL](
-                header=_header(store, stamp, "world"), vehicle_id=vid, episode=int(ep.episode),
-                tick=tick, steer=float(2.0 * raw[0] - 1.0), throttle=float(raw[1]),
+                header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
+                tick=tick, steer=float(steer), throttle=float(throttle),
                 raw_action=raw.copy(), log_prob=float(ep.log_probs[tick, j]),
                 value=float(ep.values[tick, j]), safety=float(ep.safety[tick, j]),
                 deterministic=False, neighbours_used=0, neighbours_timed_out=False,

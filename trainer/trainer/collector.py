@@ -34,9 +34,10 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import UniversalPolicy, images_to_tensor, raw_to_command
+from rccmarl_ros.contract import Status
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.config import TrainConfig
-from trainer.ppo import STATUS_TIME_LIMIT, neighbour_slots
+from trainer.ppo import neighbour_slots
 from trainer.schema import EpisodeData, initial_risk_extra
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
@@ -271,7 +272,7 @@ class Collector:
             )
             if all_done:
                 # A time-limit end is a truncation (bootstrapped), not a terminal state.
-                truncated = any(int(next_obs[v].status) == STATUS_TIME_LIMIT for v in vids)
+                truncated = any(int(next_obs[v].status) == Status.TIME_LIMIT for v in vids)
                 break
             if budget is not None and samples >= budget:
                 truncated = True
@@ -284,8 +285,8 @@ class Collector:
         f_images = np.stack([final_obs[v].image for v in vids])
         f_numeric = np.stack([final_obs[v].features for v in vids]).astype(np.float32)
         f_pos = np.array([[final_obs[v].x_m, final_obs[v].y_m] for v in vids], np.float32)
-        f_alive = np.array([not final_obs[v].done or int(final_obs[v].status) == STATUS_TIME_LIMIT
-                            for v in vids], bool)
+        f_alive = np.array([not final_obs[v].done
+                            or int(final_obs[v].status) == Status.TIME_LIMIT for v in vids], bool)
         f_out = self._policy(f_images, f_numeric, f_pos, f_alive)[0]
         extra: dict[str, npt.NDArray[Any]] = {
             "bootstrap_values": f_out.value.numpy().astype(np.float32),

@@ -45,6 +45,7 @@ import numpy.typing as npt
 import torch
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from rccmarl_ros.contract import Status
 
 from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
                          unique_labels)
@@ -81,7 +82,6 @@ _CONDITION_TITLES = {
     "agent3": "Attack on Agent 3",
     "all": "Attack on all",
 }
-_GOAL = 1  # sim_node.core.reward.Status.GOAL
 _N_AGENTS = 3
 
 
@@ -145,7 +145,7 @@ def metrics_from_episode(ep: Any) -> EpisodeMetrics:
     returns = rewards.sum(axis=0)
     return EpisodeMetrics(
         seed=int(ep.seed),
-        success=[bool(int(s) == _GOAL) for s in final],
+        success=[bool(int(s) == Status.GOAL) for s in final],
         returns=[float(r) for r in returns],
         risks=[float(-r) for r in p_tot.sum(axis=0)],
         team_reward=float(returns.sum()),
@@ -270,7 +270,7 @@ class _Runner:
             write_video(rec.episode(), video, label=video_label)
         return EpisodeMetrics(
             seed=seed,
-            success=[s == _GOAL for s in statuses],
+            success=[s == Status.GOAL for s in statuses],
             returns=[float(r) for r in returns],
             risks=[float(r) for r in risks],
             team_reward=float(returns.sum()),

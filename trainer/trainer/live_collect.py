@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT
+from rccmarl_ros import contract as wire
 
 from trainer.errors import TrainerError
 from trainer.live_eval import (
@@ -66,7 +67,8 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
             sim_params["max_ticks"] = max_ticks
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
         group.wait_ready(ready, start_timeout_s)
-        agents = [group.start(f"agent{k}", "agent_node", "agent", namespace=f"/vehicle_{k}",
+        agents = [group.start(f"agent{k}", "agent_node", "agent",
+                              namespace=wire.vehicle_namespace(k),
                               params={"vehicle_id": k, "checkpoint": checkpoint,
                                       "deterministic": False, "seed": seed * 10 + k})
                   for k in AGENT_IDS]

@@ -35,6 +35,7 @@ from types import TracebackType
 from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from rccmarl_ros import contract as wire
 
 from trainer.cli import existing_file, guarded, positive_int, prepare_output, unique_labels
 from trainer.errors import TrainerError
@@ -257,10 +258,11 @@ def wait_for_graph(domain_id: int, needs: Sequence[tuple[str, int, int]], timeou
 def agent_nodes(group: NodeGroup, checkpoint: str, prefix: str = "agent",
                 neighbour_timeout_s: float = 5.0) -> list[Node]:
     """Start the three agents with their camera remapped to ``camera/image_attacked``."""
-    return [group.start(f"{prefix}{k}", "agent_node", "agent", namespace=f"/vehicle_{k}",
+    return [group.start(f"{prefix}{k}", "agent_node", "agent",
+                        namespace=wire.vehicle_namespace(k),
                         params={"vehicle_id": k, "checkpoint": checkpoint,
                                 "neighbour_timeout_s": neighbour_timeout_s},
-                        remaps={"camera/image_raw": "camera/image_attacked"})
+                        remaps={wire.LEAF_IMAGE: wire.LEAF_ATTACKED_IMAGE})
             for k in AGENT_IDS]
 
 
@@ -353,8 +355,9 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         # the recorder holds its topics, and the agents only once the attacker is in the path
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
         group.wait_ready([(rec, READY_RECORDER), (att, READY_ATTACKER),
-                          (rec, r"recording /sim/step_info"),
-                          (rec, r"recording /vehicle_3/state")], cfg.start_timeout_s)
+                          (rec, f"recording {wire.TOPIC_STEP_INFO}"),
+                          (rec, f"recording {wire.vehicle_topic(3, wire.LEAF_STATE)}")],
+                         cfg.start_timeout_s)
         group.check_alive([sim])
         agents = agent_nodes(group, checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s)
         group.wait_ready([(a, READY_AGENT) for a in agents], cfg.start_timeout_s)
@@ -367,8 +370,9 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                  f"({sim.log_path}):\n{sim.tail()}")
         time.sleep(0.5)  # let the recorder take the last tick's messages
         group.stop_all()
-        late = [t for t in ["/sim/step_info"] + [f"/vehicle_{k}/{leaf}" for k in AGENT_IDS
-                                                 for leaf in ("state", "control")]
+        late = [t for t in [wire.TOPIC_STEP_INFO]
+                + [wire.vehicle_topic(k, leaf) for k in AGENT_IDS
+                   for leaf in (wire.LEAF_STATE, wire.LEAF_CONTROL)]
                 if f"recording {t} " not in rec.log()]
         if late:
             raise NodeStartError(f"{label}/{condition}: the recorder never subscribed to "

@@ -29,7 +29,7 @@ from torch import nn
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from attacker_node.bim import intent_loss
-from sim_node.core.reward import Status
+from rccmarl_ros.contract import Status
 from trainer import losses
 from trainer.config import TrainConfig
 from trainer.distributed import SINGLE, Dist
@@ -40,8 +40,6 @@ from trainer.schema import EpisodeData
 __all__ = [
     "Batch",
     "Multipliers",
-    "STATUS_GOAL",
-    "STATUS_TIME_LIMIT",
     "build_batch",
     "fit_critic",
     "forward_frames",
@@ -52,10 +50,8 @@ __all__ = [
 
 _LOG = logging.getLogger(__name__)
 
-#: Vehicle statuses (sim_node.core.reward.Status = VehicleState.STATUS_* on the wire): a
-#: time-limit end is a truncation, not a terminal state; the goal is the safe absorbing state.
-STATUS_GOAL = int(Status.GOAL)
-STATUS_TIME_LIMIT = int(Status.TIME_LIMIT)
+# Vehicle statuses are the wire contract's Status: a time-limit end is a truncation, not a
+# terminal state; the goal is the safe absorbing state.
 
 
 @dataclass
@@ -159,7 +155,7 @@ def forward_frames(
 
 def _episode_terminals(ep: EpisodeData) -> npt.NDArray[np.bool_]:
     """Real terminal transitions: done, except by the time limit (a truncation)."""
-    return np.asarray(ep.dones, dtype=bool) & (np.asarray(ep.status) != STATUS_TIME_LIMIT)
+    return np.asarray(ep.dones, dtype=bool) & (np.asarray(ep.status) != Status.TIME_LIMIT)
 
 
 def terminal_safety(status: npt.NDArray[np.integer]) -> npt.NDArray[np.float32]:
@@ -169,7 +165,7 @@ def terminal_safety(status: npt.NDArray[np.integer]) -> npt.NDArray[np.float32]:
     unsafe outcome itself; the time limit is not absorbing (bootstrapped), so its value here
     is never used.
     """
-    return (np.asarray(status) == STATUS_GOAL).astype(np.float32)
+    return (np.asarray(status) == Status.GOAL).astype(np.float32)
 
 
 def _next_safety(
@@ -265,7 +261,7 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
         ):
             parts.setdefault(name, []).append(value)
         ep_returns.append(float(np.sum(np.asarray(ep.rewards)[alive])))
-        ep_success.append(float(np.mean(np.any(status == STATUS_GOAL, axis=0))))
+        ep_success.append(float(np.mean(np.any(status == Status.GOAL, axis=0))))
         ep_risk.append(float(np.mean(np.asarray(ep.p_tot)[alive])) if alive.any() else 0.0)
     cat = {name: np.concatenate(arrs, axis=0) for name, arrs in parts.items()}
     images = cat.pop("images")

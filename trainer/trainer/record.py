@@ -4,9 +4,10 @@ It polls the ROS graph for topics (all rccmarl topics and ``/clock`` by default,
 / glob patterns in ``topics``), subscribes to each with a *raw* subscription (CDR bytes, never
 deserialised) and writes them through :class:`trainer.bagio.BagWriter` into a rosbag2 MCAP bag.
 
-QoS: keep-last, depth ``qos_depth`` (100: the design card measured no loss at the lockstep
-rate), reliable unless a publisher of the topic offers only best effort (a reliable reader
-would not match it), volatile durability (it matches transient-local publishers too).
+QoS: the wire contract's (:data:`rccmarl_ros.contract.QOS`: keep-last, reliable, volatile) with
+depth ``qos_depth`` (100: the design card measured no loss at the lockstep rate), best effort
+only where a publisher of the topic offers no more (a reliable reader would not match it);
+volatile durability matches transient-local publishers too.
 
 Log time of a message = the DDS *received* timestamp from the message info (system clock, ns),
 falling back to the recorder's system clock when the middleware gives none; sim time is in the
@@ -39,9 +40,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rccmarl_ros.writers import RECORDER_PENDING, RECORDER_READY
-from trainer.bagio import (TOPIC_CLOCK, TOPIC_TRAFFIC, BagWriter, deserialize, expected_type,
-                           is_rccmarl_topic, parse_vehicle_topic, typestore, vehicle_topic)
+from rccmarl_ros import contract as wire
+from rccmarl_ros.node_util import declare_config, run
+from trainer.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
 
 __all__ = ["RecorderConfig", "Recorder", "main"]
@@ -59,7 +60,7 @@ class RecorderConfig:
     duration_s: float = 0.0  # stop after this wall time; 0 = until SIGINT/SIGTERM
     stop_when_idle_s: float = 0.0  # stop when nothing arrived for this long (after the first)
     discovery_period_s: float = 0.5  # graph polling period for new topics
-    qos_depth: int = 100  # keep-last depth of every subscription
+    qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of every subscription
     flush_period_s: float = 0.25  # close and flush the open chunk this often
     chunk_size_bytes: int = 512 * 1024  # close a chunk once it is this big
     fsync: bool = False  # fsync every flushed chunk (survives power loss, costs I/O)
@@ -99,15 +100,15 @@ class RecorderConfig:
     def wants(self, topic: str) -> bool:
         """True when ``topic`` is to be recorded."""
         if not self.topics:
-            return topic == TOPIC_CLOCK or is_rccmarl_topic(topic)
+            return topic == wire.TOPIC_CLOCK or wire.is_rccmarl_topic(topic)
         return any(fnmatch.fnmatchcase(topic, p) for p in self.topics)
 
 
 def _core_topics(vehicles: tuple[int, ...]) -> list[str]:
     """The topics every lockstep system publishes (see docs/architecture.md)."""
-    leaves = ("camera/image_raw", "state", "features", "control")
-    return [TOPIC_CLOCK, "/sim/step_info", TOPIC_TRAFFIC] + [
-        vehicle_topic(v, leaf) for v in vehicles for leaf in leaves]
+    leaves = (wire.LEAF_IMAGE, wire.LEAF_STATE, wire.LEAF_FEATURES, wire.LEAF_CONTROL)
+    return [wire.TOPIC_CLOCK, wire.TOPIC_STEP_INFO, wire.TOPIC_TRAFFIC] + [
+        wire.vehicle_topic(v, leaf) for v in vehicles for leaf in leaves]
 
 
 def _import_msg(type_name: str) -> Any:
@@ -120,10 +121,6 @@ class Recorder:
     """Graph discovery + raw subscriptions + the bag writer, on one rclpy node."""
 
     def __init__(self, node: Any, cfg: RecorderConfig) -> None:
-        from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile,
-                               ReliabilityPolicy)
-
-        self._qos_t = (QoSProfile, ReliabilityPolicy, DurabilityPolicy, HistoryPolicy)
         self.node = node
         self.cfg = cfg
         self.log = node.get_logger()
@@ -140,7 +137,8 @@ class Recorder:
         from std_msgs.msg import Empty
 
         self._marker_type = Empty
-        self._marker = node.create_subscription(Empty, RECORDER_PENDING, lambda _m: None, 1)
+        self._marker = node.create_subscription(Empty, wire.RECORDER_PENDING, lambda _m: None,
+                                                1)
         self.ready = False
         self._ready_timer = node.create_timer(0.05, self.check_ready)
         # completeness: ticks and live ticks per vehicle, from the recorded step infos
@@ -150,7 +148,7 @@ class Recorder:
         self._core = set(_core_topics(cfg.expect_vehicles))
         for topic in sorted(self._core):
             if cfg.wants(topic):
-                self._subscribe(topic, [str(expected_type(topic))])
+                self._subscribe(topic, [str(wire.expected_type(topic))])
         self.poll_graph()
 
     def check_ready(self) -> None:
@@ -164,7 +162,7 @@ class Recorder:
             return
         self.ready = ready
         self.node.destroy_subscription(self._marker)
-        topic = RECORDER_READY if ready else RECORDER_PENDING
+        topic = wire.RECORDER_READY if ready else wire.RECORDER_PENDING
         self._marker = self.node.create_subscription(self._marker_type, topic,
                                                      lambda _m: None, 1)
         self.log.info("matched every publisher to record: ready" if ready else
@@ -175,7 +173,7 @@ class Recorder:
         self.poll_graph()
         for topic in _core_topics(self.cfg.expect_vehicles):
             # features are optional (a rule-based driver publishes none); matched if present
-            if (self.cfg.wants(topic) and not topic.endswith("/features")
+            if (self.cfg.wants(topic) and not topic.endswith("/" + wire.LEAF_FEATURES)
                     and self.node.count_publishers(topic) < 1):
                 return False
         return all(sub.get_publisher_count() >= max(1, self.node.count_publishers(topic))
@@ -187,7 +185,7 @@ class Recorder:
             for topic, types in self.node.get_topic_names_and_types():
                 if topic in self._subs or topic in self._skipped or not self.cfg.wants(topic):
                     continue
-                if topic.startswith("/rccmarl/"):
+                if topic.startswith(wire.GRAPH_MARKER_PREFIX):
                     continue  # graph markers (ours and other recorders'), never data
                 if self.node.count_publishers(topic) < 1 and topic not in self._core:
                     continue  # only subscribers so far: subscribe once it has a publisher
@@ -222,12 +220,11 @@ class Recorder:
             self.log.warning(f"not recording {topic}: cannot import {type_name}: {exc}")
             self._skipped.add(topic)
             return
-        qos_profile, reliability, durability, history = self._qos_t
-        best_effort = any(i.qos_profile.reliability == reliability.BEST_EFFORT for i in infos)
-        qos = qos_profile(history=history.KEEP_LAST, depth=self.cfg.qos_depth,
-                          reliability=(reliability.BEST_EFFORT if best_effort
-                                       else reliability.RELIABLE),
-                          durability=durability.VOLATILE)
+        from rclpy.qos import ReliabilityPolicy
+
+        best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
+                          for i in infos)
+        qos = wire.rclpy_qos(depth=self.cfg.qos_depth, best_effort=best_effort)
         self.writer.add_topic(topic, type_name)
         self._subs[topic] = self.node.create_subscription(
             msg_cls, topic, lambda data, info, t=topic: self._on_message(t, data, info), qos,
@@ -242,7 +239,7 @@ class Recorder:
                 stamp = int(info.get("received_timestamp", 0) or 0)
             self.writer.write_raw(topic, stamp or time.time_ns(), data)
             self.last_msg_wall = time.monotonic()
-            if topic == "/sim/step_info":
+            if topic == wire.TOPIC_STEP_INFO:
                 self._count_tick(data)
         except Exception as exc:  # noqa: BLE001 - log and go on; never lose the whole bag
             self.errors += 1
@@ -250,7 +247,7 @@ class Recorder:
 
     def _count_tick(self, data: bytes) -> None:
         try:
-            info = deserialize(bytes(data), "rccmarl_msgs/msg/StepInfo")
+            info = deserialize(bytes(data), wire.T_STEP_INFO)
         except Exception as exc:  # noqa: BLE001 - counting must never lose the bag
             self.log.warning(f"cannot read a step info for the completeness check: {exc!r}",
                              throttle_duration_sec=5.0)
@@ -264,20 +261,22 @@ class Recorder:
         out = []
         counts = self.writer.counts
         for topic in sorted(self._subs):
-            parsed = parse_vehicle_topic(topic)
+            parsed = wire.parse_vehicle_topic(topic)
             if parsed is None or not self.ticks:
                 continue
             vid, leaf = parsed
-            if leaf == "control":
+            if leaf == wire.LEAF_CONTROL:
                 want = self.live_ticks.get(vid, 0)
-            elif leaf in ("camera/image_raw", "state", "features", "camera/image_attacked"):
+            elif leaf in (wire.LEAF_IMAGE, wire.LEAF_STATE, wire.LEAF_FEATURES,
+                          wire.LEAF_ATTACKED_IMAGE):
                 want = self.ticks if vid in self.live_ticks else 0
             else:
                 continue
             got = counts.get(topic, 0)
             if got < want:
                 out.append(f"  WARNING: {topic} has {got} messages, the recorded episodes "
-                           f"need {want} (ticks{' the vehicle was live' * (leaf == 'control')})"
+                           f"need {want} (ticks"
+                           f"{' the vehicle was live' * (leaf == wire.LEAF_CONTROL)})"
                            "; the bag is incomplete")
         return out
 
@@ -322,8 +321,6 @@ def _make_node() -> Any:
     """The recorder's node: parameters -> RecorderConfig -> Recorder (bag created)."""
     from rclpy.node import Node
 
-    from rccmarl_ros.node_util import declare_config
-
     class RecorderNode(Node):
         """One rclpy node owning the :class:`Recorder`; ``close`` prints the summary."""
 
@@ -355,8 +352,6 @@ def _record(node: Any, stop: threading.Event) -> int:
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
-    from rccmarl_ros.node_util import run
-
     # SIGINT and SIGTERM both mean "close the bag properly and stop"
     return run(_make_node, spin=_record, args=args, soft_stop=True,
                user_errors=(TrainerError, OSError))

@@ -2,7 +2,8 @@
 
 Publishes a bag's topics so agents and the attacker can run open-loop on recorded inputs.
 Messages go out as the CDR bytes stored in the bag (``Publisher.publish(bytes)``), never
-deserialised, on reliable keep-last-``qos_depth`` publishers.
+deserialised, on publishers with the wire contract's QoS (:data:`rccmarl_ros.contract.QOS`:
+reliable, volatile) and keep-last depth ``qos_depth``.
 
 Pacing:
 
@@ -37,7 +38,9 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-from trainer.bagio import REPAIR, TOPIC_CLOCK, BagError, OpenedBag, RawMessage, open_bag
+from rccmarl_ros import contract as wire
+from rccmarl_ros.node_util import declare_config, run
+from trainer.bagio import REPAIR, BagError, OpenedBag, RawMessage, open_bag
 from trainer.errors import ConfigError, TrainerError
 from trainer.record import _import_msg
 
@@ -59,7 +62,7 @@ class ReplayConfig:
     clock: bool = True  # republish the bag's /clock
     wait_for_subscribers_s: float = 2.0  # wait for a matched subscriber per topic before start
     ack_timeout_s: float = 5.0  # longest wait at the end for subscribers to acknowledge all
-    qos_depth: int = 100  # keep-last depth of the publishers
+    qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of the publishers
 
     def __post_init__(self) -> None:
         self.validate()
@@ -97,7 +100,7 @@ class ReplayConfig:
 
     def wants(self, topic: str) -> bool:
         """True when ``topic`` (bag name) is to be published."""
-        if topic == TOPIC_CLOCK and not self.clock:
+        if topic == wire.TOPIC_CLOCK and not self.clock:
             return False
         return not self.topics or any(fnmatch.fnmatchcase(topic, p) for p in self.topics)
 
@@ -132,13 +135,7 @@ class Replayer:
             self._make_publisher(topic, type_name)
 
     def _make_publisher(self, topic: str, type_name: str) -> None:
-        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-
-        keep_all = self.cfg.mode == "as_fast"
-        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
-                         depth=self.cfg.qos_depth,
-                         reliability=ReliabilityPolicy.RELIABLE,
-                         durability=DurabilityPolicy.VOLATILE)
+        qos = wire.rclpy_qos(depth=self.cfg.qos_depth, keep_all=self.cfg.mode == "as_fast")
         try:
             cls = _import_msg(type_name)
         except (ImportError, AttributeError, ValueError) as exc:
@@ -210,8 +207,6 @@ def _make_node() -> Any:
     """The player's node: parameters -> ReplayConfig -> Replayer (bag opened and checked)."""
     from rclpy.node import Node
 
-    from rccmarl_ros.node_util import declare_config
-
     node = Node("replay")
     node.player = Replayer(node, declare_config(node, ReplayConfig))
     return node
@@ -254,8 +249,6 @@ def _play(node: Any, stop: threading.Event) -> int:
 
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``ros2 run trainer replay`` (also ``python -m trainer.replay``)."""
-    from rccmarl_ros.node_util import run
-
     # SIGINT / SIGTERM stop the playback between two messages (soft stop)
     return run(_make_node, spin=_play, args=args, soft_stop=True,
                user_errors=(TrainerError, OSError))

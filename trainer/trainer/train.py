@@ -35,6 +35,7 @@ from tqdm import tqdm
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
+from rccmarl_ros.contract import Status, command_to_raw, raw_to_command
 from trainer import losses
 from trainer.cli import guarded, prepare_output
 from trainer.config import CREDIT_SIGNS, METHODS, REG_FORMS, TrainConfig
@@ -393,7 +394,6 @@ def _clone_rollouts(
     """
     from sim_node.core.autopilot import drive
     from sim_node.core.env import VehicleCommand
-    from sim_node.core.reward import Status
 
     target = data.samples + samples
     episodes = goals = ended = 0
@@ -408,7 +408,7 @@ def _clone_rollouts(
             for i, v in enumerate(vids):
                 if alive[i]:
                     cmd = labels[v]
-                    raw[i] = ((cmd.steer + 1.0) * 0.5, cmd.throttle)
+                    raw[i] = command_to_raw(cmd.steer, cmd.throttle)
             images = np.stack([obs[v].image for v in vids])
             numeric = np.stack([obs[v].features for v in vids]).astype(np.float32)
             positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32)
@@ -424,9 +424,10 @@ def _clone_rollouts(
                         torch.from_numpy(idx), torch.from_numpy(mask),
                     )
                 act = out.mean().numpy()
+            steer, throttle = raw_to_command(act[:, 0], act[:, 1])
             commands = {
-                v: VehicleCommand(steer=float(np.clip(2.0 * act[i, 0] - 1.0, -1.0, 1.0)),
-                                  throttle=float(np.clip(act[i, 1], 0.0, 1.0)))
+                v: VehicleCommand(steer=float(np.clip(steer[i], -1.0, 1.0)),
+                                  throttle=float(np.clip(throttle[i], 0.0, 1.0)))
                 for i, v in enumerate(vids) if alive[i]
             }
             data.images.append(images)
