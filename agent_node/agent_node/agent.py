@@ -24,6 +24,7 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
+from agent_node.errors import AgentError
 from agent_node.convert import (
     ConversionError,
     features_from_msg,
@@ -47,7 +48,7 @@ class AgentNode(Node):
 
     def __init__(self) -> None:
         super().__init__("agent")
-        self.config = declare_config(self, AgentConfig)
+        self.config = declare_config(self, AgentConfig, errors=(AgentError,))
         try:
             self.runner = PolicyRunner(self.config)
         except CheckpointError as exc:

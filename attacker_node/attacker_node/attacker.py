@@ -52,7 +52,7 @@ class AttackerNode(Node):
 
     def __init__(self) -> None:
         super().__init__("attacker")
-        self.config = declare_config(self, AttackerConfig)
+        self.config = declare_config(self, AttackerConfig, errors=(AttackError,))
         cfg = self.config
         try:
             self.engine = AttackEngine(cfg)

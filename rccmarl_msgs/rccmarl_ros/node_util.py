@@ -10,19 +10,24 @@ parameter exits with status 2 and a one-line reason.
 Errors are mapped once, here, for every ``ros2 run`` executable: bad ROS arguments (an rcl
 parse error), a :class:`ParameterError` and any exception type the node names as a *user*
 error (``user_errors``: a missing file, a damaged bag) end the process with one line on stderr
-and exit status 2; anything else is a bug and keeps its traceback (status 1).
+and exit status 2; anything else is a bug and keeps its traceback (status 1). A config's
+validation error is a bad parameter only when it is of the types the config raises for bad
+values (``declare_config(..., errors=...)``, ValueError by default): an unexpected exception
+while building a config is a bug, not "bad parameter".
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import importlib
 import os
 import re
 import signal
 import sys
 import tempfile
 import threading
+import traceback
 import typing
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, TypeVar
@@ -77,15 +82,26 @@ def _coerce(name: str, value: Any, kind: Any) -> Any:
     raise ParameterError(f"parameter '{name}' has an unsupported type {kind}")
 
 
-def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) -> C:
+def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = (),
+                   errors: tuple[type[Exception], ...] = (ValueError,)) -> C:
     """Declare one parameter per field of ``cls`` on ``node``; return the validated config.
 
     List fields (``tuple[int, ...]`` etc.) with an empty default are declared with their
     element type so ``-p targets:=[2]`` is accepted. Raises :class:`ParameterError` (with the
-    config's own message for invalid values).
+    config's own message) when the config rejects a value with one of ``errors`` (the types
+    its validation raises: the package's config error); any other exception propagates as
+    the bug it is.
     """
     from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.exceptions import (InvalidParameterException, InvalidParameterTypeException,
+                                  InvalidParameterValueException,
+                                  ParameterUninitializedException)
     from rclpy.parameter import Parameter
+
+    # what rclpy raises for a value given with `-p` that does not fit the declaration
+    bad_override = (InvalidParameterException, InvalidParameterTypeException,
+                    InvalidParameterValueException, ParameterUninitializedException,
+                    TypeError, ValueError)
 
     hints = typing.get_type_hints(cls)
     values: dict[str, Any] = {}
@@ -114,16 +130,20 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = ()) ->
                     f.name, default, ParameterDescriptor(dynamic_typing=True)).value
             else:
                 raw = node.declare_parameter(f.name, default).value
-        except Exception as exc:  # rclpy raises its own types for mismatched overrides
+        except bad_override as exc:
             raise ParameterError(_override_message(f.name, exc)) from exc
         values[f.name] = _coerce(f.name, raw, kind)
     try:
         return cls(**values)
-    except (ValueError, TypeError) as exc:
+    except errors as exc:
         raise ParameterError(str(exc)) from exc
-    except Exception as exc:
-        # each package's config raises its own error root; surface it as a parameter error
-        raise ParameterError(str(exc)) from exc
+
+
+def message_class(type_name: str) -> Any:
+    """``"pkg/msg/Name"`` -> the generated rclpy message class; ImportError, AttributeError or
+    ValueError when there is none."""
+    pkg, kind, name = type_name.split("/")
+    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
 class Throttle:
@@ -247,8 +267,9 @@ def run(make_node: Callable[[], Any], *,
     ``soft_stop`` a signal only sets ``stop`` (the spin function ends at its next check: a
     recorder never has a write cut in half); otherwise it raises KeyboardInterrupt in the
     spinning thread. ``user_errors`` raised while building or spinning become one line and
-    status 2 (``RCCMARL_TRACEBACK=1`` shows the traceback), as bad parameters do. The node's
-    ``close()`` (if any) runs in every case.
+    status 2 (``RCCMARL_TRACEBACK=1`` shows the traceback), as bad parameters do; any other
+    exception is a bug: its traceback, a line saying so, and status 1. The node's ``close()``
+    (if any) runs in every case.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -285,6 +306,11 @@ def run(make_node: Callable[[], Any], *,
             raise
         _fatal(one_line(exc))
         status = 2
+    except Exception as exc:  # noqa: BLE001 - the one place a bug is reported as one
+        traceback.print_exc()
+        _fatal(f"internal error ({type(exc).__name__}): this is a bug, not a bad input; "
+               "please report it with the traceback above")
+        status = 1
     finally:
         if node is not None:
             close = getattr(node, "close", None)

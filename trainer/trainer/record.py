@@ -31,7 +31,6 @@ without its metadata.yaml (see :mod:`trainer.bagio`). SIGINT / SIGTERM, ``durati
 from __future__ import annotations
 
 import fnmatch
-import importlib
 import re
 import sys
 import threading
@@ -41,7 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from rccmarl_ros import contract as wire
-from rccmarl_ros.node_util import declare_config, run
+from rccmarl_ros.node_util import declare_config, message_class, run
 from trainer.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
 
@@ -109,12 +108,6 @@ def _core_topics(vehicles: tuple[int, ...]) -> list[str]:
     leaves = (wire.LEAF_IMAGE, wire.LEAF_STATE, wire.LEAF_FEATURES, wire.LEAF_CONTROL)
     return [wire.TOPIC_CLOCK, wire.TOPIC_STEP_INFO, wire.TOPIC_TRAFFIC] + [
         wire.vehicle_topic(v, leaf) for v in vehicles for leaf in leaves]
-
-
-def _import_msg(type_name: str) -> Any:
-    """``"pkg/msg/Name"`` -> the generated message class (import error propagates)."""
-    pkg, kind, name = type_name.split("/")
-    return getattr(importlib.import_module(f"{pkg}.{kind}"), name)
 
 
 class Recorder:
@@ -215,7 +208,7 @@ class Recorder:
             self._skipped.add(topic)
             return
         try:
-            msg_cls = _import_msg(type_name)
+            msg_cls = message_class(type_name)
         except (ImportError, AttributeError, ValueError) as exc:
             self.log.warning(f"not recording {topic}: cannot import {type_name}: {exc}")
             self._skipped.add(topic)
@@ -326,7 +319,8 @@ def _make_node() -> Any:
 
         def __init__(self) -> None:
             super().__init__("recorder")
-            self.recorder = Recorder(self, declare_config(self, RecorderConfig))
+            self.recorder = Recorder(self, declare_config(self, RecorderConfig,
+                                                          errors=(ConfigError,)))
             self.reason = "signal"
             self.get_logger().info(f"recording into {self.recorder.cfg.output}")
 

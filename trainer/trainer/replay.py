@@ -39,10 +39,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from rccmarl_ros import contract as wire
-from rccmarl_ros.node_util import declare_config, run
+from rccmarl_ros.node_util import declare_config, message_class, run
 from trainer.bagio import REPAIR, BagError, OpenedBag, RawMessage, open_bag
 from trainer.errors import ConfigError, TrainerError
-from trainer.record import _import_msg
 
 __all__ = ["ReplayConfig", "Replayer", "main"]
 
@@ -137,7 +136,7 @@ class Replayer:
     def _make_publisher(self, topic: str, type_name: str) -> None:
         qos = wire.rclpy_qos(depth=self.cfg.qos_depth, keep_all=self.cfg.mode == "as_fast")
         try:
-            cls = _import_msg(type_name)
+            cls = message_class(type_name)
         except (ImportError, AttributeError, ValueError) as exc:
             self.log.warning(f"not replaying {topic}: cannot import {type_name}: {exc}")
             return
@@ -208,7 +207,7 @@ def _make_node() -> Any:
     from rclpy.node import Node
 
     node = Node("replay")
-    node.player = Replayer(node, declare_config(node, ReplayConfig))
+    node.player = Replayer(node, declare_config(node, ReplayConfig, errors=(ConfigError,)))
     return node
 
 

@@ -1,0 +1,94 @@
+"""rccmarl_ros.node_util.run() maps errors once for every ``ros2 run`` executable: a bad
+parameter or a user error is one line and exit status 2, anything else is a bug (its traceback,
+a line saying so, status 1), never "bad parameter"."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+PROGRAM = textwrap.dedent("""
+    import sys
+    from dataclasses import dataclass
+
+    from rccmarl_ros.node_util import ParameterError, declare_config, run
+
+
+    class UserError(Exception):
+        pass
+
+
+    @dataclass(frozen=True)
+    class Config:
+        speed_mps: float = 1.0
+
+        def __post_init__(self):
+            if self.speed_mps < 0:
+                raise ValueError(f"speed_mps={self.speed_mps} must be >= 0")
+            if self.speed_mps == 7:
+                raise KeyError("a bug in the config's own check")
+
+
+    def make_node():
+        case = sys.argv[1]
+        if case == "parameter":
+            raise ParameterError("speed is wrong")
+        if case == "user":
+            raise UserError("the bag is damaged")
+        if case == "bug":
+            raise RuntimeError("unexpected")
+        from rclpy.node import Node
+
+        node = Node("node_util_probe")
+        declare_config(node, Config)
+        return node
+
+
+    def spin(node, stop):
+        return 0
+
+
+    sys.exit(run(make_node, spin=spin, args=sys.argv[:1] + sys.argv[2:],
+                 user_errors=(UserError,)))
+""")
+
+
+@pytest.mark.parametrize("argv, status, line", [
+    (["parameter"], 2, "[FATAL] bad parameter: speed is wrong"),
+    (["user"], 2, "[FATAL] the bag is damaged"),
+    (["config", "--ros-args", "-p", "speed_mps:=-1.0"], 2,
+     "[FATAL] bad parameter: speed_mps=-1.0 must be >= 0"),
+    (["config", "--ros-args", "-p", "speed_mps:=x"], 2,
+     "[FATAL] bad parameter: parameter 'speed_mps' must be a number, got 'x'"),
+    (["config"], 0, None),
+])
+def test_user_errors_are_one_line_and_status_2(tmp_path, argv, status, line):
+    res = _run(tmp_path, argv)
+    assert res.returncode == status, res.stderr
+    assert "Traceback" not in res.stderr, res.stderr
+    if line is not None:
+        assert [ln for ln in res.stderr.splitlines() if ln.strip()] == [line], res.stderr
+
+
+@pytest.mark.parametrize("argv, error", [
+    (["bug"], "RuntimeError: unexpected"),
+    (["config", "--ros-args", "-p", "speed_mps:=7.0"], "KeyError"),
+])
+def test_bugs_keep_their_traceback_and_say_so(tmp_path, argv, error):
+    res = _run(tmp_path, argv)
+    assert res.returncode == 1, res.stderr
+    assert "Traceback" in res.stderr and error in res.stderr, res.stderr
+    assert "this is a bug" in res.stderr and "bad parameter" not in res.stderr, res.stderr
+
+
+def _run(tmp_path: Path, argv: list[str]) -> subprocess.CompletedProcess[str]:
+    script = tmp_path / "probe.py"
+    script.write_text(PROGRAM)
+    return subprocess.run([sys.executable, str(script), *argv], cwd=REPO, capture_output=True,
+                          text=True, timeout=60)
