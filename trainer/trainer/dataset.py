@@ -35,6 +35,8 @@ from trainer.bagio import (
     LEAF_FEATURES,
     LEAF_IMAGE,
     LEAF_STATE,
+    TOPIC_ATTACK_REPORT,
+    TOPIC_CLOCK,
     TOPIC_STEP_INFO,
     TOPIC_TRAFFIC,
     BagError,
@@ -154,7 +156,7 @@ def _read_tables(path: Path, report: DatasetReport, attacked_frames: bool = Fals
         tables.topics.add(raw.topic)
         tables.counts[raw.topic] += 1
         want = expected_type(raw.topic)
-        if want is None or raw.topic == "/clock" or raw.topic.startswith("/attacker/"):
+        if want is None or raw.topic in (TOPIC_CLOCK, TOPIC_ATTACK_REPORT):
             continue  # foreign topic, or one the join does not need
         if not attacked_frames and raw.topic.endswith(LEAF_ATTACKED_IMAGE):
             continue

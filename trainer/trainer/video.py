@@ -29,6 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from rccmarl_ros.contract import raw_to_command
 from sim_node.core.api import Status
 from sim_node.core.birdseye import (AGENT_COLORS, STATUS_COLORS, STATUS_LABELS, BirdseyeConfig,
                                     BirdseyeRenderer, VehicleMark, draw_text)
@@ -254,7 +255,8 @@ class EpisodeFrames:
         raw = np.asarray(ep.raw_actions[t, j], np.float64)
         status = Status(int(self.shown_status[t, j]))
         if alive:
-            lines = [(f"steer {_signed(2 * raw[0] - 1)}  throttle {raw[1]:.2f}", _TEXT),
+            steer, throttle = raw_to_command(raw[0], raw[1])
+            lines = [(f"steer {_signed(steer)}  throttle {throttle:.2f}", _TEXT),
                      (f"reward {_signed(float(ep.rewards[t, j]))}  return "
                       f"{_signed(float(self.returns[t, j]), 1)}", _TEXT)]
         else:
