@@ -22,7 +22,9 @@ Pacing:
 
 Before the first message it waits up to ``wait_for_subscribers_s`` until every selected topic
 has a matched subscriber (DDS discovery takes a moment; messages published before a match are
-lost for volatile readers). ``/clock`` in the bag is republished like any topic (so nodes with
+lost for volatile readers), then ``match_settle_s`` more: the writer's side of a match can come
+before the reader's, and what a reader gets before it knows the writer is dropped (seen under
+load: a subscriber matched on the player's side missed the first 4 of 11 messages). ``/clock`` in the bag is republished like any topic (so nodes with
 ``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
 (names or globs); ``remap:=[/from=/to, ...]`` renames topics on the way out (``:=`` works too
 inside YAML quotes: ``-p "remap:=['/from:=/to']"``; unquoted, rcl's YAML parser rejects it).
@@ -60,6 +62,7 @@ class ReplayConfig:
     remap: tuple[str, ...] = ()  # "/from:=/to" (or "/from=/to") renames
     clock: bool = True  # republish the bag's /clock
     wait_for_subscribers_s: float = 2.0  # wait for a matched subscriber per topic before start
+    match_settle_s: float = 0.3  # after every topic matched, for the readers' side of the match
     ack_timeout_s: float = 5.0  # longest wait at the end for subscribers to acknowledge all
     qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of the publishers
 
@@ -81,6 +84,8 @@ class ReplayConfig:
         self.remap_table()
         if self.wait_for_subscribers_s < 0 or not self.ack_timeout_s > 0:
             raise ConfigError("wait_for_subscribers_s must be >= 0 and ack_timeout_s > 0")
+        if not (0 <= self.match_settle_s <= 10):
+            raise ConfigError(f"match_settle_s={self.match_settle_s} must be in [0, 10]")
         if not 1 <= self.qos_depth <= 10000:
             raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
 
@@ -150,6 +155,7 @@ class Replayer:
         deadline = time.monotonic() + self.cfg.wait_for_subscribers_s
         while not stop.is_set():
             if all(p.get_subscription_count() > 0 for p in self.pubs.values()):
+                stop.wait(self.cfg.match_settle_s)
                 return True
             if time.monotonic() >= deadline:
                 idle = [t for t, p in self.pubs.items() if p.get_subscription_count() == 0]
