@@ -65,9 +65,9 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   ROS_DOMAIN_ID=$(( $(printf '%s' "$RCCMARL_REPO" | cksum | cut -d' ' -f1) % 100 + 1 ))
   export ROS_DOMAIN_ID
 fi
-# rccmarl's Fast DDS profile (fastdds_profile.xml: UDP on loopback instead of shared memory, so
-# a hung or killed reader cannot stall a writer; faster discovery), unless the user has one.
-# Fast DDS 2.x (Jazzy's) reads only FASTRTPS_DEFAULT_PROFILES_FILE, 3.x FASTDDS_...: set both.
+# rccmarl's Fast DDS profile (fastdds_profile.xml: a larger shared-memory segment, so a hung
+# reader cannot stall the sim within seconds), unless the user has one. Fast DDS 2.x (Jazzy's)
+# reads only FASTRTPS_DEFAULT_PROFILES_FILE, 3.x FASTDDS_DEFAULT_PROFILES_FILE: set both.
 if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
   export FASTRTPS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
   export FASTDDS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"

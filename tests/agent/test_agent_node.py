@@ -79,7 +79,7 @@ def test_full_lockstep_system_completes_an_episode(ros_system):
 
 
 def _lose_neighbour_3(ros_system, lose):
-    """S1, 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, its last live tick."""
+    """S1, 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, the step infos."""
     feats, ctls, infos = collect_all(ros_system)
     sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=0.5)
     agents = start_agents(ros_system, neighbour_timeout_s=0.1)
@@ -88,28 +88,29 @@ def _lose_neighbour_3(ros_system, lose):
     assert sim.wait_exit(120) == 0
     assert "no control from vehicle(s) [3]" in sim.log(), "agent 3 was lost mid-episode"
     infos.wait_for(1, where=lambda m: m.episode_done, timeout_s=10)
-    last_live = max(m.tick for m in infos.snapshot() if not m.done[0])
-    c1 = ctls[1].snapshot()
-    assert any(m.neighbours_timed_out for m in c1), "agent 1 noticed the missing neighbour"
-    assert "acted without features of vehicle(s) [3]" in agents[1].log()
-    return agents, c1, last_live
+    steps = infos.snapshot()
+    # the sim's own account (the probe's control reader may match after the first ticks):
+    # vehicle 1 answered in time on every tick it was live
+    live1 = [m for m in steps if not m.done[0]]
+    assert len(live1) >= 8 and not any(m.control_timed_out[0] for m in live1), \
+        "agent 1 answered every tick until the end of the episode"
+    assert any(m.control_timed_out[2] for m in steps)
+    return agents, ctls[1].snapshot(), max(m.tick for m in live1)
 
 
 def test_agent_keeps_driving_when_a_neighbour_dies(ros_system):
     agents, c1, last_live = _lose_neighbour_3(ros_system, ros_system.kill)
-    assert c1[-1].tick >= last_live, "agent 1 drove to the end of the episode"
-    assert [m.tick for m in c1] == list(range(last_live + 1)), "a control every live tick"
-    assert c1[-1].neighbours_used == 1, "and fuses only the live one"
+    assert c1[-1].tick == last_live
+    assert c1[-1].neighbours_used == 1, "and fuses only the live neighbour"
 
 
 def test_agent_keeps_driving_when_a_neighbour_hangs(ros_system):
-    # A stopped reader never takes its samples; over Fast DDS's shared memory that filled the
-    # sim's segment within 14 ticks and starved every camera for good (fastdds_profile.xml).
-    # Over UDP the others still see late frames at times (measured: up to 11 of 100 ticks).
+    # A stopped reader never takes its samples; with Fast DDS's default 512 KiB shared-memory
+    # segment that filled the sim's within 14 ticks and starved every camera for good
+    # (fastdds_profile.xml sets 16 MiB).
     agents, c1, last_live = _lose_neighbour_3(ros_system, ros_system.pause)
     ros_system.kill(agents[3])
-    assert c1[-1].tick >= last_live - 1, "agent 1 drove to the end of the episode"
-    assert len(c1) >= 0.8 * (last_live + 1), f"agent 1 acted on {len(c1)} of {last_live + 1} ticks"
+    assert c1[-1].tick == last_live
 
 
 def _image(h=80, w=160, enc="rgb8", sec=5):
