@@ -24,7 +24,8 @@ Before the first message it waits up to ``wait_for_subscribers_s`` until every s
 has a matched subscriber (DDS discovery takes a moment; messages published before a match are
 lost for volatile readers), then ``match_settle_s`` more: the writer's side of a match can come
 before the reader's, and what a reader gets before it knows the writer is dropped (seen under
-load: a subscriber matched on the player's side missed the first 4 of 11 messages). ``/clock`` in the bag is republished like any topic (so nodes with
+load: a subscriber matched on the player's side missed the first 4 of 11 messages).
+``/clock`` in the bag is republished like any topic (so nodes with
 ``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
 (names or globs); ``remap:=[/from=/to, ...]`` renames topics on the way out (``:=`` works too
 inside YAML quotes: ``-p "remap:=['/from:=/to']"``; unquoted, rcl's YAML parser rejects it).
