@@ -13,6 +13,7 @@ from __future__ import annotations
 from typing import Any
 
 import fnmatch
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 
@@ -55,21 +56,42 @@ def is_trusted(node: str, vehicle_id: int | None, trusted: Sequence[str]) -> boo
     return False
 
 
+#: how graph introspection names an endpoint whose node it has not been told about yet
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
+
+
 @dataclass
 class WriterWatch:
-    """Strangers per guarded topic: ``update`` with the graph's writers of each tick."""
+    """Strangers per guarded topic: ``update`` with the graph's writers of each tick.
+
+    DDS may list a writer before the ROS graph has its node's name (``_NODE_NAME_UNKNOWN_``):
+    such a writer is a stranger only if it is still nameless ``unknown_grace_s`` after it was
+    first seen (the system's own sim was reported as a foreign writer otherwise); a writer
+    that never gets a name (a bare DDS participant) is still reported, after the grace.
+    """
 
     trusted: tuple[str, ...] = DEFAULT_TRUSTED
+    unknown_grace_s: float = 2.0
     _seen: set[tuple[str, str, str]] = field(default_factory=set)
+    _nameless_since: dict[tuple[str, str], float] = field(default_factory=dict)
     current: dict[str, list[Writer]] = field(default_factory=dict)
 
-    def update(self, topic: str, vehicle_id: int | None, writers: Iterable[Writer]
-               ) -> list[Writer]:
+    def update(self, topic: str, vehicle_id: int | None, writers: Iterable[Writer],
+               now_s: float | None = None) -> list[Writer]:
         """Record the writers of ``topic`` now; return the strangers not reported before."""
-        strangers = [w for w in writers if not is_trusted(w.node, vehicle_id, self.trusted)]
+        now = time.monotonic() if now_s is None else now_s
+        strangers = []
+        for w in writers:
+            if is_trusted(w.node, vehicle_id, self.trusted):
+                continue
+            if UNKNOWN_NODE in w.node:
+                since = self._nameless_since.setdefault((topic, w.gid), now)
+                if now - since < self.unknown_grace_s:
+                    continue  # not judged until its name had time to arrive
+            strangers.append(w)
         self.current[topic] = strangers
-        # Keyed by the name too: DDS may announce a writer before its node's name
-        # (``_NODE_NAME_UNKNOWN_``); it is reported then, and again once the name is known.
+        # Keyed by the name too: a nameless writer reported after the grace is reported
+        # again once its name is known.
         new = [w for w in strangers if (topic, w.gid, w.node) not in self._seen]
         self._seen.update((topic, w.gid, w.node) for w in new)
         return new

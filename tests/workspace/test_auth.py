@@ -113,13 +113,24 @@ def test_writer_watch_tells_strangers_from_the_systems_own_nodes():
     assert watch.count(["/vehicle_2/control"]) == 0 and watch.total_seen == 1
 
 
-def test_a_writer_announced_before_its_name_is_reported_again_with_it() -> None:
-    # DDS can list an endpoint before its node's name: the sim saw the probe as
-    # _NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_ first in a CI run
-    watch = WriterWatch()
+def test_a_writer_announced_before_its_name_is_judged_once_named_or_after_a_grace() -> None:
+    # DDS can list an endpoint before its node's name: the agents saw the sim's camera writer
+    # and the sim the probe as _NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_ first in CI runs
+    watch = WriterWatch(unknown_grace_s=2.0)
     unknown = Writer("_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_", "0a0b")
     named = Writer("/harness_probe", "0a0b")
-    assert watch.update("/vehicle_2/control", 2, [unknown]) == [unknown]
-    assert watch.update("/vehicle_2/control", 2, [named]) == [named]
-    assert watch.update("/vehicle_2/control", 2, [named]) == []
+    assert watch.update("/vehicle_2/control", 2, [unknown], now_s=10.0) == []
+    assert watch.update("/vehicle_2/control", 2, [named], now_s=10.5) == [named]
+    assert watch.update("/vehicle_2/control", 2, [named], now_s=11.0) == []
     assert watch.count(["/vehicle_2/control"]) == 1
+    # the system's own node, nameless for a moment, is never reported
+    sim = Writer("/sim", "0c0d")
+    nameless_sim = Writer("_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_", "0c0d")
+    assert watch.update("/vehicle_1/camera/image_raw", 1, [nameless_sim], now_s=10.0) == []
+    assert watch.update("/vehicle_1/camera/image_raw", 1, [sim], now_s=10.2) == []
+    # a writer that never gets a name is a stranger once the grace is over
+    bare = Writer("_NODE_NAMESPACE_UNKNOWN_/_NODE_NAME_UNKNOWN_", "0e0f")
+    assert watch.update("/vehicle_3/control", 3, [bare], now_s=20.0) == []
+    assert watch.update("/vehicle_3/control", 3, [bare], now_s=21.9) == []
+    assert watch.update("/vehicle_3/control", 3, [bare], now_s=22.0) == [bare]
+    assert watch.update("/vehicle_3/control", 3, [bare], now_s=23.0) == []
