@@ -65,13 +65,10 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   ROS_DOMAIN_ID=$(( $(printf '%s' "$RCCMARL_REPO" | cksum | cut -d' ' -f1) % 100 + 1 ))
   export ROS_DOMAIN_ID
 fi
-# rccmarl's Fast DDS profile (fastdds_profile.xml: a larger shared-memory segment, so a hung
-# reader cannot stall the sim within seconds), unless the user has one. Fast DDS 2.x (Jazzy's)
-# reads only FASTRTPS_DEFAULT_PROFILES_FILE, 3.x FASTDDS_DEFAULT_PROFILES_FILE: set both.
-if [ -z "${FASTRTPS_DEFAULT_PROFILES_FILE:-}" ] && [ -z "${FASTDDS_DEFAULT_PROFILES_FILE:-}" ]; then
-  export FASTRTPS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
-  export FASTDDS_DEFAULT_PROFILES_FILE="$RCCMARL_WS/fastdds_profile.xml"
-fi
+# Fast DDS runs with its defaults (shared memory + UDP on loopback). No profile is set: the one
+# kept until 2026-12-16 was never loaded (Fast DDS 2.14 reads FASTRTPS_DEFAULT_PROFILES_FILE, not
+# FASTDDS_...), and loading one with a larger shared-memory segment or UDP only changed timing
+# enough to break the live attack and `ros2 topic hz` tests in CI (docs/architecture.md).
 # Message authentication (docs/security.md): the run's key file, made once per checkout unless
 # RCCMARL_AUTH_KEY_FILE names another; `ros2 run sim_node keygen --overwrite` makes a new one.
 export RCCMARL_AUTH_KEY_FILE="${RCCMARL_AUTH_KEY_FILE:-$RCCMARL_WS/auth/run.key}"

@@ -44,6 +44,10 @@ from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcom
 QOS = wire.rclpy_qos()
 
 
+#: ticks between camera frames of a vehicle the sim marked unresponsive (see publish_tick)
+UNRESPONSIVE_FRAME_EVERY = 20
+
+
 class SimNode(Node):
     """Thin shell around :class:`IntersectionEnv` and :class:`ControlGate`."""
 
@@ -162,9 +166,17 @@ class SimNode(Node):
         clock.clock.sec, clock.clock.nanosec = sec, nsec
         self.clock_pub.publish(clock)
         obs = self._obs
-        for vid in self.agent_ids:
+        for i, vid in enumerate(self.agent_ids):
             o = obs[vid]
-            self.image_pubs[vid].publish(image_msg(o, sec, nsec))
+            # An unresponsive vehicle's camera goes out only every UNRESPONSIVE_FRAME_EVERY
+            # ticks (enough for a restarted agent to act and be heard again): Fast DDS keeps a
+            # sample in the sim's 512 KiB shared-memory segment until every reader took it, and
+            # a hung or killed agent's reader never does, so ~14 of its frames filled the
+            # segment and then no agent got any camera frame (docs/architecture.md).
+            # (lockstep only: in realtime mode the sim does not wait for answers anyway)
+            thin = self.config.mode == "lockstep" and self.unresponsive_last[i]
+            if not thin or env.tick % UNRESPONSIVE_FRAME_EVERY == 0:
+                self.image_pubs[vid].publish(image_msg(o, sec, nsec))
             self.state_pubs[vid].publish(state_msg(o, env.episode, env.tick, sec, nsec))
         self.traffic_pub.publish(traffic_msg(env.traffic(), env.episode, env.tick, sec, nsec))
         info = env.last_info

@@ -105,9 +105,9 @@ def test_agent_keeps_driving_when_a_neighbour_dies(ros_system):
 
 
 def test_agent_keeps_driving_when_a_neighbour_hangs(ros_system):
-    # A stopped reader never takes its samples; with Fast DDS's default 512 KiB shared-memory
-    # segment that filled the sim's within 14 ticks and starved every camera for good
-    # (fastdds_profile.xml sets 16 MiB).
+    # A stopped reader never takes its samples; in Fast DDS's 512 KiB shared-memory segment
+    # its camera frames starved every camera within 14 ticks, until the sim stopped sending
+    # frames to an unresponsive vehicle but every UNRESPONSIVE_FRAME_EVERY-th.
     agents, c1, last_live = _lose_neighbour_3(ros_system, ros_system.pause)
     ros_system.kill(agents[3])
     assert c1[-1].tick == last_live
