@@ -266,9 +266,10 @@ def test_explained_variance() -> None:
 def test_mean_regulariser_ignores_width_and_sees_the_mean() -> None:
     """--reg-form mean: a wider attacked Beta of the same mean costs nothing, a moved mean does."""
     a, b = torch.tensor([[20.0, 30.0]]), torch.tensor([[30.0, 10.0]])
-    assert float(losses.mean_kl_regulariser(a, b, a / 4, b / 4)) == pytest.approx(0.0, abs=1e-6)
+    wide = losses.kl_regulariser(a, b, a / 4, b / 4, mean_only=True)
+    assert float(wide) == pytest.approx(0.0, abs=1e-6)
     assert float(losses.kl_regulariser(a, b, a / 4, b / 4)) > 0.1  # the full KL charges width
-    moved = losses.mean_kl_regulariser(a, b, a * 1.2, b)
+    moved = losses.kl_regulariser(a, b, a * 1.2, b, mean_only=True)
     assert float(moved) > 0.1
     # and it equals the full KL against the re-made Beta (mean of the attacked, width of clean)
     k = a + b

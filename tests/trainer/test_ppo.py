@@ -168,8 +168,8 @@ def test_target_kl_stops_the_epochs_early() -> None:
     assert np.isfinite(stats["approx_kl"])
 
 
-def test_perturbation_constraint_has_a_gradient_on_the_actor() -> None:
-    """The KL term on fresh adversarial states reaches the actor head (C1 as printed did not)."""
+def _image_policy():
+    """A tiny R-CCMARL config, a model whose actor depends on the image, two frames' images."""
     torch.manual_seed(0)
     cfg = tiny_config("rccmarl")
     model = UniversalPolicy(TINY_MODEL)
@@ -183,6 +183,13 @@ def test_perturbation_constraint_has_a_gradient_on_the_actor() -> None:
 
     def policy_fn(img: torch.Tensor) -> ppo.PolicyOutput:
         return ppo.forward_frames(model, img, num, idx, mask)[0]
+
+    return cfg, model, x, policy_fn
+
+
+def test_perturbation_constraint_has_a_gradient_on_the_actor() -> None:
+    """The KL term on fresh adversarial states reaches the actor head (C1 as printed did not)."""
+    _cfg, model, x, policy_fn = _image_policy()
 
     clean = policy_fn(x)
     adv = pgd_images(policy_fn, x, clean, intent_loss, 0.1, 2, None,
@@ -206,19 +213,8 @@ def test_kl_training_attack_finds_worse_states_than_its_random_start() -> None:
     """The default training attack climbs the regulariser's own KL from its random start."""
     from attacker_node.bim import kl_loss
 
-    torch.manual_seed(0)
-    cfg = tiny_config("rccmarl")
+    cfg, _model, x, policy_fn = _image_policy()
     assert cfg.train_attack_loss == "kl"
-    model = UniversalPolicy(TINY_MODEL)
-    for p in model.actor.parameters():
-        torch.nn.init.normal_(p, std=0.5)
-    batch = ppo.build_batch([fake_episode(0)], cfg)
-    x = torch.from_numpy(batch.images[:2].reshape(-1, 80, 160, 3)).permute(0, 3, 1, 2) / 255.0
-    num = batch.numeric[:2].reshape(-1, 5)
-    idx, mask = batch.neigh_idx[:2], batch.neigh_mask[:2]
-
-    def policy_fn(img: torch.Tensor) -> ppo.PolicyOutput:
-        return ppo.forward_frames(model, img, num, idx, mask)[0]
 
     with torch.no_grad():
         clean = policy_fn(x)

@@ -339,6 +339,7 @@ def kl_regulariser(
     alpha_adv: torch.Tensor,
     beta_adv: torch.Tensor,
     eps: float = 1e-6,
+    mean_only: bool = False,
 ) -> torch.Tensor:
     """Eq. 21 per sample: ``sqrt(0.5 KL(pi(clean) || pi(attacked)) + eps) - sqrt(eps)``.
 
@@ -346,29 +347,18 @@ def kl_regulariser(
     ``eps`` keeps the gradient finite; subtracting ``sqrt(eps)`` keeps the value exactly 0 for
     identical inputs (the bias is a constant, so gradients are unchanged). KL is clamped at 0
     against tiny negative round-off.
+
+    ``mean_only`` (``--reg-form mean``): the attacked Beta is re-made with the clean
+    concentration ``k = a + b`` (detached) and its own mean ``m = a / (a + b)``, so the term is
+    0 exactly when the attacked mean equals the clean one and cannot be lowered by widening the
+    attacked distribution (which the full KL rewards).
     """
+    if mean_only:
+        k_clean = (alpha_clean + beta_clean).detach()
+        m_adv = alpha_adv / (alpha_adv + beta_adv)
+        alpha_adv, beta_adv = m_adv * k_clean, (1.0 - m_adv) * k_clean
     kl = beta_kl(alpha_clean, beta_clean, alpha_adv, beta_adv).clamp_min(0.0)
     return torch.sqrt(0.5 * kl + eps) - math.sqrt(eps)
-
-
-def mean_kl_regulariser(
-    alpha_clean: torch.Tensor,
-    beta_clean: torch.Tensor,
-    alpha_adv: torch.Tensor,
-    beta_adv: torch.Tensor,
-    eps: float = 1e-6,
-) -> torch.Tensor:
-    """Eq. 21 on the mean action only: the attacked Beta re-made with the clean concentration.
-
-    ``m = a / (a + b)`` is each Beta's mean and ``k = a + b`` its concentration; the attacked
-    distribution becomes ``Beta(m_adv k_clean, (1 - m_adv) k_clean)`` with ``k_clean``
-    detached, so the term is 0 exactly when the attacked mean equals the clean one and cannot
-    be lowered by widening the attacked distribution (which the full KL rewards). Same
-    ``sqrt(0.5 KL + eps) - sqrt(eps)`` form as :func:`kl_regulariser`.
-    """
-    k_clean = (alpha_clean + beta_clean).detach()
-    m_adv = alpha_adv / (alpha_adv + beta_adv)
-    return kl_regulariser(alpha_clean, beta_clean, m_adv * k_clean, (1.0 - m_adv) * k_clean, eps)
 
 
 def dual_ascent(multiplier: float, constraint: float, lr: float, upper: float) -> float:

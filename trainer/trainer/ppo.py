@@ -427,10 +427,9 @@ def ppo_update(
                 out_adv = sub_policy(adv_x)
                 # The clean policy is the target (detached): the term pulls the attacked
                 # policy toward it, not the clean one toward the attacked (docs/training.md).
-                reg_fn = (losses.mean_kl_regulariser if cfg.reg_form == "mean"
-                          else losses.kl_regulariser)
                 divergence = losses.masked_mean(
-                    reg_fn(clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps),
+                    losses.kl_regulariser(clean_alpha, clean_beta, out_adv.alpha, out_adv.beta,
+                                          cfg.reg_eps, mean_only=cfg.reg_form == "mean"),
                     sub_valid,
                 )
                 loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
