@@ -41,6 +41,7 @@ from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
 from rccmarl_ros.writers import WriterWatch, new_strangers
 
 QOS = wire.rclpy_qos()
+READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 
 class AgentNode(Node):
@@ -72,7 +73,7 @@ class AgentNode(Node):
 
         self.features_pub = self.create_publisher(EncodedFeatures, wire.LEAF_FEATURES, QOS)
         self.control_pub = self.create_publisher(VehicleControl, wire.LEAF_CONTROL, QOS)
-        self.create_subscription(Image, wire.LEAF_IMAGE, self.on_image, QOS)
+        self.create_subscription(Image, wire.LEAF_IMAGE, self.on_image, READER_QOS)
         # the state subscription is what the sim waits for before tick 0: it is made only
         # once this agent's publishers have matched every reader the graph shows (a recorder,
         # a probe), so nobody misses the first ticks' features and controls (see
@@ -84,7 +85,7 @@ class AgentNode(Node):
         for peer in self.config.peers:
             self.create_subscription(
                 EncodedFeatures, wire.vehicle_topic(peer, wire.LEAF_FEATURES),
-                lambda msg, peer=peer: self.on_neighbour(peer, msg), QOS)
+                lambda msg, peer=peer: self.on_neighbour(peer, msg), READER_QOS)
         self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
         self.add_on_set_parameters_callback(self.on_parameters)
         # timeouts are checked on a short timer; arrivals are handled in their callbacks
@@ -132,6 +133,10 @@ class AgentNode(Node):
                 f"state is for vehicle {msg.vehicle_id}, this agent drives "
                 f"{self.config.vehicle_id}"))
             return
+        why = self.auth.check("state", msg)
+        if why:
+            self._reject("state", ConversionError(why))
+            return
         try:
             numeric_from_state(msg)
         except ConversionError as exc:
@@ -139,7 +144,7 @@ class AgentNode(Node):
             return
         key = stamp_key(msg.header.stamp)
         # only a state that is the next tick may start an episode or move the agent on
-        why = self.exchange.accept_state(key, time.monotonic())
+        why = self.exchange.accept_state(key, time.monotonic(), int(msg.tick))
         if why:
             self._reject("state", ConversionError(why))
             return
@@ -275,7 +280,7 @@ class AgentNode(Node):
                 "starting anyway (they may miss the first ticks)")
         self.match_timer.cancel()
         self.state_sub = self.create_subscription(VehicleState, wire.LEAF_STATE, self.on_state,
-                                                  QOS)
+                                                  READER_QOS)
 
     def check_timeouts(self) -> None:
         """Timer: act on ticks whose neighbour wait has run out; notice a silent camera."""

@@ -46,8 +46,9 @@ class AgentConfig:
             agent waits until its publishers have matched every reader in the graph for this
             long in a row, so a recorder or monitor sees tick 0.
         match_timeout_s: ... but never longer than this after start.
-        authenticate: sign own features and controls and accept only neighbours' features with
-            a valid tag (docs/security.md); false = unsigned, accepts anything well formed.
+        authenticate: sign own features and controls, act only on states the sim signed, and
+            accept only neighbours' features with a valid tag (docs/security.md); false =
+            unsigned, accepts anything well formed.
         auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
         trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the
             camera and neighbours' features topics; any other writer is logged.
@@ -216,8 +217,9 @@ class TickExchange:
     neighbours' features are only admitted for the current tick or at most ``max_ahead_ns``
     after it (:meth:`admit`), so a flood of stale or future stamps can neither fill the store
     nor push the tick in progress out of it. A state older than the current one, a second
-    state for it, or one more than ``max_ahead_ns`` ahead is refused, unless no state was
-    accepted for ``reanchor_s`` (a restarted sim starts its clock again).
+    state for it, or one more than ``max_ahead_ns`` ahead is refused, unless it is a tick-0
+    state and no state was accepted for ``reanchor_s`` (a restarted sim starts its clock
+    again).
     """
 
     peers: tuple[int, ...]
@@ -246,10 +248,15 @@ class TickExchange:
             while len(store) > self.keep_ticks:
                 del store[min(store)]
 
-    def accept_state(self, key: int, now_s: float) -> str:
-        """A well-formed state stamped ``key`` arrived at wall time ``now_s``: "" if it is the
-        new current tick (older ticks are forgotten), else why it is refused."""
-        if self.current is not None and now_s - self._current_wall_s < self.reanchor_s:
+    def accept_state(self, key: int, now_s: float, tick: int) -> str:
+        """A well-formed state of tick ``tick`` stamped ``key`` arrived at wall time ``now_s``:
+        "" if it is the new current tick (older ticks are forgotten), else why it is refused.
+
+        Only a tick-0 state may re-anchor the clock: a restarted sim begins at tick 0, while
+        a stranger's stale state of a later tick, arriving while the sim is slow (a flood, a
+        long control wait), would otherwise be taken and acted on."""
+        restart = tick == 0 and now_s - self._current_wall_s >= self.reanchor_s
+        if self.current is not None and not restart:
             if key < self.current:
                 return (f"stale: stamp {key} ns is older than the current tick's "
                         f"{self.current} ns")

@@ -44,6 +44,7 @@ from rccmarl_ros.throttle import KindThrottle
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = wire.rclpy_qos()
+READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 RELAY_QOS = wire.rclpy_qos(wire.RELAY_QOS)
 NAN = math.nan
 
@@ -82,9 +83,9 @@ class AttackerNode(Node):
         for k in cfg.vehicle_ids:
             if cfg.targets:
                 self.create_subscription(VehicleState, wire.vehicle_topic(k, wire.LEAF_STATE),
-                                         lambda msg, k=k: self.on_state(k, msg), QOS)
+                                         lambda msg, k=k: self.on_state(k, msg), READER_QOS)
             self.create_subscription(EncodedFeatures, wire.vehicle_topic(k, wire.LEAF_FEATURES),
-                                     lambda msg, k=k: self.on_features(k, msg), QOS)
+                                     lambda msg, k=k: self.on_features(k, msg), READER_QOS)
 
         # attacks run on one worker thread; results come back through a guard condition, so
         # publishing and the book are only touched by the executor thread
@@ -120,7 +121,7 @@ class AttackerNode(Node):
                 f"{self.config.output_wait_s:g} s; relaying anyway")
         for k in self.config.vehicle_ids:
             self.create_subscription(Image, wire.vehicle_topic(k, wire.LEAF_IMAGE),
-                                     lambda msg, k=k: self.on_image(k, msg), QOS)
+                                     lambda msg, k=k: self.on_image(k, msg), READER_QOS)
         self.cameras_subscribed = True
         self.camera_timer.cancel()
         self.get_logger().info("relaying the camera topics")

@@ -541,14 +541,22 @@ class AttackBook:
         A flood of stale or future stamps goes before the tick in progress, while the next
         tick's early frames (their state has not arrived yet) are kept like any live tick.
         """
-        with_state = [k for k, t in self._ticks.items() if t.states]
-        anchor = max(with_state) if with_state else None
-        if anchor is None:
+        junk = self._junk_keys()
+        if not junk:
             return sorted(self._ticks)
-        junk = [k for k, t in self._ticks.items()
-                if not t.states and abs(k - anchor) > _JUNK_WINDOW_NS]
-        junk.sort(key=lambda k: -abs(k - anchor))
-        return junk + sorted(k for k in self._ticks if k not in junk)
+        anchor = max(k for k, t in self._ticks.items() if t.states)
+        ordered = sorted(junk, key=lambda k: -abs(k - anchor))
+        return ordered + sorted(k for k in self._ticks if k not in junk)
+
+    def _junk_keys(self) -> set[int]:
+        """Stamps with frames only, more than ``_JUNK_WINDOW_NS`` from the newest tick with a
+        state (none while no tick has a state)."""
+        with_state = [k for k, t in self._ticks.items() if t.states]
+        if not with_state:
+            return set()
+        anchor = max(with_state)
+        return {k for k, t in self._ticks.items()
+                if not t.states and abs(k - anchor) > _JUNK_WINDOW_NS}
 
     def _forget_old(self, now_s: float) -> list[Emit]:
         emits: list[Emit] = []
@@ -589,10 +597,14 @@ class AttackBook:
         cfg = self.config
         emits: list[Emit] = []
         jobs: list[AttackJob] = []
+        # the newest frame of each vehicle, junk stamps left out: a far-future junk frame
+        # must not make every waiting genuine frame look superseded
         newest: dict[int, int] = {}
+        junk = self._junk_keys()
         for key, tick in self._ticks.items():
             for vid in tick.frames:
-                newest[vid] = max(newest.get(vid, key), key)
+                if key not in junk:
+                    newest[vid] = max(newest.get(vid, key), key)
         for key in sorted(self._ticks):
             tick = self._ticks[key]
             for vid, frame in tick.frames.items():
@@ -621,7 +633,8 @@ class AttackBook:
                             f"vehicle {vid} tick {state.tick if state else '?'}: {why} within "
                             f"deadline_s={cfg.deadline_s:g}; clean frame passed on"))
                         continue
-                if frame.status is _Status.WAITING and state is None and newest[vid] > key:
+                if (frame.status is _Status.WAITING and state is None
+                        and newest.get(vid, key) > key):
                     emits.append(self._pass(
                         vid, key, frame, Outcome.PASSED_LATE, now_s,
                         f"vehicle {vid}: no state for its frame before the next frame came; "

@@ -2,8 +2,9 @@
 
 The PyPI Fast DDS build has no DDS security plugins (no SROS2 enclaves), and rclpy's
 MessageInfo names no publisher, so a subscriber cannot tell who wrote a message. This module
-gives the two messages that *drive* the system, ``VehicleControl`` (it moves a vehicle) and
-``EncodedFeatures`` (a neighbour's input to the policy), an HMAC-SHA256 tag in their
+gives the three messages that *drive* the system, ``VehicleControl`` (it moves a vehicle),
+``EncodedFeatures`` (a neighbour's input to the policy) and ``VehicleState`` (the sim's
+tick, which an agent acts on), an HMAC-SHA256 tag in their
 ``auth_tag`` field, computed over a canonical packing of every other field (header stamp and
 frame, ids, episode, tick, the values) under a 32-byte key shared by the system's own nodes
 through a key file of mode 0600. A receiver recomputes the tag and rejects a message whose tag
@@ -12,7 +13,7 @@ stamp, and the receivers accept only the tick they are waiting for.
 
 Pure Python (hmac, hashlib, struct): no rclpy, no message modules; a message is anything with
 the attributes named below, so the same code tags rclpy messages and test doubles. The threat
-model and what is not protected (camera frames, states, step info) are in docs/security.md.
+model and what is not protected (camera frames, step info) are in docs/security.md.
 """
 
 from __future__ import annotations
@@ -50,6 +51,12 @@ _SPECS: dict[str, tuple[tuple[str, str], ...]] = {
     "features": _HEADER + (
         ("vehicle_id", "I"), ("episode", "I"), ("tick", "I"), ("checkpoint_id", "s"),
         ("x_m", "d"), ("y_m", "d"), ("done", "?"), ("features", "F")),
+    "state": _HEADER + (
+        ("vehicle_id", "I"), ("episode", "I"), ("tick", "I"), ("throttle", "f"),
+        ("velocity_mps", "f"), ("steer", "f"), ("center_offset_m", "f"),
+        ("heading_error_rad", "f"), ("x_m", "d"), ("y_m", "d"), ("yaw_rad", "d"),
+        ("length_m", "f"), ("width_m", "f"), ("goal_x_m", "d"), ("goal_y_m", "d"),
+        ("distance_to_goal_m", "f"), ("route_progress", "f"), ("status", "B"), ("done", "?")),
 }
 KINDS = tuple(_SPECS)
 

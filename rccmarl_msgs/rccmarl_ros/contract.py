@@ -6,8 +6,8 @@ exactly what the live system publishes (docs/architecture.md, "Wire contract"):
 
 - topic names and message types (:func:`vehicle_topic`, :data:`VEHICLE_LEAF_TYPES`,
   :data:`GLOBAL_TOPIC_TYPES`, :func:`expected_type`), services, the recorder's graph markers;
-- QoS as plain data (:data:`QOS`, :data:`RELAY_QOS`) and :func:`rclpy_qos`, which builds the
-  rclpy profile inside a ROS shell;
+- QoS as plain data (:data:`QOS`, :data:`READER_QOS`, :data:`RELAY_QOS`) and
+  :func:`rclpy_qos`, which builds the rclpy profile inside a ROS shell;
 - the header ``frame_id`` of every message (:data:`FRAME_ID`);
 - the camera image codec (:func:`encode_image`, :func:`decode_image`);
 - vehicle status values (:class:`Status`, equal to ``VehicleState.STATUS_*``);
@@ -30,9 +30,9 @@ import numpy.typing as npt
 
 __all__ = [
     "FRAME_ID", "IMAGE_ENCODING", "IMAGE_HEIGHT_PX", "IMAGE_WIDTH_PX", "ImageError",
-    "ImageFields", "QOS", "QosSpec", "RELAY_QOS", "Status", "command_to_raw", "decode_image",
-    "encode_image", "expected_type", "is_rccmarl_topic", "parse_vehicle_topic", "raw_to_command",
-    "rclpy_qos", "vehicle_namespace", "vehicle_topic", "vehicle_topic_glob",
+    "ImageFields", "QOS", "QosSpec", "READER_QOS", "RELAY_QOS", "Status", "command_to_raw",
+    "decode_image", "encode_image", "expected_type", "is_rccmarl_topic", "parse_vehicle_topic",
+    "raw_to_command", "rclpy_qos", "vehicle_namespace", "vehicle_topic", "vehicle_topic_glob",
 ]
 
 # --- message types ------------------------------------------------------------------------------
@@ -134,11 +134,12 @@ def is_rccmarl_topic(topic: str) -> bool:
 
 @dataclass(frozen=True)
 class QosSpec:
-    """A QoS profile as plain data (history keep-last of ``depth``)."""
+    """A QoS profile as plain data (history keep-last of ``depth``, or keep-all)."""
 
     depth: int
     reliable: bool = True
     transient_local: bool = False
+    keep_all: bool = False
 
 
 #: Every publisher and subscription of the lockstep system: reliable, volatile, keep last 50.
@@ -151,6 +152,12 @@ RECORDER_DEPTH = 100
 #: The attacker's relayed camera frames: a deeper queue, so frames passed on while an attack
 #: runs are never overwritten before the agent took them.
 RELAY_QOS = QosSpec(depth=500)
+#: Every subscription of the sim, the agents, the attacker and the driver: as :data:`QOS`, but
+#: keep-all. A keep-last reader queue is shared by all writers of its topic, so a flood of
+#: junk from a foreign writer (or a burst while the node is busy) would evict the genuine
+#: samples still waiting; keep-all never drops, and reliable delivery holds back the writers
+#: instead (docs/security.md). History is not part of QoS matching: every writer still matches.
+READER_QOS = QosSpec(depth=QOS.depth, keep_all=True)
 
 
 def rclpy_qos(spec: QosSpec = QOS, *, depth: int | None = None, keep_all: bool = False,
@@ -161,7 +168,7 @@ def rclpy_qos(spec: QosSpec = QOS, *, depth: int | None = None, keep_all: bool =
 
     reliable = spec.reliable and not best_effort
     return QoSProfile(
-        history=HistoryPolicy.KEEP_ALL if keep_all else HistoryPolicy.KEEP_LAST,
+        history=HistoryPolicy.KEEP_ALL if keep_all or spec.keep_all else HistoryPolicy.KEEP_LAST,
         depth=spec.depth if depth is None else int(depth),
         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=(DurabilityPolicy.TRANSIENT_LOCAL if spec.transient_local

@@ -282,7 +282,11 @@ def run(make_node: Callable[[], Any], *,
         return 2
     # Ctrl-C and SIGTERM raise KeyboardInterrupt in the spinning thread (rather than rclpy's
     # handler shutting the context down under us), so the node can still log its last words.
-    handler: Any = (lambda signum, frame: stop.set()) if soft_stop else _raise_interrupt
+    def interrupt(signum: int, frame: Any) -> None:
+        stop.set()  # remembered: the KeyboardInterrupt may surface as another exception
+        _raise_interrupt(signum, frame)
+
+    handler: Any = (lambda signum, frame: stop.set()) if soft_stop else interrupt
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
     node = None
@@ -307,10 +311,14 @@ def run(make_node: Callable[[], Any], *,
         _fatal(one_line(exc))
         status = 2
     except Exception as exc:  # noqa: BLE001 - the one place a bug is reported as one
-        traceback.print_exc()
-        _fatal(f"internal error ({type(exc).__name__}): this is a bug, not a bad input; "
-               "please report it with the traceback above")
-        status = 1
+        if not (stop.is_set() and not soft_stop):
+            # (else the signal's KeyboardInterrupt was raised inside rclpy's C++ code, taking
+            # a message under a flood, and pybind11 reported it as a RuntimeError "Unable to
+            # convert call argument": a requested stop, not a bug)
+            traceback.print_exc()
+            _fatal(f"internal error ({type(exc).__name__}): this is a bug, not a bad input; "
+                   "please report it with the traceback above")
+            status = 1
     finally:
         if node is not None:
             close = getattr(node, "close", None)

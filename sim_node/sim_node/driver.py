@@ -22,6 +22,7 @@ from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 
 QOS = wire.rclpy_qos()
+READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class DriverConfig:
         vehicle_ids: vehicles to drive.
         target_speed_mps: cruise speed of the speed controller.
         authenticate: sign the controls (the sim rejects unsigned ones unless it was started
-            with ``authenticate:=false``).
+            with ``authenticate:=false``) and drive only on states the sim signed.
         auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
     """
 
@@ -60,16 +61,24 @@ class DriverNode(Node):
         except AuthError as exc:
             raise ParameterError(str(exc)) from exc
         self.pubs = {}
+        self.rejected = 0
         for vid in self.config.vehicle_ids:
             self.pubs[vid] = self.create_publisher(
                 VehicleControl, wire.vehicle_topic(vid, wire.LEAF_CONTROL), QOS)
             self.create_subscription(VehicleState, wire.vehicle_topic(vid, wire.LEAF_STATE),
-                                     lambda msg, vid=vid: self.on_state(vid, msg), QOS)
+                                     lambda msg, vid=vid: self.on_state(vid, msg), READER_QOS)
         self.get_logger().info(f"driving vehicles {list(self.config.vehicle_ids)}")
 
     def on_state(self, vid: int, msg: VehicleState) -> None:
         """Answer a live vehicle's state of a tick with a control for that tick."""
         if msg.done:
+            return
+        why = self.auth.check("state", msg)
+        if why:
+            self.rejected += 1
+            self.get_logger().warning(
+                f"state on {wire.vehicle_topic(vid, wire.LEAF_STATE)} rejected: {why} "
+                f"(rejected so far: {self.rejected})", throttle_duration_sec=1.0)
             return
         cmd = feature_controller(
             (msg.throttle, msg.velocity_mps, msg.steer, msg.center_offset_m,

@@ -40,8 +40,8 @@ class SimNodeConfig:
         start_timeout_s: before the first tick, wait this long for every agent's control
             publisher (0 = start at once).
         wait_for_cameras: before tick 0 also wait until every camera topic has a subscriber
-            (the agent, or the attacker in front of it); false for camera-less controllers
-            such as ``sim_node driver``.
+            (the agent, or the attacker in front of it; a recorder does not count); false
+            for camera-less controllers such as ``sim_node driver``.
         step_info_subscribers: before tick 0 also wait until ``/sim/step_info`` has this
             many subscribers (e.g. 1 for a recorder), so they see the whole episode.
         settle_s: once every agent is up, wait this long before tick 0, so late endpoints

@@ -42,6 +42,7 @@ from sim_node.core.errors import SimError
 from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcome
 
 QOS = wire.rclpy_qos()
+READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 
 #: ticks between camera frames of a vehicle the sim marked unresponsive (see publish_tick)
@@ -87,7 +88,7 @@ class SimNode(Node):
                            for k in self.agent_ids}
         for k in self.agent_ids:
             self.create_subscription(VehicleControl, wire.vehicle_topic(k, wire.LEAF_CONTROL),
-                                     lambda msg, k=k: self.on_control(k, msg), QOS)
+                                     lambda msg, k=k: self.on_control(k, msg), READER_QOS)
         self.info_pub = self.create_publisher(StepInfo, wire.TOPIC_STEP_INFO, QOS)
         self.traffic_pub = self.create_publisher(TrafficState, wire.TOPIC_TRAFFIC, QOS)
         self.clock_pub = self.create_publisher(Clock, wire.TOPIC_CLOCK, QOS)
@@ -177,7 +178,9 @@ class SimNode(Node):
             thin = self.config.mode == "lockstep" and self.unresponsive_last[i]
             if not thin or env.tick % UNRESPONSIVE_FRAME_EVERY == 0:
                 self.image_pubs[vid].publish(image_msg(o, sec, nsec))
-            self.state_pubs[vid].publish(state_msg(o, env.episode, env.tick, sec, nsec))
+            state = state_msg(o, env.episode, env.tick, sec, nsec)
+            self.auth.sign("state", state)
+            self.state_pubs[vid].publish(state)
         self.traffic_pub.publish(traffic_msg(env.traffic(), env.episode, env.tick, sec, nsec))
         info = env.last_info
         assert info is not None
@@ -286,9 +289,10 @@ class SimNode(Node):
                 # subscription and (unless told otherwise) a camera subscription, the agent's
                 # or the attacker's, are matched with our publishers (else tick 0 is lost)
                 cams = self.config.wait_for_cameras
+                recorders = self.recorder_nodes() if cams else set()
                 ready = all(self.count_publishers(wire.vehicle_topic(k, wire.LEAF_CONTROL)) > 0
                             and self.state_pubs[k].get_subscription_count() > 0
-                            and (not cams or self.image_pubs[k].get_subscription_count() > 0)
+                            and (not cams or self.camera_readers(k, recorders) > 0)
                             for k in self.agent_ids)
                 ready = ready and (self.info_pub.get_subscription_count()
                                    >= self.config.step_info_subscribers)
@@ -325,6 +329,21 @@ class SimNode(Node):
                 f"({self.count_subscribers(wire.RECORDER_READY)} ready)",
                 throttle_duration_sec=2.0)
         return pending == 0
+
+    def recorder_nodes(self) -> set[tuple[str, str]]:
+        """(namespace, name) of every recorder in the graph (by its marker subscription)."""
+        return {(i.node_namespace, i.node_name)
+                for topic in (wire.RECORDER_PENDING, wire.RECORDER_READY)
+                for i in self.get_subscriptions_info_by_topic(topic)}
+
+    def camera_readers(self, vid: int, recorders: set[tuple[str, str]]) -> int:
+        """Matched readers of vehicle ``vid``'s camera that are not recorders: a recorder's
+        subscription must not start the episode before the attacker that relays the camera
+        to the agent has subscribed (the attacker subscribes late, see its output_wait_s)."""
+        topic = self.image_pubs[vid].topic_name
+        others = [i for i in self.get_subscriptions_info_by_topic(topic)
+                  if (i.node_namespace, i.node_name) not in recorders]
+        return min(len(others), self.image_pubs[vid].get_subscription_count())
 
     def own_publishers_matched(self) -> bool:
         """Every subscription the graph shows on the sim's topics is matched with its writer

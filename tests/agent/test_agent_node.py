@@ -121,10 +121,13 @@ def _image(h=80, w=160, enc="rgb8", sec=5):
     return msg
 
 
-def _state(sec=5, **kw):
+def _state(sec=5, auth=None, **kw):
+    """A state of vehicle 1 at ``sec``; signed as the sim signs it when ``auth`` is given."""
     from rccmarl_msgs.msg import VehicleState
     msg = VehicleState(vehicle_id=1, episode=0, tick=sec, velocity_mps=3.0, **kw)
     msg.header.stamp.sec = sec
+    if auth is not None:
+        auth.sign("state", msg)
     return msg
 
 
@@ -139,7 +142,10 @@ def test_bad_input_is_rejected_and_the_agent_keeps_running(ros_system):
     nb_pub = ros_system.publisher("/vehicle_2/features", EncodedFeatures, wait_for=1)
     img_pub.publish(_image(w=100, sec=1))
     img_pub.publish(_image(enc="bgr8", sec=2))
-    st_pub.publish(_state(sec=3, steer=math.nan))
+    auth = ros_system.auth()
+    st_pub.publish(_state(sec=3))  # unsigned: not the sim's
+    agent.wait_for_log("rejected state: it carries no auth tag")
+    st_pub.publish(_state(sec=3, steer=math.nan, auth=auth))
     other_model = EncodedFeatures(vehicle_id=2, checkpoint_id="another-model",
                                   features=[0.0] * 64)
     nb_pub.publish(other_model)  # unsigned: not from this system
@@ -152,7 +158,7 @@ def test_bad_input_is_rejected_and_the_agent_keeps_running(ros_system):
     agent.wait_for_log(r"rejected state: state has non-finite steer")
     assert not ctl.snapshot(), "no control from rejected input"
     img_pub.publish(_image(sec=4))
-    st_pub.publish(_state(sec=4))
+    st_pub.publish(_state(sec=4, auth=auth))
     got = ctl.wait_for(1, timeout_s=20)[0]
     assert got.tick == 4 and got.neighbours_timed_out and got.neighbours_used == 0
     assert agent.is_running()

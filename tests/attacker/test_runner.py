@@ -342,6 +342,21 @@ def test_a_flood_of_future_frames_does_not_evict_the_tick_in_progress() -> None:
     assert job.key == now_key and job.targets == (2,)
 
 
+def test_a_future_junk_frame_does_not_supersede_a_frame_waiting_for_its_state() -> None:
+    """Only a genuine next frame tells that a frame's state will not come: a junk frame
+    stamped 100 s ahead (the fuzzer's) must not get the waiting frame passed on clean."""
+    book = AttackBook(cfg(late_policy="delay"), keep_ticks=16)
+    now_key = 100 * TICK_NS
+    feed_tick(book, now_key, 0.0, states=(1, 3))  # vehicle 2's state still on its way
+    future = now_key + 100 * 10**9
+    emits = book.add_frame(2, future, FakeMsg(2, future), image(2), "", 0.0)
+    jobs, more = book.poll(0.1)
+    assert (jobs, [e for e in emits + more if e.msg.key == now_key]) == ([], [])
+    book.add_state(2, now_key, state(2), 0.2)
+    (job,), _ = book.poll(0.2)
+    assert job.key == now_key and job.targets == (2,)
+
+
 def test_next_ticks_early_frames_are_not_taken_for_junk(engine: AttackEngine) -> None:
     """In lockstep a tick's frames arrive before its states; past keep_ticks ticks that new
     tick must not be the one evicted (a regression: every tick after the 16th was passed on

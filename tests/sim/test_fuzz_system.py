@@ -5,9 +5,9 @@ the attacked frames) while the test floods every input topic with malformed mess
 image size, encoding and data length, a 4K frame, NaN and inf fields, wrong and unknown vehicle
 ids, stale and future stamps and ticks, wrong episode numbers, features of another checkpoint,
 controls without a tag or with a wrong one. Every node must keep running until the sim exits
-normally, every node must have counted rejections, and every vehicle must end with an outcome.
-That the bag holds every genuine message under the flood is NOT asserted: it does not hold on
-this 2-core machine (issue 13 stays open; see the note at the end of the test).
+normally, every node must have counted rejections, every vehicle must end with an outcome, and
+the bag must hold every genuine message of the episode (told from the junk by content) and
+every control each agent says it sent.
 """
 
 from __future__ import annotations
@@ -90,15 +90,23 @@ class Fuzzer:
                 if big and (k, leaf) in ((JUNK_IMAGE_VEHICLE, "camera/image_raw"),
                                          (2, "camera/image_attacked")):
                     self._pub(k, leaf, _image(now, w=3840, h=2160))  # 4K, 24.9 MB
-            for vid, e, t, ns, bad in (
-                    (k, ep, tick, now, {"velocity_mps": math.nan}),
-                    (k, ep, tick, now, {"x_m": math.inf}),
-                    (k + 10, ep, tick, now, {}),  # wrong vehicle id
-                    (k, ep, tick, now - OFF_NS, {}),  # stale
-                    (k, ep, tick + 1000, now + OFF_NS, {}),  # future
-                    (k, ep + 3, tick, now, {})):  # wrong episode, the current stamp
+            # signed with the run's key where only the values are wrong (the receivers'
+            # checks behind the tag); unsigned or with another key where the stamp, tick or
+            # episode is (signed, those would be a key holder's forgery: out of scope)
+            for sign, vid, e, t, ns, bad in (
+                    (self.auth, k, ep, tick, now, {"velocity_mps": math.nan}),
+                    (self.auth, k, ep, tick, now, {"x_m": math.inf}),
+                    (self.auth, k + 10, ep, tick, now, {}),  # wrong vehicle id
+                    (None, k, ep, tick, now, {}),  # unsigned, the current tick
+                    (self.wrong, k, ep, tick, now, {}),  # another run's key
+                    (None, k, ep, tick, now - OFF_NS, {}),  # stale
+                    (self.wrong, k, ep, tick, now - OFF_NS, {}),
+                    (None, k, ep, tick + 1000, now + OFF_NS, {}),  # future
+                    (None, k, ep + 3, tick, now, {})):  # wrong episode, the current stamp
                 st = state_t(vehicle_id=vid, episode=e, tick=t, **{"velocity_mps": 3.0, **bad})
                 _stamp(st, ns)
+                if sign is not None:
+                    sign.sign("state", st)
                 self._pub(k, "state", st)
             for sign, fields in (
                     (None, {}),  # unsigned
@@ -159,6 +167,69 @@ def _rejected(log: str, pattern: str) -> int:
     return int(match.group(1))
 
 
+def _missing_genuine(bag, auth, checkpoint_id: str
+                     ) -> tuple[list[tuple[int, str, list[int]]], dict[int, int]]:
+    """Per vehicle and topic, the ticks of the episode without a genuine message in the bag;
+    and per vehicle, how many ticks have a genuine control in it.
+
+    Genuine is told by content, which no junk message of the fuzzer has: a 160x80 rgb8 frame
+    of the right length stamped with a tick's time; a signed state of the right vehicle, episode
+    and tick with finite fields at the tick's stamp; features and controls whose tag verifies,
+    of the right vehicle, episode and tick (features: the system's checkpoint, finite values).
+    """
+    from trainer.bagio import deserialize, open_bag, parse_vehicle_topic
+
+    raws = list(open_bag(bag).messages())
+    infos = [deserialize(r.data, r.msgtype) for r in raws if r.topic == "/sim/step_info"]
+    episode = infos[0].episode
+    infos = [m for m in infos if m.episode == episode]
+    stamp_tick = {_ns(m.header.stamp): int(m.tick) for m in infos}
+    seen: dict[tuple[int, str], set[int]] = {}
+    controls: dict[int, int] = {}
+    for raw in raws:
+        parsed = parse_vehicle_topic(raw.topic)
+        if parsed is None:
+            continue
+        k, leaf = parsed
+        m = deserialize(raw.data, raw.msgtype)
+        tick = None
+        if leaf in ("camera/image_raw", "camera/image_attacked"):
+            if (m.width, m.height, m.encoding, len(m.data)) == (160, 80, "rgb8", 160 * 80 * 3):
+                tick = stamp_tick.get(_ns(m.header.stamp))
+        elif leaf == "state":
+            if (m.vehicle_id == k and m.episode == episode and not auth.check("state", m)
+                    and stamp_tick.get(_ns(m.header.stamp)) == m.tick
+                    and math.isfinite(m.x_m) and math.isfinite(m.velocity_mps)):
+                tick = int(m.tick)
+        elif leaf in ("features", "control"):
+            kind = "features" if leaf == "features" else "control"
+            ok = (m.vehicle_id == k and m.episode == episode and not auth.check(kind, m)
+                  and stamp_tick.get(_ns(m.header.stamp)) == m.tick)
+            if leaf == "features":
+                ok = ok and m.checkpoint_id == checkpoint_id and len(m.features) == 64 and all(
+                    math.isfinite(v) for v in m.features)
+            else:
+                ok = ok and math.isfinite(m.steer) and math.isfinite(m.throttle)
+            tick = int(m.tick) if ok else None
+        if tick is not None:
+            seen.setdefault((k, leaf), set()).add(tick)
+    missing = []
+    for j, k in enumerate(IDS):
+        every = {int(m.tick) for m in infos}
+        # a control the sim gave up waiting for (flagged in the next tick's step info) may
+        # never have been sent: the agent drops a tick the sim has moved past; the test
+        # compares the agent's own count of controls sent with the bag for those
+        waited = {int(m.tick) - 1 for m in infos if m.control_timed_out[j]}
+        live = {int(m.tick) for m in infos if not m.done[j]} - waited
+        for leaf, want in (("camera/image_raw", every), ("camera/image_attacked", every),
+                           ("state", every), ("features", every), ("control", live)):
+            lost = sorted(want - seen.get((k, leaf), set()))
+            if lost:
+                missing.append((k, leaf, lost))
+        controls[k] = len(seen.get((k, "control"), ()))
+    return missing, controls
+
+
 def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path):
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
     from rccmarl_msgs.msg import StepInfo
@@ -172,7 +243,7 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     # too) and 4K frames stall the writer for a moment: a keep-last queue of the default 100
     # overflows and drops the oldest samples, genuine ones among them (docs/security.md).
     rec = ros_system.start("trainer", "record", name="record",
-                           params={"output": str(bag), "qos_depth": 3000})
+                           params={"output": str(bag), "qos_depth": 0})
     rec.wait_for_log("recording into", timeout_s=60)
     attacker = ros_system.start("attacker_node", "attacker", params={
         "targets": list(IDS), "eps": 0.05, "iterations": 2, "late_policy": "delay"})
@@ -194,10 +265,12 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     for node in (rec, attacker, *agents):
         assert node.is_running(), f"{node.name} died under the flood:\n{node.log()[-3000:]}"
     assert sum(fuzzer.sent.values()) > 1000, fuzzer.sent
+    # the attacker first: on its way out it passes on every frame still pending (a backlog of
+    # done vehicles' frames at the end of the episode), and the recorder must see them
+    for node in (attacker, *agents):
+        assert ros_system.stop(node) == 0, node.log()[-3000:]
     time.sleep(1.0)
     ros_system.stop(rec)
-    for node in (attacker, *agents):
-        assert ros_system.stop(node) == 0
 
     # every vehicle has an outcome; the sim counted rejected controls for every vehicle
     steps = [m for m in infos.snapshot() if m.episode == infos.snapshot()[0].episode]
@@ -211,9 +284,9 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     assert _rejected(attacker.log(), r"(\d+) bad states") > 0
     assert "WARNING" not in rec.log().split("recorded ")[-1], rec.log()[-3000:]
 
-    # Not asserted (open, issue 13): that the bag holds one genuine message per tick on every
-    # per-vehicle topic. Under this flood on 2 cores some genuine frames on the attacker's
-    # image_attacked writer and some features are lost to every reader (DDS delivery, seen
-    # with and without the 4K frames), and agents time out on those ticks; a check of the
-    # bag's completeness here failed in every run on the loaded machine.
+    missing, controls = _missing_genuine(bag, ros_system.auth(), fuzzer.checkpoint_id)
+    assert not missing, f"the bag lacks genuine messages (vehicle, topic, ticks): {missing}"
+    for k, agent in zip(IDS, agents, strict=True):
+        sent = int(re.search(r"acted on (\d+) ticks", agent.log()).group(1))
+        assert controls[k] == sent, (k, controls[k], sent, "controls in the bag / sent")
     assert time.monotonic() - started < 150

@@ -224,7 +224,7 @@ def test_sigkilled_recorder_bag_is_recovered(probe: Probe, tmp_path: Path) -> No
     ({}, "output is required"),
     ({"output": "exists"}, "exists already"),
     ({"output": "new", "topics": ["/vehicle_1/state", "vehicle 2!"]}, "not a valid filter"),
-    ({"output": "new", "qos_depth": 0}, "qos_depth=0"),
+    ({"output": "new", "qos_depth": -1}, "qos_depth=-1"),
 ])
 def test_bad_parameters_stop_at_start(tmp_path: Path, params: dict[str, Any],
                                       expect: str) -> None:

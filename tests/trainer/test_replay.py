@@ -6,6 +6,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 
 from trainer import bagio
@@ -29,7 +30,7 @@ def make_state_bag(path: Path, count: int, period_ns: int, with_clock: bool = Tr
                 throttle=0.5, velocity_mps=1.0, steer=0.0, center_offset_m=0.0,
                 heading_error_rad=0.0, x_m=float(i), y_m=0.0, yaw_rad=0.0, length_m=4.0,
                 width_m=2.0, goal_x_m=0.0, goal_y_m=0.0, distance_to_goal_m=0.0,
-                route_progress=0.0, status=0, done=False)
+                route_progress=0.0, status=0, done=False, auth_tag=np.zeros(0, np.uint8))
             bag.write("/vehicle_1/state", state, stamp)
 
 

@@ -134,3 +134,33 @@ def test_a_writer_announced_before_its_name_is_judged_once_named_or_after_a_grac
     assert watch.update("/vehicle_3/control", 3, [bare], now_s=21.9) == []
     assert watch.update("/vehicle_3/control", 3, [bare], now_s=22.0) == [bare]
     assert watch.update("/vehicle_3/control", 3, [bare], now_s=23.0) == []
+
+
+@pytest.mark.parametrize("kind, msg_name", [
+    ("control", "VehicleControl"), ("features", "EncodedFeatures"), ("state", "VehicleState")])
+def test_a_tag_covers_every_field_of_its_message(kind, msg_name):
+    """Each signed message's tag packs every field of its .msg but the tag itself, so a field
+    added later cannot travel unsigned (a forged state once steered agents: issue 13)."""
+    from pathlib import Path
+
+    from rccmarl_ros import auth
+
+    root = Path(__file__).resolve().parents[2]
+    lines = (root / "rccmarl_msgs" / "msg" / f"{msg_name}.msg").read_text().splitlines()
+    fields = {ln.split()[1] for ln in lines
+              if ln.strip() and not ln.startswith("#") and "=" not in ln.split("#")[0]}
+    packed = {name.split(".")[0] for name, _code in auth._SPECS[kind]}
+    assert packed == fields - {"auth_tag"}
+
+
+def test_a_state_tag_changes_with_any_value():
+    from rccmarl_msgs.msg import VehicleState
+
+    signer = Authenticator(os.urandom(32))
+    msg = VehicleState(vehicle_id=2, episode=1, tick=4, velocity_mps=3.5, x_m=1.0)
+    msg.header.stamp.sec = 3
+    assert "no auth tag" in signer.check("state", msg)
+    signer.sign("state", msg)
+    assert signer.check("state", msg) == ""
+    msg.x_m = 1.5  # moved by a stranger
+    assert "auth tag is wrong" in signer.check("state", msg)

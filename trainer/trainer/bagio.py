@@ -165,6 +165,7 @@ V2_FIELDS = {
                  "rejected_controls"),
     "VehicleControl": ("auth_tag",),
     "EncodedFeatures": ("auth_tag",),
+    "VehicleState": ("auth_tag",),  # v3 (signed states); read the same way
 }
 
 
@@ -528,7 +529,7 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
                     yaw_rad=float(yaw[tick, j]), length_m=0.0, width_m=0.0,
                     goal_x_m=0.0, goal_y_m=0.0, distance_to_goal_m=0.0, route_progress=0.0,
                     status=int(ep.status[tick - 1, j]) if tick else int(wire.Status.ACTIVE),
-                    done=bool(done_at[tick, j]))
+                    done=bool(done_at[tick, j]), auth_tag=np.zeros(0, dtype=np.uint8))
                 bag.write(vehicle_topic(vid, LEAF_STATE), state, stamp)
             if traffic is not None:
                 bag.write(TOPIC_TRAFFIC, make_traffic(store, stamp, int(ep.episode), tick,

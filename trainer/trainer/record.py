@@ -59,7 +59,7 @@ class RecorderConfig:
     duration_s: float = 0.0  # stop after this wall time; 0 = until SIGINT/SIGTERM
     stop_when_idle_s: float = 0.0  # stop when nothing arrived for this long (after the first)
     discovery_period_s: float = 0.5  # graph polling period for new topics
-    qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of every subscription
+    qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of every subscription; 0 = keep all
     flush_period_s: float = 0.25  # close and flush the open chunk this often
     chunk_size_bytes: int = 512 * 1024  # close a chunk once it is this big
     fsync: bool = False  # fsync every flushed chunk (survives power loss, costs I/O)
@@ -89,8 +89,8 @@ class RecorderConfig:
         for name in ("discovery_period_s", "flush_period_s"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name}={getattr(self, name)} must be > 0")
-        if not 1 <= self.qos_depth <= 10000:
-            raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
+        if not 0 <= self.qos_depth <= 10000:
+            raise ConfigError(f"qos_depth={self.qos_depth} must be in [0, 10000] (0: keep all)")
         if any(v < 1 for v in self.expect_vehicles):
             raise ConfigError(f"expect_vehicles={list(self.expect_vehicles)} must be ids >= 1")
         if self.chunk_size_bytes < 1024:
@@ -217,7 +217,8 @@ class Recorder:
 
         best_effort = any(i.qos_profile.reliability == ReliabilityPolicy.BEST_EFFORT
                           for i in infos)
-        qos = wire.rclpy_qos(depth=self.cfg.qos_depth, best_effort=best_effort)
+        qos = wire.rclpy_qos(depth=self.cfg.qos_depth or wire.QOS.depth,
+                             keep_all=self.cfg.qos_depth == 0, best_effort=best_effort)
         self.writer.add_topic(topic, type_name)
         self._subs[topic] = self.node.create_subscription(
             msg_cls, topic, lambda data, info, t=topic: self._on_message(t, data, info), qos,
