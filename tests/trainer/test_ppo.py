@@ -130,6 +130,26 @@ def test_every_method_updates_with_finite_terms(method: str) -> None:
     assert changed
 
 
+def test_the_attack_budget_ramp_sets_the_training_attacks_eps() -> None:
+    from trainer.config import TrainConfig
+
+    cfg = TrainConfig(method="rccmarl", attack_eps=0.1, attack_eps_ramp_iters=4,
+                      critic_warmup_iters=2)
+    # iterations 0-1 fit the critic; the k-th actor iteration (2, 3, ...) attacks with k/4 eps
+    got = [round(cfg.train_attack_eps(i), 6) for i in range(8)]
+    assert got == [0.025, 0.025, 0.025, 0.05, 0.075, 0.1, 0.1, 0.1]
+    assert TrainConfig(method="rccmarl").train_attack_eps(0) == 0.1, "no ramp by default"
+    # the update attacks within the iteration's budget, not the final one
+    tiny = tiny_config("rccmarl")
+    model = UniversalPolicy(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], tiny)
+    stats = ppo.ppo_update(model, opt, batch, tiny, ppo.Multipliers(0.01, 0.01),
+                           torch.Generator().manual_seed(0), attack_eps=0.02)
+    assert stats["train_eps"] == 0.02
+    assert 0.01 < stats["attack_linf"] <= 0.02 + 1e-6
+
+
 def test_multipliers_stay_in_their_box() -> None:
     cfg = tiny_config("rccmarl", lagrange_lr=1e3, mu_pi=0.0, multiplier_max=2.0)
     model = UniversalPolicy(TINY_MODEL)

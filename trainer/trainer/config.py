@@ -96,6 +96,10 @@ class TrainConfig:
     multiplier_max: float = 10.0  # alpha, beta are projected onto [0, this]
     # -- attack budget: the evaluation's BIM (attacker_node.bim) and the training attacks -----
     attack_eps: float = 0.1  # L-inf budget (paper: eps 0.1); R-CCMARL and ERNIE train to it
+    # R-CCMARL and ERNIE: the training attacks' budget grows linearly from attack_eps / N to
+    # attack_eps over the first N actor iterations (after the critic warm-up); 0 = the full
+    # budget from the first actor step. As SA-PPO schedules its eps (docs/training.md).
+    attack_eps_ramp_iters: int = 0
     attack_iterations: int = 20  # BIM iterations of stored adversarial frames (collector)
     attack_variant: str = DEFAULT_VARIANT
     adv_every_k_ticks: int = 1  # stored adversarial frames every k ticks (collector --adversarial)
@@ -133,7 +137,7 @@ class TrainConfig:
         ):
             _positive_int(name, getattr(self, name))
         for name in ("attack_iterations", "ernie_steps", "train_attack_steps",
-                     "critic_warmup_iters", "critic_warmup_epochs"):
+                     "critic_warmup_iters", "critic_warmup_epochs", "attack_eps_ramp_iters"):
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < 0:
                 raise ConfigError(f"TrainConfig.{name} must be an int >= 0, got {value!r}")
@@ -182,6 +186,16 @@ class TrainConfig:
     def credit_sign_value(self) -> float:
         """-1 to penalise the agent's risk contribution (default), +1 for eq. 14 as printed."""
         return 1.0 if self.credit_sign == "as_printed" else -1.0
+
+    def train_attack_eps(self, iteration: int) -> float:
+        """Budget of the training attacks in (0-based) ``iteration``: ``attack_eps``, or with
+        ``attack_eps_ramp_iters`` = N, ``attack_eps * k / N`` in the k-th actor iteration
+        (k = 1 right after the critic warm-up) up to ``attack_eps``."""
+        if self.attack_eps_ramp_iters == 0:
+            return self.attack_eps
+        k = iteration - self.critic_warmup_iters + 1
+        return self.attack_eps * min(max(k, 1), self.attack_eps_ramp_iters) / (
+            self.attack_eps_ramp_iters)
 
     def learning_rate(self, iteration: int) -> float:
         """Learning rate of (0-based) ``iteration``: linear from lr_start to lr_end."""

@@ -285,8 +285,12 @@ def ppo_update(
     multipliers: Multipliers,
     generator: torch.Generator,
     world: Dist = SINGLE,
+    attack_eps: float | None = None,
 ) -> dict[str, float]:
     """Run ``update_epochs`` of minibatch PPO on ``batch``; return the iteration's statistics.
+
+    ``attack_eps`` is the budget of the training attacks (R-CCMARL's fresh s_A, ERNIE's
+    perturbation) this iteration; None = ``cfg.attack_eps`` (see ``cfg.train_attack_eps``).
 
     The loss terms follow ``cfg.method`` (see :mod:`trainer.methods`); ``multipliers`` are
     updated in place by dual ascent for R-CCMARL after every minibatch step (eq. 34, then 35).
@@ -302,6 +306,7 @@ def ppo_update(
     ascent are reduced the same way, so every rank takes the same steps and multipliers.
     """
     spec = get_method(cfg.method)
+    eps = cfg.attack_eps if attack_eps is None else float(attack_eps)
     model.train()
     start_time = time.perf_counter()
     num_frames = batch.num_frames
@@ -421,7 +426,7 @@ def ppo_update(
                     sub_policy, sub_images,
                     PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
                                  safety=out.safety[rows]),
-                    ATTACK_LOSSES[cfg.train_attack_loss], cfg.attack_eps,
+                    ATTACK_LOSSES[cfg.train_attack_loss], eps,
                     cfg.train_attack_steps, None, generator,
                 )
                 out_adv = sub_policy(adv_x)
@@ -439,11 +444,11 @@ def ppo_update(
                 log("reg", divergence)
                 log("c_pi", c_pi_value)
                 log("attack_linf", linf)
-                log("c1", cfg.attack_eps - linf)
+                log("c1", eps - linf)
             if spec.ernie:
                 ernie_reg = losses.masked_mean(
                     ernie_regulariser(
-                        policy_fn, mb_images, out, cfg.attack_eps, cfg.ernie_steps,
+                        policy_fn, mb_images, out, eps, cfg.ernie_steps,
                         cfg.ernie_step_size, generator,
                     ),
                     mb_valid,
@@ -492,6 +497,8 @@ def ppo_update(
     stats["kl_stop"] = stopped_early
     stats["samples"] = float(batch.num_samples)
     stats["minibatch_steps"] = float(steps)
+    if spec.constraints or spec.ernie:
+        stats["train_eps"] = eps
     elapsed = time.perf_counter() - start_time
     stats["update_time_s"] = elapsed
     # Samples pushed through the network (one optimiser step each) per second.

@@ -307,7 +307,7 @@ class Trainer:
         else:
             stats = ppo_update(
                 self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator,
-                self.world,
+                self.world, attack_eps=cfg.train_attack_eps(self.iteration),
             )
         stats.update(extra_stats)
         stats["learning_rate"] = lr
@@ -335,7 +335,7 @@ class Trainer:
         "value_loss", "safety_loss", "entropy", "approx_kl", "clip_fraction", "kl_stop",
         "explained_variance", "warmup_explained_variance", "reg", "c1", "c_pi", "c2",
         "alpha", "beta", "attack_linf", "ernie_reg", "critic_only", "learning_rate",
-        "collect_time_s", "update_time_s", "iteration_time_s",
+        "collect_time_s", "update_time_s", "iteration_time_s", "train_eps",
     )
 
     def _write_curve(self, stats: dict[str, float]) -> None:
@@ -357,7 +357,7 @@ class Trainer:
             ("value_loss", "v"), ("safety_loss", "s"), ("entropy", "ent"), ("approx_kl", "kl"),
             ("clip_fraction", "clip"), ("explained_variance", "ev"), ("mean_risk", "risk"),
             ("reg", "D"), ("c_pi", "Cpi"), ("c1", "C1"), ("c2", "C2"), ("alpha", "alpha"),
-            ("beta", "beta"), ("ernie_reg", "ernie"),
+            ("beta", "beta"), ("ernie_reg", "ernie"), ("train_eps", "eps"),
         ]
         parts = [f"{short} {stats[key]:.4g}" for key, short in names if key in stats]
         _LOG.info("iter %d/%d | %s", self.iteration, self.cfg.iterations, " | ".join(parts))
@@ -627,6 +627,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "only their mean actions (mean)")
     p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
                    help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
+    p.add_argument("--attack-eps-ramp", type=int, default=TrainConfig.attack_eps_ramp_iters,
+                   help="rccmarl, ernie: grow the training attacks' eps linearly to "
+                        "attack_eps over this many actor iterations (0 = full from the start)")
     p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
                    help="rccmarl: cap of the Lagrange multipliers alpha and beta")
     p.add_argument("--threads", type=int, default=2)
@@ -680,7 +683,7 @@ def main(argv: list[str] | None = None) -> int:
             adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
             reg_coef=args.reg_coef, reg_form=args.reg_form,
             train_attack_loss=args.train_attack_loss,
-            multiplier_max=args.multiplier_max,
+            multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
             num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
