@@ -38,6 +38,7 @@ from rccmarl_msgs.srv import ReloadCheckpoint
 from rccmarl_ros import contract as wire
 from rccmarl_ros.auth import AuthError, Authenticator
 from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_ros.throttle import KindThrottle
 from rccmarl_ros.writers import WriterWatch, new_strangers
 
 QOS = wire.rclpy_qos()
@@ -69,7 +70,7 @@ class AgentNode(Node):
         self.log_throttle = Throttle(1.0)
         self.ticks_acted = 0
         self.ticks_timed_out = 0
-        self._last_missing: list[int] = []  # who was absent the last time one was
+        self.missing_throttle = KindThrottle(2.0)  # "acted without vehicle(s) [...]" lines
 
         self.features_pub = self.create_publisher(EncodedFeatures, wire.LEAF_FEATURES, QOS)
         self.control_pub = self.create_publisher(VehicleControl, wire.LEAF_CONTROL, QOS)
@@ -251,12 +252,9 @@ class AgentNode(Node):
             missing = sorted(self.exchange.absent)
             text = (f"tick {state.tick}: acted without features of vehicle(s) {missing} "
                     f"(no message within {self.config.neighbour_timeout_s:.2f} s)")
-            if missing != self._last_missing:
-                # A new set of absent neighbours is always told; repeats at most every 2 s.
-                self._last_missing = missing
+            # a new set of absent neighbours is a new kind, always told; repeats every 2 s
+            if self.missing_throttle.allow(text, time.monotonic()):
                 self.get_logger().warning(text)
-            else:
-                self.get_logger().warning(text, throttle_duration_sec=2.0)
 
     def publishers_matched(self) -> None:
         """Timer until ready: subscribe to the state once ``features`` and ``control`` have

@@ -11,12 +11,19 @@ from __future__ import annotations
 
 import re
 
-_NUMBER = re.compile(r"(?<!vehicle )(?<!vehicle\(s\) \[)\b\d+(?:\.\d+)?\b")
+_NUMBER = re.compile(r"(?<!vehicle )\b\d+(?:\.\d+)?\b")
+_VEHICLE_LIST = re.compile(r"vehicle\(s\) \[[\d, ]*\]")
 
 
 def warning_kind(text: str) -> str:
-    """``text`` with every number blanked except a vehicle id after "vehicle "."""
-    return _NUMBER.sub("#", text)
+    """``text`` with every number blanked except vehicle ids: one after "vehicle " or every
+    one of a list "vehicle(s) [2, 3]" (another set of vehicles is another kind)."""
+    parts, pos = [], 0
+    for match in _VEHICLE_LIST.finditer(text):
+        parts += [_NUMBER.sub("#", text[pos:match.start()]), match.group(0)]
+        pos = match.end()
+    parts.append(_NUMBER.sub("#", text[pos:]))
+    return "".join(parts)
 
 
 class KindThrottle:

@@ -13,6 +13,10 @@ def test_kind_blanks_ticks_and_values_but_keeps_vehicle_ids():
     assert warning_kind(a) == warning_kind(b) != warning_kind(c)
     assert warning_kind("acted without features of vehicle(s) [3] (no message within 0.10 s)") \
         == "acted without features of vehicle(s) [3] (no message within # s)"
+    two = "tick 40: acted without features of vehicle(s) [2, 3] (no message within 0.10 s)"
+    assert warning_kind(two) == (
+        "tick #: acted without features of vehicle(s) [2, 3] (no message within # s)")
+    assert warning_kind(two) != warning_kind(two.replace("[2, 3]", "[2]"))
 
 
 def test_a_different_kind_within_the_period_is_let_through():
