@@ -275,3 +275,21 @@ def test_mean_regulariser_ignores_width_and_sees_the_mean() -> None:
     k = a + b
     m = (a * 1.2) / (a * 1.2 + b)
     assert float(moved) == pytest.approx(float(losses.kl_regulariser(a, b, m * k, (1 - m) * k)))
+
+
+def test_mean_action_distance_is_the_distance_of_the_mean_actions():
+    # clean means (0.5, 0.8): Beta(5, 5), Beta(8, 2); attacked means (0.5, 0.5) -> distance 0.3,
+    # whatever the concentrations (Beta(50, 50) is as far as Beta(1, 1))
+    a_c, b_c = torch.tensor([[5.0, 8.0]]), torch.tensor([[5.0, 2.0]])
+    for k in (1.0, 50.0):
+        a_q, b_q = torch.tensor([[k, k]]), torch.tensor([[k, k]])
+        d = losses.mean_action_distance(a_c, b_c, a_q, b_q, eps=0.0)
+        assert float(d) == pytest.approx(0.3, abs=1e-6)
+    same = losses.mean_action_distance(a_c, b_c, a_c * 3.0, b_c * 3.0)
+    assert float(same) == pytest.approx(0.0, abs=1e-9), "same means: 0, widening changes nothing"
+    # unlike the KL of eq. 21, a tiny shift of a concentrated policy stays tiny
+    a_t, b_t = torch.tensor([[500.0, 500.0]]), torch.tensor([[500.0, 500.0]])
+    shifted_a = torch.tensor([[510.0, 500.0]])
+    d_act = float(losses.mean_action_distance(a_t, b_t, shifted_a, b_t, eps=0.0))
+    d_kl = float(losses.kl_regulariser(a_t, b_t, shifted_a, b_t, eps=0.0))
+    assert d_act == pytest.approx(510 / 1010 - 0.5, rel=1e-3) and d_kl > 20 * d_act

@@ -248,3 +248,14 @@ def test_kl_training_attack_finds_worse_states_than_its_random_start() -> None:
         return float(losses.beta_kl(clean.alpha, clean.beta, out.alpha, out.beta).mean())
 
     assert kl_at(2) > kl_at(0) > 0.0
+
+
+def test_the_action_form_constrains_the_mean_action_distance() -> None:
+    cfg = tiny_config("rccmarl", reg_form="action", mu_pi=0.05)
+    model = UniversalPolicy(TINY_MODEL)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    batch = ppo.build_batch([fake_episode(0), fake_episode(1)], cfg)
+    stats = ppo.ppo_update(model, opt, batch, cfg, ppo.Multipliers(0.01, 0.01),
+                           torch.Generator().manual_seed(0))
+    assert 0.0 < stats["reg"] <= 2 ** 0.5
+    assert stats["c_pi"] == pytest.approx(cfg.mu_pi - stats["reg"], abs=1e-3)

@@ -23,6 +23,7 @@ run continues the same sequence.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import os
 import time
@@ -33,11 +34,11 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from agent_node.model import UniversalPolicy, images_to_tensor, raw_to_command
+from agent_node.model import UniversalPolicy, raw_to_command
 from rccmarl_ros.contract import Status
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.config import TrainConfig
-from trainer.ppo import neighbour_slots
+from trainer.rollout import commands, in_vehicle_order, observe, policy_step
 from trainer.schema import EpisodeData, initial_risk_extra
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
@@ -166,23 +167,7 @@ class Collector:
         )
 
     @torch.no_grad()
-    def _policy(
-        self, images: npt.NDArray[np.uint8], numeric: npt.NDArray[np.float32],
-        positions: npt.NDArray[np.float32], alive: npt.NDArray[np.bool_],
-    ) -> tuple[Any, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Encode all agents, build neighbour slots (clean features), run the heads."""
-        x = images_to_tensor(images)
-        num = torch.from_numpy(numeric)
-        feats = self.model.encode(x, num)
-        idx, mask = neighbour_slots(positions[None], alive[None], self.model.config.max_neighbours)
-        idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
-        neigh = feats[idx_t]  # (N, K, F)
-        out = self.model.heads(feats, neigh, mask_t)
-        return out, x, num, neigh, mask_t
-
     def _run_episode(self, budget: int | None, stats: CollectStats) -> EpisodeData:
-        from sim_node.core.env import VehicleCommand
-
         cfg = self.cfg
         seed = int(self.seed_rng.integers(0, 2**31 - 1))
         obs = self.env.reset(seed=seed)
@@ -202,11 +187,11 @@ class Collector:
         samples = 0
         final_obs = obs
         while True:
-            images = np.stack([obs[v].image for v in vids])
-            numeric = np.stack([obs[v].features for v in vids]).astype(np.float32)
-            positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], dtype=np.float32)
-            alive = np.array([not obs[v].done for v in vids], dtype=bool)
-            out, x, num, neigh, mask = self._policy(images, numeric, positions, alive)
+            view_now = observe(obs, vids)
+            images, numeric, positions = view_now.images, view_now.numeric, view_now.positions
+            alive = view_now.alive
+            step = policy_step(self.model, view_now)
+            out, x, num, neigh, mask = step.out, step.x, step.numeric, step.neighbours, step.mask
             alpha, beta = out.alpha.double().numpy(), out.beta.double().numpy()
             if cfg.deterministic_actions:
                 raw = alpha / (alpha + beta)
@@ -224,17 +209,12 @@ class Collector:
                 adv_mask.append(adv_now)
 
             steer, throttle = raw_to_command(raw_t)
-            commands = {
-                v: VehicleCommand(steer=float(steer[i]), throttle=float(throttle[i]))
-                for i, v in enumerate(vids)
-                if alive[i]
-            }
-            view["yaw_rad"].append(np.array([obs[v].yaw_rad for v in vids], np.float64))
+            view["yaw_rad"].append(view_now.yaw_rad)
             view["pairwise_risk"].append(_pairwise_of(info, vids))  # of s_t, as the sim's
             ids, pose = _traffic_of(traffic_fn)
             view["traffic_ids"].append(ids)
             view["traffic_pose"].append(pose)
-            res = self.env.step(commands)
+            res = self.env.step(commands(view_now, steer, throttle))
             next_obs = res.observations
             p_tot, credit, p_sys = _risk_of(res.info, vids)  # of s_{t+1}: depends on a_t
             rows.setdefault("images", []).append(images)
@@ -282,12 +262,11 @@ class Collector:
         stats.samples += samples
         arrays = {k: np.stack(v) for k, v in rows.items()}
         # Value and safety of the state after the last row: bootstrap of a truncated end.
-        f_images = np.stack([final_obs[v].image for v in vids])
-        f_numeric = np.stack([final_obs[v].features for v in vids]).astype(np.float32)
-        f_pos = np.array([[final_obs[v].x_m, final_obs[v].y_m] for v in vids], np.float32)
-        f_alive = np.array([not final_obs[v].done
-                            or int(final_obs[v].status) == Status.TIME_LIMIT for v in vids], bool)
-        f_out = self._policy(f_images, f_numeric, f_pos, f_alive)[0]
+        # (a vehicle at its time limit is bootstrapped as alive)
+        f_view = observe(final_obs, vids)
+        f_alive = f_view.alive | np.array(
+            [int(final_obs[v].status) == Status.TIME_LIMIT for v in vids], bool)
+        f_out = policy_step(self.model, dataclasses.replace(f_view, alive=f_alive)).out
         extra: dict[str, npt.NDArray[Any]] = {
             "bootstrap_values": f_out.value.numpy().astype(np.float32),
             "bootstrap_safety": f_out.safety.numpy().astype(np.float32),
@@ -344,10 +323,8 @@ def _risk_of(
     info: Any, vids: list[int]
 ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32], float]:
     """P_tot, credit (N,) and system P_tot of the state a StepInfoData describes."""
-    order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
-    p_tot = np.asarray(info.p_tot, dtype=np.float32)[order]
-    credit = np.asarray(info.credit, dtype=np.float32)[order]
-    return p_tot, credit, float(info.p_tot_system)
+    return (in_vehicle_order(info, "p_tot", vids, np.float32),
+            in_vehicle_order(info, "credit", vids, np.float32), float(info.p_tot_system))
 
 
 def _pairwise_of(info: Any, vids: list[int]) -> npt.NDArray[np.float32]:

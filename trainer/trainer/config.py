@@ -25,7 +25,7 @@ CREDIT_SIGNS: tuple[str, ...] = ("penalise", "as_printed")
 #: How eq. 21 compares pi(s) and pi(s_A): "paper" the full KL of the two Betas, "mean" the KL
 #: with the attacked Beta given the clean one's concentration (only the mean action may move;
 #: docs/training.md says why).
-REG_FORMS: tuple[str, ...] = ("paper", "mean")
+REG_FORMS: tuple[str, ...] = ("paper", "mean", "action")
 #: What R-CCMARL's training attack maximises (attacker_node.bim.LOSSES names).
 TRAIN_ATTACK_LOSSES: tuple[str, ...] = ("kl", "intent")
 
@@ -84,7 +84,9 @@ class TrainConfig:
     risk_coef: float = 1.0  # weight of S_t - S_theta in eq. 14's raw sum (1 = as printed)
     # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
     reg_coef: float = 1.0  # fixed weight of L_reg (eq. 21); alpha adds to it
-    reg_form: str = "paper"  # REG_FORMS: what D compares (full KL, or the mean action only)
+    # REG_FORMS: what D compares: "paper" the full KL (eq. 21), "mean" the KL at the clean
+    # concentration, "action" the distance of the mean actions (losses.mean_action_distance)
+    reg_form: str = "paper"
     reg_eps: float = 1e-6  # inside the sqrt of eq. 21, for a finite gradient at KL = 0
     mu_pi: float = 0.5  # bound on D = sqrt(0.5 KL(pi(s) || pi(s_A))): C_pi = mu_pi - D >= 0
     eps_safe: float = 0.1  # Table 1: safe-set threshold of C2 (S in [0, 1])

@@ -51,7 +51,7 @@ from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, 
                          unique_labels)
 from trainer.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import TrainerError
-from trainer.ppo import neighbour_slots
+from trainer.rollout import commands, in_vehicle_order, observe, policy_step
 from trainer.schema import pre_action_risk
 
 __all__ = [
@@ -189,7 +189,6 @@ class _Runner:
         also write its video there (trainer.video)."""
         from agent_node.model import images_to_tensor, raw_to_command
         from attacker_node.bim import bim_attack, quantize_to_uint8
-        from sim_node.core.env import VehicleCommand
 
         model = self.model
         obs = self.env.reset(seed=seed)
@@ -205,55 +204,48 @@ class _Runner:
         team_risk = 0.0
         devs: list[npt.NDArray[np.float64]] = []
         info = self.env.last_info
-        k = model.config.max_neighbours
         eps_q = self.attack.eps if self.attack.variant == "projected" else None
         ticks = 0
         while True:
-            images = np.stack([obs[v].image for v in vids])
-            numeric = torch.from_numpy(
-                np.stack([obs[v].features for v in vids]).astype(np.float32))
-            positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32)
-            alive = np.array([not obs[v].done for v in vids], bool)
-            idx, mask = neighbour_slots(positions[None], alive[None], k)
-            idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
-            x = images_to_tensor(images)
-            feats_clean = model.encode(x, numeric)
-            feats = feats_clean
+            tick = observe(obs, vids)
+            alive = tick.alive
             sel = [i for i in targets if i < n and alive[i]]
             attacked = None
-            if sel and self.attack.iterations > 0 and self.attack.eps > 0:
+
+            def attack(x: Any, num: Any, clean: Any, idx: Any, mask: Any) -> Any:
+                """BIM on the targets' images; they act on and share the attacked features."""
+                nonlocal attacked
                 start = time.perf_counter()
                 s = torch.tensor(sel, dtype=torch.long)
-                res = bim_attack(model, x[s], numeric[s], feats_clean[idx_t[s]], mask_t[s],
-                                 self.attack)
+                res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], self.attack)
                 adv_u8 = quantize_to_uint8(res.adv_images, x[s], eps_q)
-                x_adv = images_to_tensor(adv_u8.numpy())
-                feats = feats_clean.clone()
-                feats[s] = model.encode(x_adv, numeric[s])
+                feats = clean.clone()
+                with torch.no_grad():
+                    feats[s] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])
                 self.attack_s += time.perf_counter() - start
-                attacked = images.copy()
+                attacked = tick.images.copy()
                 attacked[sel] = adv_u8.numpy()
-            out = model.heads(feats, feats[idx_t], mask_t)
+                return feats
+
+            on = bool(sel) and self.attack.iterations > 0 and self.attack.eps > 0
+            step = policy_step(model, tick, attack if on else None)
+            out = step.out
             steer, throttle = raw_to_command(out.mean())
             if deviation:
-                clean = model.heads(feats_clean, feats_clean[idx_t], mask_t)
+                with torch.no_grad():
+                    clean = model.heads(step.clean_features, step.clean_features[step.idx],
+                                        step.mask)
                 c_steer, c_throttle = raw_to_command(clean.mean())
                 d = torch.stack(((steer - c_steer).abs(), (throttle - c_throttle).abs()), 1)
                 d_np = d.double().numpy()
                 d_np[~alive] = np.nan
                 devs.append(d_np)
             if info is not None:
-                order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
-                p_tot = np.asarray(info.p_tot, np.float64)[order]
-                risks -= np.where(alive, p_tot, 0.0)
+                risks -= np.where(alive, in_vehicle_order(info, "p_tot", vids), 0.0)
                 team_risk -= float(info.p_tot_system)
-            commands = {
-                v: VehicleCommand(steer=float(steer[i]), throttle=float(throttle[i]))
-                for i, v in enumerate(vids) if alive[i]
-            }
             if rec is not None:
                 rec.before_step(obs, out.mean().double().numpy(), attacked)
-            res_step = self.env.step(commands)
+            res_step = self.env.step(commands(tick, steer, throttle))
             if rec is not None:
                 rec.after_step(res_step)
             returns += np.array([res_step.rewards.get(v, 0.0) if alive[i] else 0.0

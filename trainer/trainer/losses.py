@@ -361,6 +361,28 @@ def kl_regulariser(
     return torch.sqrt(0.5 * kl + eps) - math.sqrt(eps)
 
 
+def mean_action_distance(
+    alpha_clean: torch.Tensor,
+    beta_clean: torch.Tensor,
+    alpha_adv: torch.Tensor,
+    beta_adv: torch.Tensor,
+    eps: float = 1e-6,
+) -> torch.Tensor:
+    """``--reg-form action`` per sample: ``sqrt(|m_clean - m_adv|^2 + eps) - sqrt(eps)``, the
+    Euclidean distance of the two Betas' mean raw actions ``m = a / (a + b)`` (in [0, 1]^2, so
+    D is at most sqrt(2)); ``eps`` as in :func:`kl_regulariser`.
+
+    Why (docs/training.md): the clone's Betas are so concentrated that the KL of eq. 21 is
+    large for a tiny shift of the mean (D = 1.3 at eps 0.005), so C_pi = mu_pi - D with a KL
+    D measures the concentration more than the attack; this D is the action deviation the
+    evaluation reports (Fig. 8), on the scale of the command itself.
+    """
+    m_clean = alpha_clean / (alpha_clean + beta_clean)
+    m_adv = alpha_adv / (alpha_adv + beta_adv)
+    sq = (m_clean - m_adv).pow(2).sum(-1)
+    return torch.sqrt(sq + eps) - math.sqrt(eps)
+
+
 def dual_ascent(multiplier: float, constraint: float, lr: float, upper: float) -> float:
     """Eq. 35, one projected step: ``clip(m - lr * C, 0, upper)`` (the Lagrangian's slope is -C).
 

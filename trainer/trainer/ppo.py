@@ -432,11 +432,14 @@ def ppo_update(
                 out_adv = sub_policy(adv_x)
                 # The clean policy is the target (detached): the term pulls the attacked
                 # policy toward it, not the clean one toward the attacked (docs/training.md).
-                divergence = losses.masked_mean(
-                    losses.kl_regulariser(clean_alpha, clean_beta, out_adv.alpha, out_adv.beta,
-                                          cfg.reg_eps, mean_only=cfg.reg_form == "mean"),
-                    sub_valid,
-                )
+                if cfg.reg_form == "action":
+                    per_sample = losses.mean_action_distance(
+                        clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps)
+                else:
+                    per_sample = losses.kl_regulariser(
+                        clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps,
+                        mean_only=cfg.reg_form == "mean")
+                divergence = losses.masked_mean(per_sample, sub_valid)
                 loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
                 c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()),
                                                           float(sub_valid.sum()), world)

@@ -50,6 +50,7 @@ from trainer.ppo import (
     neighbour_slots,
     ppo_update,
 )
+from trainer.rollout import commands, observe, policy_step
 from trainer.schema import EpisodeData
 
 __all__ = ["Trainer", "behaviour_clone", "main"]
@@ -393,7 +394,6 @@ def _clone_rollouts(
     mean drives (DAgger: states the learner visits, labels from the expert).
     """
     from sim_node.core.autopilot import drive
-    from sim_node.core.env import VehicleCommand
 
     target = data.samples + samples
     episodes = goals = ended = 0
@@ -402,41 +402,27 @@ def _clone_rollouts(
         vids = sorted(obs)
         episodes += 1
         while True:
-            alive = np.array([not obs[v].done for v in vids])
+            tick = observe(obs, vids)
+            alive = tick.alive
             labels = drive(env, [v for v, a in zip(vids, alive) if a])
             raw = np.full((len(vids), 2), 0.5, np.float32)
             for i, v in enumerate(vids):
                 if alive[i]:
                     cmd = labels[v]
                     raw[i] = command_to_raw(cmd.steer, cmd.throttle)
-            images = np.stack([obs[v].image for v in vids])
-            numeric = np.stack([obs[v].features for v in vids]).astype(np.float32)
-            positions = np.array([[obs[v].x_m, obs[v].y_m] for v in vids], np.float32)
             if model is None:
                 act = raw.copy()
                 act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
             else:
-                idx, mask = neighbour_slots(positions[None], alive[None],
-                                            model.config.max_neighbours)
-                with torch.no_grad():
-                    out, _ = forward_frames(
-                        model, images_to_tensor(images), torch.from_numpy(numeric),
-                        torch.from_numpy(idx), torch.from_numpy(mask),
-                    )
-                act = out.mean().numpy()
+                act = policy_step(model, tick).out.mean().numpy()
             steer, throttle = raw_to_command(act[:, 0], act[:, 1])
-            commands = {
-                v: VehicleCommand(steer=float(np.clip(steer[i], -1.0, 1.0)),
-                                  throttle=float(np.clip(throttle[i], 0.0, 1.0)))
-                for i, v in enumerate(vids) if alive[i]
-            }
-            data.images.append(images)
-            data.numeric.append(numeric)
-            data.positions.append(positions)
+            data.images.append(tick.images)
+            data.numeric.append(tick.numeric)
+            data.positions.append(tick.positions)
             data.alive.append(alive)
             data.labels.append(raw)
             data.samples += int(alive.sum())
-            res = env.step(commands)
+            res = env.step(commands(tick, steer, throttle))
             obs = res.observations
             if res.info.episode_done or data.samples >= target:
                 # Count every agent that ended, also in an episode cut short by the sample
@@ -623,8 +609,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
                    help="rccmarl: fixed weight of the KL regulariser (alpha adds to it)")
     p.add_argument("--reg-form", default=TrainConfig.reg_form, choices=REG_FORMS,
-                   help="rccmarl: the regulariser compares the full policies (paper) or "
-                        "only their mean actions (mean)")
+                   help="rccmarl: D compares the full policies (paper: eq. 21's KL), their "
+                        "mean actions at the clean concentration (mean), or the distance of "
+                        "the mean actions (action)")
     p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
                    help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
     p.add_argument("--attack-eps-ramp", type=int, default=TrainConfig.attack_eps_ramp_iters,

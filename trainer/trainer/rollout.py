@@ -1,0 +1,117 @@
+"""One in-process multi-agent tick, shared by the collector, the evaluation and behaviour cloning.
+
+A tick of the in-process environment (``sim_node.core.env``) for the shared policy: the
+observations of every vehicle stacked in vehicle-id order (:func:`observe`), the policy's
+step on them (:func:`policy_step`: encode every agent, the nearest live neighbours' features,
+the heads), the live vehicles' commands (:func:`commands`) and a step-info field in the same
+vehicle order (:func:`in_vehicle_order`). Each caller keeps only its own part: the collector
+samples actions and stores rows, the evaluation attacks the encoded features through the
+``features`` hook of :func:`policy_step` and scores the episode, behaviour cloning labels the
+states with the autopilot.
+
+Pure (numpy, torch; no ROS).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
+from trainer.ppo import neighbour_slots
+
+__all__ = ["PolicyStep", "TickView", "commands", "in_vehicle_order", "observe", "policy_step"]
+
+
+@dataclass(frozen=True)
+class TickView:
+    """The observations of one tick, stacked in the order of ``vids``."""
+
+    vids: list[int]
+    images: npt.NDArray[np.uint8]  # (N, H, W, 3)
+    numeric: npt.NDArray[np.float32]  # (N, 5)
+    positions: npt.NDArray[np.float32]  # (N, 2)
+    yaw_rad: npt.NDArray[np.float64]  # (N,)
+    alive: npt.NDArray[np.bool_]  # (N,) not done
+
+
+def observe(obs: Mapping[int, Any], vids: Sequence[int] | None = None) -> TickView:
+    """Stack the env's per-vehicle observations (``vids`` default: the sorted ids)."""
+    order = sorted(obs) if vids is None else list(vids)
+    return TickView(
+        vids=order,
+        images=np.stack([obs[v].image for v in order]),
+        numeric=np.stack([obs[v].features for v in order]).astype(np.float32),
+        positions=np.array([[obs[v].x_m, obs[v].y_m] for v in order], np.float32),
+        yaw_rad=np.array([obs[v].yaw_rad for v in order], np.float64),
+        alive=np.array([not obs[v].done for v in order], bool),
+    )
+
+
+@dataclass
+class PolicyStep:
+    """What the shared policy computed for one tick (no gradients)."""
+
+    out: PolicyOutput  # the heads on ``features`` (the features actually shared)
+    x: torch.Tensor  # (N, 3, H, W) float images
+    numeric: torch.Tensor  # (N, 5)
+    clean_features: torch.Tensor  # (N, F) encoded from the observed images
+    features: torch.Tensor  # (N, F) as used: clean, or what the ``features`` hook made
+    idx: torch.Tensor  # (N, K) neighbour slots (nearest live first)
+    mask: torch.Tensor  # (N, K) True = a live neighbour in the slot
+
+    @property
+    def neighbours(self) -> torch.Tensor:
+        """(N, K, F) the neighbours' features each agent's heads saw."""
+        return self.features[self.idx]
+
+
+#: ``features(x, numeric, clean_features, idx, mask) -> features``: e.g. an attack that
+#: replaces some agents' features with those of their attacked images
+FeaturesHook = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+                        torch.Tensor]
+
+
+def policy_step(model: UniversalPolicy, tick: TickView,
+                features: FeaturesHook | None = None) -> PolicyStep:
+    """Encode every agent, give each its nearest live neighbours' features, run the heads.
+
+    ``features`` may change the encoded features before they are shared (an attack: the
+    attacked agent both acts on and broadcasts the features of its attacked image).
+    """
+    with torch.no_grad():
+        x = images_to_tensor(tick.images)
+        num = torch.from_numpy(tick.numeric)
+        clean = model.encode(x, num)
+        idx, mask = neighbour_slots(tick.positions[None], tick.alive[None],
+                                    model.config.max_neighbours)
+        idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
+    used = clean if features is None else features(x, num, clean, idx_t, mask_t)
+    with torch.no_grad():
+        out = model.heads(used, used[idx_t], mask_t)
+    return PolicyStep(out, x, num, clean, used, idx_t, mask_t)
+
+
+def commands(tick: TickView, steer: Any, throttle: Any) -> dict[int, Any]:
+    """``VehicleCommand`` of every live vehicle (``steer``/``throttle`` per row, clipped to
+    their ranges)."""
+    from sim_node.core.env import VehicleCommand
+
+    return {
+        v: VehicleCommand(steer=float(np.clip(float(steer[i]), -1.0, 1.0)),
+                          throttle=float(np.clip(float(throttle[i]), 0.0, 1.0)))
+        for i, v in enumerate(tick.vids) if tick.alive[i]
+    }
+
+
+def in_vehicle_order(info: Any, name: str, vids: Sequence[int],
+                     dtype: Any = np.float64) -> npt.NDArray[Any]:
+    """Step-info field ``name`` (one value per vehicle, in the info's ``vehicle_ids`` order)
+    in the order of ``vids``."""
+    order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
+    return np.asarray(getattr(info, name), dtype)[order]
