@@ -134,7 +134,7 @@ class AgentNode(Node):
                 f"state is for vehicle {msg.vehicle_id}, this agent drives "
                 f"{self.config.vehicle_id}"))
             return
-        why = self.auth.check("state", msg)
+        why = self.auth.check("state", msg) if self.config.verify_states else ""
         if why:
             self._reject("state", ConversionError(why))
             return

@@ -49,6 +49,9 @@ class AgentConfig:
         authenticate: sign own features and controls, act only on states the sim signed, and
             accept only neighbours' features with a valid tag (docs/security.md); false =
             unsigned, accepts anything well formed.
+        verify_states: with ``authenticate``, act only on states the sim signed; false for
+            states replayed from a bag (``trainer.action_deviation``: they were signed with
+            the recording run's key, or not at all by the collector).
         auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
         trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the
             camera and neighbours' features topics; any other writer is logged.
@@ -65,6 +68,7 @@ class AgentConfig:
     match_settle_s: float = 0.5
     match_timeout_s: float = 10.0
     authenticate: bool = True
+    verify_states: bool = True
     auth_key_file: str = ""
     trusted_writers: tuple[str, ...] = DEFAULT_TRUSTED
 

@@ -190,6 +190,10 @@ class Graph:
 
 @contextmanager
 def _graph() -> Iterator[Graph]:
+    # Ctrl-C and SIGTERM end a verb through KeyboardInterrupt; SIGINT explicitly too, since a
+    # process started from a background job of a non-interactive shell inherits it ignored
+    # (and `ros2 topic hz` then never stopped on Ctrl-C)
+    signal.signal(signal.SIGINT, _interrupt)
     signal.signal(signal.SIGTERM, _interrupt)
     graph = Graph()
     try:

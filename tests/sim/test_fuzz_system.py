@@ -240,8 +240,9 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     fuzzer = Fuzzer(ros_system, infos)
     fuzzer.checkpoint_id = load_checkpoint(default_checkpoint_path()).checkpoint_id
     # The flood multiplies the traffic per topic ~50-fold (the attacker relays junk frames
-    # too) and 4K frames stall the writer for a moment: a keep-last queue of the default 100
-    # overflows and drops the oldest samples, genuine ones among them (docs/security.md).
+    # too) and 4K frames stall the writer for a moment: a keep-last queue (the default 100,
+    # even 3000) overflows and drops the oldest samples, genuine ones among them; keep-all
+    # (qos_depth 0) never drops (docs/security.md).
     rec = ros_system.start("trainer", "record", name="record",
                            params={"output": str(bag), "qos_depth": 0})
     rec.wait_for_log("recording into", timeout_s=60)

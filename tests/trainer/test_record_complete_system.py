@@ -18,7 +18,10 @@ pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 IDS = (1, 2, 3)
 TICKS = 30
-BURN = "import time\nend = time.monotonic() + 300\nwhile time.monotonic() < end:\n    pass\n"
+# (Ctrl-C handler installed explicitly: a process started from a background job of a
+# non-interactive shell inherits SIGINT ignored, and Python then keeps it ignored)
+BURN = ("import signal, time\nsignal.signal(signal.SIGINT, signal.default_int_handler)\n"
+        "end = time.monotonic() + 300\nwhile time.monotonic() < end:\n    pass\n")
 
 
 def run_recorded_episode(ros_system, bag, load: int) -> str:

@@ -237,6 +237,9 @@ def test_bag_record_info_and_play(live):
                              name="bag_record")
     rec.wait_for_log("recording into")
     rec.wait_for_log(r"recording /sim/step_info")
+    # its subscription may take a moment to match the sim's writer on a busy machine (2 s
+    # were seen): record for 2 s from the recorder's own "ready", not from its start
+    rec.wait_for_log("matched every publisher to record: ready")
     time.sleep(2.0)
     assert live.stop(rec) == 0
     count = int(re.search(r"^  /sim/step_info +(\d+)$", rec.log(), re.MULTILINE).group(1))

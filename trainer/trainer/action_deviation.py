@@ -208,7 +208,10 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
                           params=attacker_params(AGENT_IDS, cfg.checkpoint, cfg.eps,
                                                  cfg.iterations, cfg.variant, cfg.loss,
                                                  cfg.seed))
-        agents = agent_nodes(group, cfg.checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s)
+        # the bag's states were signed with the recording run's key (or not at all): the
+        # agents of this replay act on them unverified (docs/security.md)
+        agents = agent_nodes(group, cfg.checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s,
+                             verify_states=False)
         group.wait_ready([(rec, READY_RECORDER), (att, READY_ATTACKER)]
                          + [(a, READY_AGENT) for a in agents]
                          + [(rec, f"recording {wire.vehicle_topic(k, wire.LEAF_CONTROL)}")

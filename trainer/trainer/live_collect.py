@@ -77,6 +77,10 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
         rc = group.wait_exit(sim, episode_timeout_s * episodes, watch=[rec, *agents])
         if rc != 0:
             raise NodeStartError(f"sim failed (exit status {rc}); log tail:\n{sim.tail()}")
+        if adversarial:
+            # the shadow attacker may lag the sim by a few ticks: on its way out it finishes
+            # the attacks it has queued and publishes them, so it stops before the recorder
+            group.stop(att)
         time.sleep(0.5)  # let the recorder take the last tick's messages
         group.stop_all()
         if "recorded" not in rec.log():

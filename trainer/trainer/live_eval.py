@@ -256,12 +256,14 @@ def wait_for_graph(domain_id: int, needs: Sequence[tuple[str, int, int]], timeou
 
 
 def agent_nodes(group: NodeGroup, checkpoint: str, prefix: str = "agent",
-                neighbour_timeout_s: float = 5.0) -> list[Node]:
-    """Start the three agents with their camera remapped to ``camera/image_attacked``."""
+                neighbour_timeout_s: float = 5.0, verify_states: bool = True) -> list[Node]:
+    """Start the three agents with their camera remapped to ``camera/image_attacked``
+    (``verify_states`` false: they act on replayed, not freshly signed, states)."""
     return [group.start(f"{prefix}{k}", "agent_node", "agent",
                         namespace=wire.vehicle_namespace(k),
                         params={"vehicle_id": k, "checkpoint": checkpoint,
-                                "neighbour_timeout_s": neighbour_timeout_s},
+                                "neighbour_timeout_s": neighbour_timeout_s,
+                                "verify_states": verify_states},
                         remaps={wire.LEAF_IMAGE: wire.LEAF_ATTACKED_IMAGE})
             for k in AGENT_IDS]
 
