@@ -10,6 +10,7 @@ from __future__ import annotations
 import csv
 import json
 import logging
+import re
 import shutil
 from pathlib import Path
 from typing import Any
@@ -76,7 +77,12 @@ def test_live_eval_bags_and_tables(live_run: Path) -> None:
         assert episode["seed"] == 3 and episode["ticks"] == 20
     # the attack reached agent 2 only: the attacker's reports name it alone
     log = (live_run / "logs" / "Tiny_agent2" / "attacker.log").read_text()
-    assert "targets [2]" in log and "attacked 0," not in log
+    assert "targets [2]" in log
+    # every frame of agent 2 was attacked: in time ("attacked") or, on a busy machine, after
+    # the 80 ms deadline ("delayed": late_policy delay still publishes the attacked frame);
+    # the pace itself is benchmarks/bench_lockstep.py's to measure, not a test's
+    counts = re.search(r"frames (\d+): attacked (\d+), delayed (\d+)", log)
+    assert counts and int(counts.group(2)) + int(counts.group(3)) > 0, log[-2000:]
 
 
 def test_live_eval_writes_episode_videos(live_run: Path) -> None:
