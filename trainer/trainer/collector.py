@@ -38,7 +38,7 @@ from agent_node.model import UniversalPolicy, raw_to_command
 from rccmarl_ros.contract import Status
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.config import TrainConfig
-from trainer.rollout import commands, in_vehicle_order, observe, policy_step
+from trainer.rollout import commands, in_vehicle_order, observe, policy_step, vehicle_order
 from trainer.schema import EpisodeData, initial_risk_extra
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
@@ -332,7 +332,7 @@ def _pairwise_of(info: Any, vids: list[int]) -> npt.NDArray[np.float32]:
     n = len(vids)
     if info is None or getattr(info, "pairwise_risk", None) is None:
         return np.zeros((n, n), np.float32)
-    order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
+    order = vehicle_order(info, vids)
     return np.asarray(info.pairwise_risk, np.float32)[np.ix_(order, order)]
 
 

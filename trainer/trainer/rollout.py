@@ -25,7 +25,8 @@ import torch
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from trainer.ppo import neighbour_slots
 
-__all__ = ["PolicyStep", "TickView", "commands", "in_vehicle_order", "observe", "policy_step"]
+__all__ = ["PolicyStep", "TickView", "commands", "in_vehicle_order", "observe", "policy_step",
+           "vehicle_order"]
 
 
 @dataclass(frozen=True)
@@ -109,9 +110,14 @@ def commands(tick: TickView, steer: Any, throttle: Any) -> dict[int, Any]:
     }
 
 
+def vehicle_order(info: Any, vids: Sequence[int]) -> list[int]:
+    """Index into the step info's per-vehicle arrays of each vehicle of ``vids``."""
+    ids = list(np.asarray(info.vehicle_ids))
+    return [ids.index(v) for v in vids]
+
+
 def in_vehicle_order(info: Any, name: str, vids: Sequence[int],
                      dtype: Any = np.float64) -> npt.NDArray[Any]:
     """Step-info field ``name`` (one value per vehicle, in the info's ``vehicle_ids`` order)
     in the order of ``vids``."""
-    order = [list(np.asarray(info.vehicle_ids)).index(v) for v in vids]
-    return np.asarray(getattr(info, name), dtype)[order]
+    return np.asarray(getattr(info, name), dtype)[vehicle_order(info, vids)]
