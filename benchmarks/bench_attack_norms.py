@@ -23,9 +23,9 @@ import torch
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from agent_node.model import images_to_tensor
 from attacker_node.bim import VARIANTS, AttackConfig, bim_attack, quantize_to_uint8
-from trainer.collector import Collector
-from trainer.config import TrainConfig
-from trainer.ppo import forward_frames
+from trainer.rollout.collector import Collector
+from trainer.learning.config import TrainConfig
+from trainer.learning.ppo import forward_frames
 
 
 def main() -> None:
@@ -46,7 +46,7 @@ def main() -> None:
     rows = [t for t in range(0, ep.num_ticks, args.every)]
     print(f"{len(rows)} ticks x {ep.num_agents} agents of one S1 episode (seed {ep.seed}), "
           f"BIM eps {args.eps}, {args.iterations} iterations, loss intent")
-    from trainer.ppo import neighbour_slots
+    from trainer.learning.ppo import neighbour_slots
 
     settings = [(v, AttackConfig(eps=args.eps, iterations=args.iterations, variant=v))
                 for v in VARIANTS]

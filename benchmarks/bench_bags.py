@@ -28,9 +28,9 @@ import numpy as np
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
 import trainer  # noqa: E402
-from trainer.bagio import write_episodes  # noqa: E402
-from trainer.dataset import load_episodes  # noqa: E402
-from trainer.schema import EpisodeData  # noqa: E402
+from trainer.bags.bagio import write_episodes  # noqa: E402
+from trainer.bags.dataset import load_episodes  # noqa: E402
+from trainer.bags.schema import EpisodeData  # noqa: E402
 
 VEHICLES = (1, 2, 3)
 FEATURE_DIM = 64

@@ -6,8 +6,8 @@ Run from the repository root, after ``source ros_ws/env.sh`` (for the ROS part):
         python benchmarks/bench_eval.py \\
         [--max-ticks 30] [--episodes 3] [--ros-episodes 1] [--iterations 20] [--no-ros]
 
-In-process: :func:`trainer.evaluate.evaluate_checkpoints` (no attack and attack on all).
-Through ROS: :func:`trainer.live_eval.run_live_eval` (recorder, attacker, three agents and the
+In-process: :func:`trainer.reporting.evaluate.evaluate_checkpoints` (no attack and attack on all).
+Through ROS: :func:`trainer.live.live_eval.run_live_eval` (recorder, attacker, three agents and the
 sim as ``ros2 run`` processes, metrics from the bags) with the same conditions, episode length,
 seed and attack. For ROS two rates are printed: counting only the episodes (the sim's own
 "ran N ticks at R ticks/s" wall time) and counting the whole condition (node start-up, the
@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 
 from agent_node.checkpoint import default_checkpoint_path
-from trainer.evaluate import EvalConfig, evaluate_checkpoints
-from trainer.live_eval import LiveEvalConfig, run_live_eval
+from trainer.reporting.evaluate import EvalConfig, evaluate_checkpoints
+from trainer.live.live_eval import LiveEvalConfig, run_live_eval
 
 CONDITIONS = ("none", "all")
 
@@ -76,7 +76,7 @@ def main() -> None:
                 w = ser["wall_s"][f"bench/{cond}"]
                 for what, sec in (("episodes", w["episodes_s"] / n),
                                   ("with node start-up", w["wall_s"] / n)):
-                    lines.append(f"{'ROS (trainer.live_eval), ' + what:<44} {cond:<9} {n:>8} "
+                    lines.append(f"{'ROS (trainer.live.live_eval), ' + what:<44} {cond:<9} {n:>8} "
                                  f"{sec:>10.2f} {60.0 / sec:>13.1f}")
             lines.append(f"(ROS total {total:.1f} s for {len(CONDITIONS)} conditions, bags "
                          "read and tables written included)")

@@ -36,9 +36,9 @@ from torch import nn
 
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from agent_node.model import ModelConfig
-from trainer.collector import Collector
-from trainer.config import TrainConfig
-from trainer.ppo import Multipliers, build_batch, ppo_update
+from trainer.rollout.collector import Collector
+from trainer.learning.config import TrainConfig
+from trainer.learning.ppo import Multipliers, build_batch, ppo_update
 
 
 def iteration_throughput(args: argparse.Namespace) -> None:
@@ -104,7 +104,7 @@ def sb3_comparison(args: argparse.Namespace) -> None:
     except ImportError as exc:
         raise SystemExit(f"bench_train: stable-baselines3 is missing ({exc}); run "
                          "`bash ros_ws/setup.sh` (it installs the pinned reference)") from None
-    from trainer.schema import EpisodeData
+    from trainer.bags.schema import EpisodeData
 
     config = ModelConfig()
     frames, agents = args.sb3_frames, 3

@@ -50,7 +50,7 @@ class AgentConfig:
             accept only neighbours' features with a valid tag (docs/security.md); false =
             unsigned, accepts anything well formed.
         verify_states: with ``authenticate``, act only on states the sim signed; false for
-            states replayed from a bag (``trainer.action_deviation``: they were signed with
+            states replayed from a bag (``trainer.live.action_deviation``: they were signed with
             the recording run's key, or not at all by the collector).
         auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
         trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the

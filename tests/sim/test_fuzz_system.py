@@ -177,7 +177,7 @@ def _missing_genuine(bag, auth, checkpoint_id: str
     and tick with finite fields at the tick's stamp; features and controls whose tag verifies,
     of the right vehicle, episode and tick (features: the system's checkpoint, finite values).
     """
-    from trainer.bagio import deserialize, open_bag, parse_vehicle_topic
+    from trainer.bags.bagio import deserialize, open_bag, parse_vehicle_topic
 
     raws = list(open_bag(bag).messages())
     infos = [deserialize(r.data, r.msgtype) for r in raws if r.topic == "/sim/step_info"]

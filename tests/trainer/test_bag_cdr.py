@@ -11,8 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from trainer import bagio
-from trainer.bagio import open_bag, write_episodes
+from trainer.bags import bagio
+from trainer.bags.bagio import open_bag, write_episodes
 
 rclpy = pytest.importorskip("rclpy")
 serialization = importlib.import_module("rclpy.serialization")

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from trainer import bagio
-from trainer.bagio import BagError, BagWriter, open_bag, write_episodes
-from trainer.dataset import load_episodes
-from trainer.schema import EpisodeData
+from trainer.bags import bagio
+from trainer.bags.bagio import BagError, BagWriter, open_bag, write_episodes
+from trainer.bags.dataset import load_episodes
+from trainer.bags.schema import EpisodeData
 
 ARRAYS = ("vehicle_ids", "images", "numeric", "positions", "raw_actions", "log_probs", "values",
           "safety", "rewards", "dones", "alive", "p_tot", "credit", "p_tot_system", "status")
@@ -251,7 +251,7 @@ def test_sqlite3_bag_of_another_writer_reads_the_same(tmp_path: Path) -> None:
 
 
 def test_convert_repairs_a_truncated_bag(tmp_path: Path) -> None:
-    from trainer.convert import convert_bag, main
+    from trainer.bags.repair import convert_bag, main
 
     ep = make_episode(0, ticks=4)
     write_episodes(tmp_path / "bag", [ep], chunk_size_bytes=32 * 1024)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from agent_node.model import UniversalPolicy
-from trainer.collector import Collector
-from trainer.train import _seeded_model
+from trainer.rollout.collector import Collector
+from trainer.learning.train import _seeded_model
 
 from test_ppo import TINY_MODEL, tiny_config
 
@@ -66,8 +66,8 @@ def test_same_seed_same_experience_and_memory_cap() -> None:
 
 def test_collected_bag_trains_offline(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pytest.importorskip("rosbags")
-    from trainer.collector import write_bag
-    from trainer.train import Trainer
+    from trainer.rollout.collector import write_bag
+    from trainer.learning.train import Trainer
 
     episodes, _ = _collect("rccmarl", generate_adv=True)
     write_bag(tmp_path / "bag", episodes)
@@ -98,7 +98,7 @@ def test_risk_is_recorded_for_the_post_action_state() -> None:
 
     from agent_node.model import raw_to_command
     from sim_node.core.env import IntersectionEnv, VehicleCommand
-    from trainer.schema import pre_action_risk
+    from trainer.bags.schema import pre_action_risk
 
     ep, sim_config = _shipped_policy_episode()
     env = IntersectionEnv(sim_config)
@@ -122,8 +122,8 @@ def test_risk_is_recorded_for_the_post_action_state() -> None:
 
 def test_bag_round_trip_keeps_post_action_risk(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pytest.importorskip("rosbags")
-    from trainer.collector import write_bag
-    from trainer.dataset import load_episodes
+    from trainer.rollout.collector import write_bag
+    from trainer.bags.dataset import load_episodes
 
     ep, _ = _shipped_policy_episode()
     write_bag(tmp_path / "bag", [ep])

@@ -1,4 +1,4 @@
-"""trainer.curves: learning-curve PNGs from curves.csv, one-line errors on bad input."""
+"""trainer.learning.curves: learning-curve PNGs from curves.csv, one-line errors on bad input."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from trainer.curves import load_curve, main
+from trainer.learning.curves import load_curve, main
 
 
 def _write(run: Path, rows: list[str]) -> Path:

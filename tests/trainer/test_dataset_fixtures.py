@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from trainer.dataset import load_episodes
-from trainer.schema import INITIAL_RISK_KEYS, EpisodeData, initial_risk_extra
+from trainer.bags.dataset import load_episodes
+from trainer.bags.schema import INITIAL_RISK_KEYS, EpisodeData, initial_risk_extra
 
 from test_bagio import assert_same, make_episode
 

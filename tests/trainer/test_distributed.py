@@ -24,7 +24,7 @@ import torch
 
 from agent_node.checkpoint import load_checkpoint
 from agent_node.model import UniversalPolicy
-from trainer import ppo
+from trainer.learning import ppo
 
 from test_ppo import TINY_MODEL, fake_episode, tiny_config
 

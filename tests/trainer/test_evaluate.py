@@ -1,4 +1,5 @@
-"""trainer.evaluate: tables, figures and results.json; seeded reproducibility; bad input."""
+"""trainer.reporting.evaluate: tables, figures and results.json; seeded reproducibility; bad
+input."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import torch
 
 from agent_node.checkpoint import save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
-from trainer.evaluate import CONDITIONS, main
+from trainer.reporting.evaluate import CONDITIONS, main
 
 from test_ppo import TINY_MODEL
 
@@ -120,7 +121,7 @@ def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path,
 
 def test_metrics_from_bags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from test_ppo import tiny_config
-    from trainer.collector import Collector, write_bag
+    from trainer.rollout.collector import Collector, write_bag
 
     torch.manual_seed(0)
     collector = Collector(UniversalPolicy(TINY_MODEL), tiny_config("mappo", max_ticks=6))

@@ -31,9 +31,9 @@ def record_live_episode(ros_system, bag, seed=4):
 
 
 def test_live_and_collector_bags_give_the_same_schema(ros_system, tmp_path):
-    from trainer.collector import main as collect_main
-    from trainer.dataset import load_episodes
-    from trainer.schema import EpisodeData
+    from trainer.rollout.collector import main as collect_main
+    from trainer.bags.dataset import load_episodes
+    from trainer.bags.schema import EpisodeData
 
     live_bag = tmp_path / "live"
     record_live_episode(ros_system, live_bag)
@@ -60,7 +60,7 @@ def _messages_by_tick(bag):
     """``{topic: {tick: message}}`` of a bag (images by their stamp's tick), its topic types,
     and the stamp of tick 0."""
     from rccmarl_ros import contract as wire
-    from trainer.bagio import deserialize, open_bag, stamp_to_ns
+    from trainer.bags.bagio import deserialize, open_bag, stamp_to_ns
 
     opened = open_bag(bag)
     types, msgs = {}, {}
@@ -83,8 +83,8 @@ def test_collector_and_live_bags_carry_the_same_wire_contract(ros_system, tmp_pa
     """Field by field, for the fields the contract governs, and tick 0's observations (they
     precede any action, so the policies' samples do not matter) for the same episode seed."""
     from rccmarl_ros import contract as wire
-    from trainer.bagio import stamp_to_ns
-    from trainer.collector import main as collect_main
+    from trainer.bags.bagio import stamp_to_ns
+    from trainer.rollout.collector import main as collect_main
 
     sim_bag = tmp_path / "collected"
     assert collect_main(["--episodes", "1", "--max-ticks", str(TICKS), "--seed", "4",
@@ -144,7 +144,7 @@ def test_collector_and_live_bags_carry_the_same_wire_contract(ros_system, tmp_pa
 
 
 def test_trainer_learns_from_a_live_bag(ros_system, tmp_path):
-    from trainer.train import main as train_main
+    from trainer.learning.train import main as train_main
 
     bag = tmp_path / "live"
     record_live_episode(ros_system, bag)
@@ -156,8 +156,8 @@ def test_trainer_learns_from_a_live_bag(ros_system, tmp_path):
 
 def test_collector_live_mode_records_training_data(tmp_path):
     """`collector --live --adversarial` runs the nodes and records clean + shadow frames."""
-    from trainer.collector import main as collect_main
-    from trainer.dataset import load_episodes
+    from trainer.rollout.collector import main as collect_main
+    from trainer.bags.dataset import load_episodes
 
     bag = tmp_path / "live"
     assert collect_main(["--live", "--adversarial", "--attack-iterations", "2", "--episodes",

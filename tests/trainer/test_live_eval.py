@@ -1,4 +1,5 @@
-"""trainer.live_eval and trainer.action_deviation through ``ros2 run`` (bags, tables, Fig. 8).
+"""trainer.live.live_eval and trainer.live.action_deviation through ``ros2 run`` (bags, tables,
+Fig. 8).
 
 One short live evaluation (no attack and attack on agent 2, one 20-tick episode, BIM-2) is
 shared by the tests; the Fig. 8 replay runs on its clean bag. Needs the colcon install to be
@@ -47,7 +48,7 @@ def ckpt(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 @pytest.fixture(scope="module")
 def live_run(ckpt: str, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    from trainer.live_eval import main
+    from trainer.live.live_eval import main
 
     out = tmp_path_factory.mktemp("live") / "r"
     assert main(["--checkpoint", ckpt, "--label", "Tiny", "--conditions", "none,agent2",
@@ -102,7 +103,7 @@ def test_live_eval_writes_episode_videos(live_run: Path) -> None:
 
 
 def test_action_deviation_from_replayed_bag(live_run: Path, ckpt: str, tmp_path: Path) -> None:
-    from trainer.action_deviation import main, read_controls
+    from trainer.live.action_deviation import main, read_controls
 
     clean_bag = live_run / "bags" / "Tiny_none"
     out = tmp_path / "fig8"
@@ -127,8 +128,8 @@ def test_action_deviation_from_replayed_bag(live_run: Path, ckpt: str, tmp_path:
 def test_bad_input_stops_with_a_message(live_run: Path, ckpt: str, tmp_path: Path,
                                         caplog: pytest.LogCaptureFixture,
                                         capsys: pytest.CaptureFixture[str]) -> None:
-    from trainer.action_deviation import main as deviation
-    from trainer.live_eval import main as live
+    from trainer.live.action_deviation import main as deviation
+    from trainer.live.live_eval import main as live
 
     def status_and_text(main: Any, argv: list[str]) -> tuple[int, str]:
         """Exit status (a return or argparse's SystemExit) and every line it wrote."""
@@ -146,7 +147,7 @@ def test_bad_input_stops_with_a_message(live_run: Path, ckpt: str, tmp_path: Pat
     assert code == 2 and "no such" in text and "Traceback" not in text
     # a bag of controls only (no camera or state topics) cannot be replayed
     controls_only = tmp_path / "ctl"
-    from trainer.bagio import BagWriter, open_bag
+    from trainer.bags.bagio import BagWriter, open_bag
 
     with BagWriter(controls_only) as writer:
         for raw in open_bag(live_run / "bags" / "Tiny_none").messages():

@@ -1,4 +1,5 @@
-"""Hand-checked cases for trainer.losses (each number below is worked out in the comments)."""
+"""Hand-checked cases for trainer.learning.losses (each number below is worked out in the
+comments)."""
 
 from __future__ import annotations
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer import losses
+from trainer.learning import losses
 
 
 def _t(values: list[float] | list[bool], dtype: torch.dtype = torch.float32) -> torch.Tensor:

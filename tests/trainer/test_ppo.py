@@ -9,11 +9,12 @@ import torch
 from agent_node.model import ModelConfig, UniversalPolicy
 from attacker_node.bim import intent_loss
 from rccmarl_ros.contract import Status
-from trainer import losses, ppo
-from trainer.config import METHODS, TrainConfig
+from trainer.learning import losses
+from trainer.learning import ppo
+from trainer.learning.config import METHODS, TrainConfig
 from trainer.errors import ConfigError
-from trainer.methods import get_method, pgd_images
-from trainer.schema import EpisodeData
+from trainer.learning.methods import get_method, pgd_images
+from trainer.bags.schema import EpisodeData
 
 TINY_MODEL = ModelConfig(
     feature_dim=16, conv_channels=(4, 4, 4, 4), cnn_hidden=16, neighbour_hidden=16,
@@ -131,7 +132,7 @@ def test_every_method_updates_with_finite_terms(method: str) -> None:
 
 
 def test_the_attack_budget_ramp_sets_the_training_attacks_eps() -> None:
-    from trainer.config import TrainConfig
+    from trainer.learning.config import TrainConfig
 
     cfg = TrainConfig(method="rccmarl", attack_eps=0.1, attack_eps_ramp_iters=4,
                       critic_warmup_iters=2)

@@ -22,8 +22,8 @@ from typing import Any
 import pytest
 
 import trainer
-from trainer.bagio import open_bag, write_episodes
-from trainer.dataset import load_episodes
+from trainer.bags.bagio import open_bag, write_episodes
+from trainer.bags.dataset import load_episodes
 
 rclpy = pytest.importorskip("rclpy")
 

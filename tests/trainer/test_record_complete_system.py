@@ -45,7 +45,7 @@ def run_recorded_episode(ros_system, bag, load: int) -> str:
 
 
 def read_bag(bag):
-    from trainer.bagio import deserialize, open_bag, parse_vehicle_topic
+    from trainer.bags.bagio import deserialize, open_bag, parse_vehicle_topic
 
     counts: dict[str, int] = defaultdict(int)
     controls: dict[tuple[int, int], tuple[float, float, bool]] = {}

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from trainer.bagio import write_episodes
-from trainer.dataset import load_episodes
+from trainer.bags.bagio import write_episodes
+from trainer.bags.dataset import load_episodes
 
 from test_bagio import assert_same, make_episode
 

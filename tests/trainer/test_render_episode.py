@@ -1,6 +1,6 @@
-"""Episode videos (trainer.render_episode, trainer.video): one frame per tick, read back with
-OpenCV, the attacked panel when a bag has attacked frames, S2 traffic from /sim/traffic, and
-one-line errors for bad bags."""
+"""Episode videos (trainer.reporting.render_episode, trainer.reporting.video): one frame per tick,
+read back with OpenCV, the attacked panel when a bag has attacked frames, S2 traffic from
+/sim/traffic, and one-line errors for bad bags."""
 
 from __future__ import annotations
 
@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 
 from test_bagio import make_episode  # tests/trainer is on sys.path
-from trainer import bagio
-from trainer.bagio import BagWriter, open_bag, write_episodes
-from trainer.render_episode import load_bag_episodes, main
-from trainer.video import EpisodeFrames, VideoConfig
+from trainer.bags import bagio
+from trainer.bags.bagio import BagWriter, open_bag, write_episodes
+from trainer.reporting.render_episode import load_bag_episodes, main
+from trainer.reporting.video import EpisodeFrames, VideoConfig
 
 
 def _read_video(path: Path) -> list[np.ndarray]:
@@ -112,8 +112,8 @@ def test_live_attacked_frames_are_shown_beside_the_clean_ones(tmp_path: Path) ->
 
 def test_s2_collector_bag_shows_the_traffic(tmp_path: Path) -> None:
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
-    from trainer.collector import Collector, write_bag
-    from trainer.config import TrainConfig
+    from trainer.rollout.collector import Collector, write_bag
+    from trainer.learning.config import TrainConfig
 
     loaded = load_checkpoint(default_checkpoint_path())
     cfg = TrainConfig(method="mappo", seed=2, scenario="S2", max_ticks=4, num_threads=1,
@@ -202,7 +202,7 @@ def test_evaluate_writes_videos_of_the_first_episodes(tmp_path: Path) -> None:
     from agent_node.checkpoint import save_checkpoint
     from agent_node.model import UniversalPolicy
     from test_ppo import TINY_MODEL
-    from trainer.evaluate import main as evaluate_main
+    from trainer.reporting.evaluate import main as evaluate_main
 
     torch.manual_seed(3)
     ckpt = tmp_path / "tiny.pt"

@@ -9,8 +9,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from trainer import bagio
-from trainer.bagio import BagWriter
+from trainer.bags import bagio
+from trainer.bags.bagio import BagWriter
 
 from test_record import Probe, msg_class, probe, reliable_qos, start_node  # noqa: F401
 

@@ -1,4 +1,5 @@
-"""trainer.ship: a run becomes models/<scenario>/<method>/seed<k>.{pt,csv} + curves.png."""
+"""trainer.learning.ship: a run becomes models/<scenario>/<method>/seed<k>.{pt,csv} +
+curves.png."""
 
 from __future__ import annotations
 
@@ -7,8 +8,8 @@ from pathlib import Path
 import pytest
 
 from agent_node.checkpoint import load_checkpoint
-from trainer.ship import main
-from trainer.train import Trainer
+from trainer.learning.ship import main
+from trainer.learning.train import Trainer
 
 from test_ppo import fake_episode, tiny_config
 

@@ -11,7 +11,7 @@ import torch
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.errors import TrainerError
-from trainer.train import Trainer, main
+from trainer.learning.train import Trainer, main
 
 from test_ppo import fake_episode, tiny_config
 
@@ -122,7 +122,7 @@ def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_behaviour_clone_tiny(tmp_path: Path) -> None:
     pytest.importorskip("pybullet")
-    from trainer.train import behaviour_clone
+    from trainer.learning.train import behaviour_clone
 
     from test_ppo import TINY_MODEL
 
@@ -155,11 +155,11 @@ def test_behaviour_clone_round_without_an_ended_agent(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A round that stops before any agent ends logs that, not a goal rate of nan."""
     pytest.importorskip("pybullet")
-    from trainer.train import behaviour_clone
+    from trainer.learning.train import behaviour_clone
 
     from test_ppo import TINY_MODEL
 
-    caplog.set_level("INFO", logger="trainer.train")
+    caplog.set_level("INFO", logger="trainer.learning.train")
     result = behaviour_clone(tmp_path / "bc.pt", samples=3, epochs=1, dagger_rounds=0,
                              max_ticks=5, model_config=TINY_MODEL, num_threads=1,
                              tb_dir=tmp_path / "tb")
@@ -170,7 +170,7 @@ def test_behaviour_clone_round_without_an_ended_agent(
 
 def test_cli_bc_writes_tensorboard_under_out(tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
-    import trainer.train as train_mod
+    import trainer.learning.train as train_mod
 
     seen: dict[str, object] = {}
     monkeypatch.setattr(train_mod, "behaviour_clone", lambda path, **kw: seen.update(kw) or {})

@@ -89,6 +89,6 @@ def test_qos_profile_of_the_spec():
 
 
 def test_bags_offer_the_live_qos():
-    from trainer.bagio import LIVE_QOS
+    from trainer.bags.bagio import LIVE_QOS
 
     assert LIVE_QOS.depth == wire.QOS.depth

@@ -42,8 +42,8 @@ NODE_CONFIGS = {
     ("sim_node", "driver"): "sim_node.driver:DriverConfig",
     ("agent_node", "agent"): "agent_node.runner:AgentConfig",
     ("attacker_node", "attacker"): "attacker_node.runner:AttackerConfig",
-    ("trainer", "record"): "trainer.record:RecorderConfig",
-    ("trainer", "replay"): "trainer.replay:ReplayConfig",
+    ("trainer", "record"): "trainer.nodes.record:RecorderConfig",
+    ("trainer", "replay"): "trainer.nodes.replay:ReplayConfig",
 }
 #: ros2 run params that every node accepts
 COMMON_PARAMS = {"use_sim_time"}
@@ -198,7 +198,8 @@ def dry_parse(main: Callable[..., Any], argv: list[str], what: str,
 def module_main(module: str, monkeypatch: pytest.MonkeyPatch) -> Callable[..., Any]:
     """``module.main``; the module must exist (paths it would stat are parsed, not stat'ed)."""
     assert importlib.util.find_spec(module) is not None, f"no module {module}"
-    mod = importlib.import_module(module)
+    # a command module at the top of trainer/ only re-exports the main of its subpackage module
+    mod = sys.modules[importlib.import_module(module).main.__module__]
     if hasattr(mod, "existing_file"):  # doc paths are examples: parse, do not stat them
         monkeypatch.setattr(mod, "existing_file", str)
     return mod.main
@@ -356,7 +357,7 @@ def check_other(tokens: list[str]) -> None:
 
 
 #: where the docs' checkpoints come from when the checkout does not ship them: the reader's
-#: runs (trainer.train --out) and shipped runs (trainer.ship, models/)
+#: runs (trainer.learning.train --out) and shipped runs (trainer.learning.ship, models/)
 MADE_BY_THE_READER = ("runs/", "models/")
 
 
@@ -427,8 +428,8 @@ def test_usage_notation_reads_as_a_reader_would():
 
 def test_live_eval_runs_the_five_conditions_by_default(monkeypatch):
     """The README: live_eval does what evaluate does (its five conditions) through ROS."""
-    from trainer.evaluate import CONDITIONS
-    from trainer.live_eval import LiveEvalConfig
+    from trainer.reporting.evaluate import CONDITIONS
+    from trainer.live.live_eval import LiveEvalConfig
 
     args = dry_parse(module_main("trainer.live_eval", monkeypatch),
                      ["--checkpoint", "a.pt", "--out", "x"], "live_eval", monkeypatch)

@@ -7,8 +7,8 @@ with its id and a heading arrow, done vehicles faded with their outcome, the pai
 risk P_risk (eq. 8) as lines between agents, a legend and a scale bar. North (+y) is up.
 
 :class:`BirdseyeRenderer` serves both the PettingZoo environment's ``render()`` and the episode
-videos of :mod:`trainer.render_episode`; its inputs are plain marks, so it draws from a live
-:class:`~sim_node.core.env.IntersectionEnv` as well as from a recorded bag.
+videos of :mod:`trainer.reporting.render_episode`; its inputs are plain marks, so it draws from a
+live :class:`~sim_node.core.env.IntersectionEnv` as well as from a recorded bag.
 """
 
 from __future__ import annotations

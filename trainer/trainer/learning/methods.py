@@ -33,9 +33,9 @@ import torch
 
 from agent_node.model import PolicyOutput
 
-from trainer.config import METHODS
+from trainer.learning.config import METHODS
 from trainer.errors import ConfigError
-from trainer.losses import beta_kl
+from trainer.learning.losses import beta_kl
 
 __all__ = ["MethodSpec", "ernie_regulariser", "get_method", "pgd_images", "policy_kl"]
 

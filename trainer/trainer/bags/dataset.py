@@ -1,6 +1,7 @@
 """Read rosbag2 bags of the live system (or of the collector) into :class:`EpisodeData`.
 
-Pure: no rclpy, no message modules (messages are decoded with :func:`trainer.bagio.typestore`).
+Pure: no rclpy, no message modules (messages are decoded with
+:func:`trainer.bags.bagio.typestore`).
 
 Join. Per file, messages are indexed by ``(episode, tick)`` (step info), ``(vehicle, episode,
 tick)`` (state, control, features) and ``(vehicle, header stamp)`` (images: a camera frame
@@ -28,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from trainer.bagio import (
+from trainer.bags.bagio import (
     LEAF_ADV_IMAGE,
     LEAF_ATTACKED_IMAGE,
     LEAF_CONTROL,
@@ -49,7 +50,7 @@ from trainer.bagio import (
     stamp_to_ns,
     vehicle_topic,
 )
-from trainer.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData, initial_risk_extra
+from trainer.bags.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData, initial_risk_extra
 
 __all__ = ["DatasetReport", "DatasetResult", "load_episodes"]
 

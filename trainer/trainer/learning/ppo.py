@@ -4,8 +4,8 @@ Reads top to bottom like CleanRL's ``ppo_continuous_action.py``: build the batch
 (:func:`build_batch`: GAE, safety-to-go, neighbour slots), then :func:`ppo_update`: epochs over
 shuffled minibatches, recompute log-probs / values / safety with the current network, the
 clipped objective, value loss, entropy bonus, the method's extra terms
-(:mod:`trainer.methods`), grad-norm clip, and for R-CCMARL the dual ascent of alpha and beta
-after every policy step (eq. 34 then eq. 35, alternating).
+(:mod:`trainer.learning.methods`), grad-norm clip, and for R-CCMARL the dual ascent of alpha and
+beta after every policy step (eq. 34 then eq. 35, alternating).
 
 Parameters are shared by all agents (one universal policy); the critic is centralised in the
 MAPPO sense: it sees the fused own + neighbours' features (the shared information).
@@ -30,12 +30,12 @@ from torch import nn
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from attacker_node.bim import LOSSES as ATTACK_LOSSES
 from rccmarl_ros.contract import Status
-from trainer import losses
-from trainer.config import TrainConfig
-from trainer.distributed import SINGLE, Dist
+from trainer.learning import losses
+from trainer.learning.config import TrainConfig
+from trainer.learning.distributed import SINGLE, Dist
 from trainer.errors import DataError
-from trainer.methods import ernie_regulariser, get_method, pgd_images
-from trainer.schema import EpisodeData
+from trainer.learning.methods import ernie_regulariser, get_method, pgd_images
+from trainer.bags.schema import EpisodeData
 
 __all__ = [
     "Batch",
@@ -292,13 +292,13 @@ def ppo_update(
     ``attack_eps`` is the budget of the training attacks (R-CCMARL's fresh s_A, ERNIE's
     perturbation) this iteration; None = ``cfg.attack_eps`` (see ``cfg.train_attack_eps``).
 
-    The loss terms follow ``cfg.method`` (see :mod:`trainer.methods`); ``multipliers`` are
+    The loss terms follow ``cfg.method`` (see :mod:`trainer.learning.methods`); ``multipliers`` are
     updated in place by dual ascent for R-CCMARL after every minibatch step (eq. 34, then 35).
     ``generator`` drives the minibatch shuffle and the attacks' random starts, so
     a seeded run is reproducible. With ``cfg.target_kl``, an epoch stops before the first
     minibatch step whose approx-KL to the behaviour policy exceeds 1.5x the target.
 
-    With ``world`` of several ranks (:mod:`trainer.distributed`) each rank holds its own
+    With ``world`` of several ranks (:mod:`trainer.learning.distributed`) each rank holds its own
     ``batch``: every epoch splits it into exactly ``num_minibatches`` parts, the advantage
     normalisation uses the statistics of all ranks' minibatch, each rank's loss is weighted by
     its share of the valid samples and the gradients are summed, so one step equals the step

@@ -1,6 +1,6 @@
 """Collect training episodes from the live ROS system into a bag (``collector --live``).
 
-The in-process collector (:mod:`trainer.collector`) runs the sim core and the model without
+The in-process collector (:mod:`trainer.rollout.collector`) runs the sim core and the model without
 ROS; this runs the real nodes instead, as a user would start them, and records them:
 
 * ``ros2 run trainer record`` into the output bag,
@@ -25,7 +25,7 @@ from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_ros import contract as wire
 
 from trainer.errors import TrainerError
-from trainer.live_eval import (
+from trainer.live.live_eval import (
     AGENT_IDS,
     READY_AGENT,
     READY_ATTACKER,

@@ -9,7 +9,7 @@ generated message modules, so the trainer reads and writes bags on a machine wit
   ``mcap`` CLI, and bags recorded from the live system deserialise here.
 - :class:`BagWriter` writes a rosbag2 MCAP bag with small chunks that are flushed to the file as
   they close, so a writer killed by SIGKILL loses at most the chunk it was filling.
-- :func:`write_episodes` turns :class:`~trainer.schema.EpisodeData` into exactly the topics,
+- :func:`write_episodes` turns :class:`~trainer.bags.schema.EpisodeData` into exactly the topics,
   types, stamps and field values the live system publishes (docs/architecture.md, "Bags").
 - :func:`open_bag` reads a bag directory or a single storage file (mcap or sqlite3, written by
   any rosbag2 writer); when ``metadata.yaml`` is missing or stale, or the MCAP file has no
@@ -52,7 +52,7 @@ from rccmarl_ros.contract import (GLOBAL_TOPIC_TYPES, LEAF_ADV_IMAGE, LEAF_ATTAC
                                   VEHICLE_LEAF_TYPES, expected_type, is_rccmarl_topic,
                                   parse_vehicle_topic, vehicle_topic)
 from trainer.errors import TrainerError
-from trainer.schema import IMAGE_SHAPE, EpisodeData, pre_action_risk
+from trainer.bags.schema import IMAGE_SHAPE, EpisodeData, pre_action_risk
 
 __all__ = [
     # the wire contract's names, re-exported for the bag readers
@@ -125,7 +125,7 @@ def find_msg_dir() -> Path:
         msg_dir = Path(prefix, "share", "rccmarl_msgs", "msg")
         if marker.is_file() and msg_dir.is_dir():
             return msg_dir
-    # trainer/trainer/bagio.py -> repository root is three levels up.
+    # trainer/trainer/bags/bagio.py -> repository root is three levels up.
     repo_dir = Path(__file__).resolve().parents[2] / "rccmarl_msgs" / "msg"
     if repo_dir.is_dir():
         return repo_dir

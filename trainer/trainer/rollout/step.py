@@ -23,7 +23,7 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
-from trainer.ppo import neighbour_slots
+from trainer.learning.ppo import neighbour_slots
 
 __all__ = ["PolicyStep", "TickView", "commands", "in_vehicle_order", "observe", "policy_step",
            "vehicle_order"]

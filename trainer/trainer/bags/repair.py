@@ -1,7 +1,7 @@
 """Copy a bag into a fresh, properly closed rosbag2 MCAP bag: repair, convert, filter.
 
-``python -m trainer.convert SRC DST [--topics GLOB ...]`` reads SRC with
-:func:`trainer.bagio.open_bag` (so it also takes a recorder's SIGKILLed bag without
+``python -m trainer.bag_repair SRC DST [--topics GLOB ...]`` reads SRC with
+:func:`trainer.bags.bagio.open_bag` (so it also takes a recorder's SIGKILLed bag without
 metadata.yaml, a bag with a stale metadata.yaml, or a sqlite3 bag from ``ros2 bag record``) and
 writes every message (or the selected topics), bytes unchanged, into DST with a summary and a
 metadata.yaml, so tools that need an index (``ros2 bag info``, Foxglove seeking) work on it.
@@ -18,7 +18,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from trainer.bagio import BagError, BagWriter, WriteSummary, open_bag
+from trainer.bags.bagio import BagError, BagWriter, WriteSummary, open_bag
 
 __all__ = ["convert_bag", "main"]
 
@@ -53,8 +53,8 @@ def convert_bag(src: str | os.PathLike[str], dst: str | os.PathLike[str], *,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Command line: ``python -m trainer.convert SRC DST [--topics GLOB ...]``."""
-    parser = argparse.ArgumentParser(prog="python -m trainer.convert", description=__doc__,
+    """Command line: ``python -m trainer.bag_repair SRC DST [--topics GLOB ...]``."""
+    parser = argparse.ArgumentParser(prog="python -m trainer.bag_repair", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("src", help="bag directory, .mcap or .db3 file")
     parser.add_argument("dst", help="new bag directory (must not exist)")

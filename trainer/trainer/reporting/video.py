@@ -1,4 +1,4 @@
-"""Episode videos and contact sheets from :class:`~trainer.schema.EpisodeData` (no ROS).
+"""Episode videos and contact sheets from :class:`~trainer.bags.schema.EpisodeData` (no ROS).
 
 One frame per tick (row of the episode), composed of
 
@@ -14,8 +14,8 @@ One frame per tick (row of the episode), composed of
 
 Frames are RGB arrays; :func:`write_video` encodes them with OpenCV's ``VideoWriter`` (mp4v,
 10 fps = real time) and :func:`write_sheet` tiles a few of them into a PNG. The same code
-renders a recorded bag (:mod:`trainer.render_episode`) and an in-process evaluation episode
-(:class:`EpisodeRecorder`).
+renders a recorded bag (:mod:`trainer.reporting.render_episode`) and an in-process evaluation
+episode (:class:`EpisodeRecorder`).
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ from sim_node.core.config import GEOMETRY_COUNT, SimConfig
 from sim_node.core.env import AGENT_ROUTES, TRAFFIC_COLORS, agent_goal_s
 from sim_node.core.layout import GEOMETRIES, build_layout
 from trainer.errors import TrainerError
-from trainer.schema import EpisodeData
+from trainer.bags.schema import EpisodeData
 
 __all__ = ["VideoConfig", "EpisodeFrames", "EpisodeRecorder", "VideoSummary", "write_video",
            "write_sheet"]
@@ -388,7 +388,7 @@ class EpisodeRecorder:
 
     def episode(self) -> EpisodeData:
         """The recorded rows; the frames the agents acted on, when any tick was attacked, are in
-        ``extra["attacked_images"]`` (as :func:`trainer.dataset.load_episodes` reads them)."""
+        ``extra["attacked_images"]`` (as :func:`trainer.bags.dataset.load_episodes` reads them)."""
         r = self.rows
         n_t, n = len(r["images"]), len(self.vids)
         width = max(len(x) for x in r["traffic_ids"])

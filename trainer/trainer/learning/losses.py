@@ -7,7 +7,7 @@ in ``docs/training.md``; in short, every ``*_loss`` is a quantity to MINIMISE, c
 "satisfied when >= 0" (as in eq. 26) and multipliers are projected onto ``>= 0``.
 
 Time layout: arrays passed to :func:`gae` / :func:`safety_to_go` are indexed ``[t, ...]``
-(ticks first, any trailing dims such as agents), following ``trainer.schema.EpisodeData``:
+(ticks first, any trailing dims such as agents), following ``trainer.bags.schema.EpisodeData``:
 row ``t`` holds the observation at tick ``t``, the action on it and the reward of ``t -> t+1``.
 """
 

@@ -1,6 +1,6 @@
 """Data-parallel training and evaluation on ``torch.distributed`` (DD-PPO style).
 
-``torchrun --nproc-per-node N -m trainer.train ...`` (or ``trainer.evaluate``) starts N
+``torchrun --nproc-per-node N -m trainer.train ...`` (or ``trainer.reporting.evaluate``) starts N
 processes; each finds its rank and the world size in the environment torchrun sets
 (``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``, ``MASTER_PORT``) and joins one gloo process group
 (the trainer's tensors live on the CPU; gloo also runs beside GPUs). Every rank collects its

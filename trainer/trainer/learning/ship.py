@@ -1,0 +1,91 @@
+"""Ship a training run into ``models/<scenario>/<method>/``: policy, curve and figure.
+
+Usage::
+
+    python -m trainer.ship --run runs/S1_mappo_seed0 --seed 0 [--models models] [--resumable]
+
+Writes ``models/<scenario>/<method>/seed<k>.pt`` (the run's ``ckpt_last.pt`` without the
+trainer state: a policy checkpoint the agent node loads with ``-p checkpoint:=...``; with
+``--resumable`` the trainer state is kept so ``trainer.learning.train --resume`` can continue the
+run on another machine), ``seed<k>.csv`` (the run's ``curves.csv``) and ``curves.png`` over every
+``seed*.csv`` of that method (``trainer.learning.curves``). Scenario and method come from the run's
+checkpoint; an unfinished run is refused unless ``--resumable``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+from pathlib import Path
+
+from agent_node.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.errors import CheckpointError
+
+from trainer.cli import guarded
+from trainer.learning.curves import plot_curves
+from trainer.errors import TrainerError
+
+__all__ = ["main", "ship_run"]
+
+_LOG = logging.getLogger(__name__)
+
+_TITLES = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
+
+
+def ship_run(run: str | Path, seed: int, models: str | Path = "models",
+             resumable: bool = False) -> Path:
+    """Copy ``run`` into the models tree (see the module docstring); return the .pt path."""
+    run = Path(run)
+    ckpt_path = run / "ckpt_last.pt"
+    if not ckpt_path.is_file():
+        raise TrainerError(f"{run} has no ckpt_last.pt (a trainer.train run folder?)")
+    if not (run / "curves.csv").is_file():
+        raise TrainerError(f"{run} has no curves.csv (written by trainer.train each iteration)")
+    loaded = load_checkpoint(ckpt_path)
+    state = loaded.meta.get("trainer_state")
+    if not isinstance(state, dict):
+        raise TrainerError(f"{ckpt_path} carries no trainer state; ship a trainer.train run")
+    cfg = state["train_config"]
+    done, total = int(state["iteration"]), int(cfg["iterations"])
+    if done < total and not resumable:
+        raise TrainerError(f"{run} is at iteration {done} of {total}; finish it, or pass "
+                           "--resumable to ship it with its trainer state")
+    out_dir = Path(models) / str(cfg["scenario"]) / loaded.method
+    out_dir.mkdir(parents=True, exist_ok=True)
+    out = out_dir / f"seed{seed}.pt"
+    extra = {"iteration": done, "iterations": total, "seed": int(cfg["seed"]),
+             "scenario": str(cfg["scenario"]), "shipped_from": str(run)}
+    if resumable:
+        extra["trainer_state"] = state
+    save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
+    shutil.copyfile(run / "curves.csv", out_dir / f"seed{seed}.csv")
+    curves = sorted(out_dir.glob("seed*.csv"))
+    plot_curves(curves, out_dir / "curves.png",
+                f"{cfg['scenario']} {_TITLES.get(loaded.method, loaded.method)}: "
+                f"{len(curves)} seed(s)")
+    return out
+
+
+@guarded("python -m trainer.ship")
+def main(argv: list[str] | None = None) -> int:
+    """CLI (see the module docstring)."""
+    parser = argparse.ArgumentParser(prog="python -m trainer.ship",
+                                     description="Ship a training run into models/.")
+    parser.add_argument("--run", required=True, help="trainer.train run folder")
+    parser.add_argument("--seed", type=int, required=True, help="k of seed<k>.pt")
+    parser.add_argument("--models", default="models")
+    parser.add_argument("--resumable", action="store_true",
+                        help="keep the trainer state (an unfinished run can be resumed)")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        out = ship_run(args.run, args.seed, args.models, args.resumable)
+    except CheckpointError as exc:
+        raise TrainerError(str(exc)) from None
+    _LOG.info("shipped %s -> %s", args.run, out)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

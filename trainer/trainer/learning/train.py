@@ -1,0 +1,697 @@
+"""Training entry point: collect -> learn -> checkpoint, for every method; and behaviour cloning.
+
+Usage (also ``ros2 run trainer train``)::
+
+    python -m trainer.train --method rccmarl --iterations 100 --episodes-per-iter 4 \\
+        --scenario S1 --seed 0 --out runs/rcc0 [--resume runs/rcc0/ckpt_last.pt] \\
+        [--init-checkpoint PATH] [--data BAG [BAG ...]]
+    python -m trainer.train --method bc --out runs/bc0   # autopilot clone (DAgger), ~3 min
+
+Every iteration writes ``<out>/ckpt_last.pt``: a policy checkpoint the agent nodes load
+(``agent_node.checkpoint``, method recorded) that also carries the full trainer state in
+its ``extra["trainer_state"]`` (optimiser, multipliers, RNG states, iteration counter, env seed
+sequence), so ``--resume`` continues bit for bit: N iterations in one go equal k iterations
+then a resume up to N. ``--iterations`` is the run's total, not the number still to do.
+To split a run, pass the same ``--iterations N`` and ``--stop-after k`` (the learning-rate decay
+depends on N). Logs: one line per iteration (logging) and TensorBoard events under ``<out>/tb``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from agent_node.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.errors import CheckpointError
+from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
+from rccmarl_ros.contract import Status, command_to_raw, raw_to_command
+from trainer.learning import losses
+from trainer.cli import guarded, prepare_output
+from trainer.learning.config import (
+    CREDIT_SIGNS,
+    METHODS,
+    REG_FORMS,
+    TRAIN_ATTACK_LOSSES,
+    TrainConfig,
+)
+from trainer.learning.distributed import SINGLE, Dist, init_from_env
+from trainer.errors import ConfigError, TrainerError
+from trainer.learning.methods import get_method
+from trainer.learning.ppo import (
+    Multipliers,
+    build_batch,
+    fit_critic,
+    forward_frames,
+    neighbour_slots,
+    ppo_update,
+)
+from trainer.rollout.step import commands, observe, policy_step
+from trainer.bags.schema import EpisodeData
+
+__all__ = ["Trainer", "behaviour_clone", "main"]
+
+_LOG = logging.getLogger(__name__)
+STATE_FORMAT = 1
+
+
+def _seeded_model(config: ModelConfig, seed: int) -> UniversalPolicy:
+    """Build the model from ``seed`` without touching the global torch RNG's state."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        return UniversalPolicy(config)
+
+
+def _optimizer_state_to_extra(state: dict[str, Any]) -> dict[str, Any]:
+    """Adam's state dict with str keys (checkpoint extras are weights_only dicts of str keys)."""
+    return {
+        "state": {str(k): v for k, v in state["state"].items()},
+        "param_groups": state["param_groups"],
+    }
+
+
+def _optimizer_state_from_extra(saved: dict[str, Any]) -> dict[str, Any]:
+    return {
+        "state": {int(k): v for k, v in saved["state"].items()},
+        "param_groups": saved["param_groups"],
+    }
+
+
+class Trainer:
+    """One training run: model, optimiser, multipliers, experience source, logs, checkpoints.
+
+    Args:
+        cfg: the run's configuration (its ``model`` is the network shape).
+        out_dir: run folder (checkpoints, TensorBoard events).
+        init_checkpoint: start from these weights (must match ``cfg.model``).
+        data: bag paths to learn from offline instead of collecting in-process.
+        episodes: already-loaded episodes to learn from offline (tests, notebooks).
+        sim_overrides: extra SimConfig fields for the in-process collector.
+        world: this process's rank and world size (:mod:`trainer.learning.distributed`); several
+        ranks
+            each collect ``episodes_per_iter`` episodes with their own seeds, step together,
+            and rank 0 alone logs and writes checkpoints (with every rank's RNG states).
+    """
+
+    def __init__(
+        self,
+        cfg: TrainConfig,
+        out_dir: str | Path,
+        init_checkpoint: str | Path | None = None,
+        data: Sequence[str | Path] | None = None,
+        episodes: list[EpisodeData] | None = None,
+        sim_overrides: dict[str, Any] | None = None,
+        progress: bool = True,
+        world: Dist = SINGLE,
+    ) -> None:
+        self.cfg = cfg
+        self.world = world
+        self.spec = get_method(cfg.method)
+        self.out_dir = Path(out_dir)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.progress = progress and world.is_main
+        torch.set_num_threads(cfg.num_threads)
+        seeds = np.random.SeedSequence(cfg.seed).spawn(3)
+        # Rank 0 keeps the single-process streams; every other rank gets its own.
+        rank_seeds = seeds if world.rank == 0 else np.random.SeedSequence(
+            [cfg.seed, world.rank]).spawn(3)
+        if init_checkpoint is not None:
+            self.model = self._load_weights(init_checkpoint)
+        else:
+            self.model = _seeded_model(cfg.model, int(seeds[0].generate_state(1)[0]))
+        world.broadcast_module_(self.model)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=cfg.lr_start, eps=cfg.adam_eps
+        )
+        self.multipliers = Multipliers(cfg.alpha_init, cfg.beta_init)
+        self.learn_generator = torch.Generator().manual_seed(
+            int(rank_seeds[1].generate_state(1)[0]))
+        self.iteration = 0
+        self.offline_cursor = 0
+        self.offline: list[EpisodeData] | None = episodes
+        if data:
+            from trainer.bags.dataset import load_episodes
+
+            result = load_episodes([str(p) for p in data])
+            if result.report.missing or result.report.episodes_cut:
+                _LOG.warning("dataset report:\n%s", result.report.summary())
+            self.offline = result.episodes
+            if self.offline and world.active:
+                self.offline = self.offline[world.rank :: world.world_size]
+            if not self.offline:
+                raise TrainerError(f"no complete episode in {list(map(str, data))}")
+        self.collector: Any = None
+        if self.offline is None:
+            from trainer.rollout.collector import Collector
+
+            self.collector = Collector(self.model, cfg, sim_overrides=sim_overrides,
+                                       rank=world.rank)
+        self.writer: Any = None
+        self.history: list[dict[str, float]] = []
+
+    # ------------------------------------------------------------------ checkpoints
+    def _load_weights(self, path: str | Path) -> UniversalPolicy:
+        try:
+            loaded = load_checkpoint(path, expect_config=self.cfg.model)
+        except CheckpointError as exc:
+            raise TrainerError(
+                f"cannot start from {path}: {exc}. The network shape of the run (TrainConfig."
+                "model) must equal the checkpoint's; start a fresh run or pass a matching one"
+            ) from exc
+        return loaded.model
+
+    def _rank_state(self) -> dict[str, Any]:
+        return {
+            "learn_generator": self.learn_generator.get_state(),
+            "collector": self.collector.state_dict() if self.collector is not None else None,
+            "offline_cursor": self.offline_cursor,
+        }
+
+    def state_extra(self) -> dict[str, Any]:
+        """Everything besides the weights needed to resume exactly (every rank calls it)."""
+        state = {
+            "format": STATE_FORMAT,
+            "iteration": self.iteration,
+            "train_config": self.cfg.to_dict(),
+            "optimizer": _optimizer_state_to_extra(self.optimizer.state_dict()),
+            "alpha": self.multipliers.alpha,
+            "beta": self.multipliers.beta,
+            **self._rank_state(),
+        }
+        if self.world.active:
+            state["world_size"] = self.world.world_size
+            state["ranks"] = self.world.gather(self._rank_state())
+        return state
+
+    def save(self, path: str | Path) -> str:
+        """Write a policy checkpoint carrying the trainer state; return its checkpoint_id.
+
+        Every rank must call it (the ranks' states are gathered); rank 0 writes the file.
+        """
+        extra = {"iteration": self.iteration, "trainer_state": self.state_extra()}
+        ckpt_id = ""
+        if self.world.is_main:
+            ckpt_id = save_checkpoint(path, self.model, method=self.cfg.method, extra=extra)
+        self.world.barrier()
+        return ckpt_id
+
+    def resume(self, path: str | Path) -> None:
+        """Restore weights and trainer state from a checkpoint written by :meth:`save`."""
+        model = self._load_weights(path)
+        meta = load_checkpoint(path).meta
+        state = meta.get("trainer_state")
+        if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
+            raise TrainerError(
+                f"{path} has no trainer state (a policy-only checkpoint?); use "
+                "--init-checkpoint to start a new run from its weights"
+            )
+        saved_cfg = TrainConfig.from_dict(state["train_config"])
+        diff = [
+            k for k, v in saved_cfg.to_dict().items()
+            if k != "iterations" and self.cfg.to_dict()[k] != v
+        ]
+        if diff:
+            raise TrainerError(
+                f"cannot resume {path}: its configuration differs in {diff}; resume with the "
+                "same options (only --iterations may grow)"
+            )
+        saved_world = int(state.get("world_size", 1))
+        if saved_world != self.world.world_size:
+            raise TrainerError(
+                f"cannot resume {path}: it was trained with {saved_world} rank(s), this run has "
+                f"{self.world.world_size}; resume with the same --nproc-per-node x --nnodes"
+            )
+        own = state["ranks"][self.world.rank] if self.world.active else state
+        self.model.load_state_dict(model.state_dict())
+        self.model.train()
+        self.optimizer.load_state_dict(_optimizer_state_from_extra(state["optimizer"]))
+        self.multipliers = Multipliers(float(state["alpha"]), float(state["beta"]))
+        self.learn_generator.set_state(own["learn_generator"])
+        if self.collector is not None and own["collector"] is not None:
+            self.collector.load_state_dict(own["collector"])
+        self.offline_cursor = int(own["offline_cursor"])
+        self.iteration = int(state["iteration"])
+        _LOG.info("resumed %s at iteration %d", path, self.iteration)
+
+    # ------------------------------------------------------------------ experience
+    def _next_episodes(self) -> tuple[list[EpisodeData], dict[str, float]]:
+        cfg = self.cfg
+        if self.collector is not None:
+            episodes, cstats = self.collector.collect(cfg.episodes_per_iter, cfg.memory_size)
+            return episodes, {
+                "collect_samples_per_s": cstats.samples_per_s,
+                "collect_time_s": cstats.wall_s,
+                "attack_time_s": cstats.attack_s,
+            }
+        assert self.offline is not None
+        # Offline: walk the loaded episodes in order, cycling, up to the memory size.
+        chosen: list[EpisodeData] = []
+        samples = 0
+        while len(chosen) < min(cfg.episodes_per_iter, len(self.offline)):
+            ep = self.offline[self.offline_cursor % len(self.offline)]
+            self.offline_cursor += 1
+            chosen.append(ep)
+            samples += int(np.asarray(ep.alive).sum())
+            if samples >= cfg.memory_size:
+                break
+        return chosen, {}
+
+    # ------------------------------------------------------------------ loop
+    def train(self, stop_after: int | None = None) -> list[dict[str, float]]:
+        """Run iterations until ``cfg.iterations``; return the per-iteration statistics.
+
+        ``stop_after`` ends the call once that many iterations are done in total, keeping the
+        schedule (learning-rate decay) of the full ``cfg.iterations``; a later resume then
+        continues exactly as if the run had never stopped.
+        """
+        from torch.utils.tensorboard import SummaryWriter
+
+        cfg = self.cfg
+        # purge_step drops events a crashed run wrote after the checkpoint it resumes from.
+        if self.world.is_main:
+            self.writer = SummaryWriter(str(self.out_dir / "tb"), purge_step=self.iteration)
+        bar = tqdm(
+            total=cfg.iterations, initial=self.iteration, desc=f"{cfg.method}",
+            disable=not self.progress, unit="it",
+        )
+        try:
+            last = cfg.iterations if stop_after is None else min(stop_after, cfg.iterations)
+            while self.iteration < last:
+                stats = self.step()
+                bar.update(1)
+                bar.set_postfix(ret=f"{stats['mean_return']:.1f}",
+                                kl=f"{stats.get('approx_kl', 0.0):.4f}")
+        finally:
+            bar.close()
+            if self.writer is not None:
+                self.writer.close()
+            if self.collector is not None:
+                self.collector.close()
+        return self.history
+
+    def step(self) -> dict[str, float]:
+        """One iteration: experience -> batch -> PPO update -> log -> checkpoint."""
+        cfg = self.cfg
+        started = time.perf_counter()
+        lr = cfg.learning_rate(self.iteration)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+        episodes, extra_stats = self._next_episodes()
+        batch = build_batch(episodes, cfg)
+        # Warm-up: a clone's critic and safety heads are untrained; fit them before the actor
+        # moves, or the first advantages are noise and the policy walks away from the clone.
+        if self.iteration < cfg.critic_warmup_iters:
+            stats = fit_critic(self.model, batch, cfg, self.learn_generator, self.world)
+        else:
+            stats = ppo_update(
+                self.model, self.optimizer, batch, cfg, self.multipliers, self.learn_generator,
+                self.world, attack_eps=cfg.train_attack_eps(self.iteration),
+            )
+        stats.update(extra_stats)
+        stats["learning_rate"] = lr
+        # Episode figures over every rank's episodes (one rank: this batch's).
+        per_rank = self.world.gather(
+            (batch.episode_returns, batch.episode_success, batch.episode_risk,
+             batch.num_samples))
+        stats["mean_return"] = float(np.mean([x for r in per_rank for x in r[0]]))
+        stats["success_rate"] = float(np.mean([x for r in per_rank for x in r[1]]))
+        stats["mean_risk"] = float(np.mean([x for r in per_rank for x in r[2]]))
+        stats["episodes"] = float(sum(len(r[0]) for r in per_rank))
+        stats["samples"] = float(sum(r[3] for r in per_rank))
+        stats["iteration_time_s"] = time.perf_counter() - started
+        self.iteration += 1
+        self.history.append(stats)
+        self.save(self.out_dir / "ckpt_last.pt")
+        if self.world.is_main:
+            self._log(stats)
+            self._write_curve(stats)
+        return stats
+
+    #: Columns of ``<out>/curves.csv``, one row per iteration (small enough to commit).
+    CURVE_COLUMNS = (
+        "mean_return", "success_rate", "mean_risk", "episodes", "samples", "policy_loss",
+        "value_loss", "safety_loss", "entropy", "approx_kl", "clip_fraction", "kl_stop",
+        "explained_variance", "warmup_explained_variance", "reg", "c1", "c_pi", "c2",
+        "alpha", "beta", "attack_linf", "ernie_reg", "critic_only", "learning_rate",
+        "collect_time_s", "update_time_s", "iteration_time_s", "train_eps",
+    )
+
+    def _write_curve(self, stats: dict[str, float]) -> None:
+        """Append this iteration to ``curves.csv``, dropping rows a resumed run redoes."""
+        path = self.out_dir / "curves.csv"
+        header = "iteration," + ",".join(self.CURVE_COLUMNS)
+        rows: list[str] = []
+        if path.is_file():
+            lines = path.read_text().splitlines()
+            if lines and lines[0] == header:
+                rows = [ln for ln in lines[1:] if ln and int(ln.split(",")[0]) < self.iteration]
+        values = [f"{stats[c]:.6g}" if c in stats else "" for c in self.CURVE_COLUMNS]
+        rows.append(",".join([str(self.iteration), *values]))
+        path.write_text("\n".join([header, *rows]) + "\n")
+
+    def _log(self, stats: dict[str, float]) -> None:
+        names = [
+            ("mean_return", "return"), ("success_rate", "success"), ("policy_loss", "pi"),
+            ("value_loss", "v"), ("safety_loss", "s"), ("entropy", "ent"), ("approx_kl", "kl"),
+            ("clip_fraction", "clip"), ("explained_variance", "ev"), ("mean_risk", "risk"),
+            ("reg", "D"), ("c_pi", "Cpi"), ("c1", "C1"), ("c2", "C2"), ("alpha", "alpha"),
+            ("beta", "beta"), ("ernie_reg", "ernie"), ("train_eps", "eps"),
+        ]
+        parts = [f"{short} {stats[key]:.4g}" for key, short in names if key in stats]
+        _LOG.info("iter %d/%d | %s", self.iteration, self.cfg.iterations, " | ".join(parts))
+        if self.writer is not None:
+            for key, value in stats.items():
+                if math.isfinite(value):
+                    self.writer.add_scalar(f"train/{key}", value, self.iteration)
+            self.writer.flush()
+
+
+# ---------------------------------------------------------------------- behaviour cloning
+
+
+@dataclass
+class _CloneData:
+    """Frames of (image, numeric, position, alive) with the autopilot's raw action labels."""
+
+    images: list[np.ndarray] = field(default_factory=list)  # (N, H, W, 3) per frame
+    numeric: list[np.ndarray] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    alive: list[np.ndarray] = field(default_factory=list)
+    labels: list[np.ndarray] = field(default_factory=list)  # (N, 2) raw in [0, 1]
+    samples: int = 0
+
+
+def _clone_rollouts(
+    env: Any, data: _CloneData, samples: int, seed_rng: np.random.Generator,
+    noise_rng: np.random.Generator, steer_noise: float, model: UniversalPolicy | None,
+) -> dict[str, float]:
+    """Drive ``samples`` agent-ticks, labelling every live agent with the autopilot command.
+
+    ``model`` None: the autopilot drives (plus steering noise); otherwise the policy's Beta
+    mean drives (DAgger: states the learner visits, labels from the expert).
+    """
+    from sim_node.core.autopilot import drive
+
+    target = data.samples + samples
+    episodes = goals = ended = 0
+    while data.samples < target:
+        obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
+        vids = sorted(obs)
+        episodes += 1
+        while True:
+            tick = observe(obs, vids)
+            alive = tick.alive
+            labels = drive(env, [v for v, a in zip(vids, alive) if a])
+            raw = np.full((len(vids), 2), 0.5, np.float32)
+            for i, v in enumerate(vids):
+                if alive[i]:
+                    cmd = labels[v]
+                    raw[i] = command_to_raw(cmd.steer, cmd.throttle)
+            if model is None:
+                act = raw.copy()
+                act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
+            else:
+                act = policy_step(model, tick).out.mean().numpy()
+            steer, throttle = raw_to_command(act[:, 0], act[:, 1])
+            data.images.append(tick.images)
+            data.numeric.append(tick.numeric)
+            data.positions.append(tick.positions)
+            data.alive.append(alive)
+            data.labels.append(raw)
+            data.samples += int(alive.sum())
+            res = env.step(commands(tick, steer, throttle))
+            obs = res.observations
+            if res.info.episode_done or data.samples >= target:
+                # Count every agent that ended, also in an episode cut short by the sample
+                # target: a round rarely finishes its last episode.
+                statuses = np.asarray(res.info.statuses)
+                goals += int(np.sum(statuses == Status.GOAL))
+                ended += int(np.sum(statuses != Status.ACTIVE))
+                break
+    return {"episodes": float(episodes), "agents_ended": float(ended), "goals": float(goals)}
+
+
+def _clone_fit(
+    model: UniversalPolicy, optimizer: torch.optim.Optimizer, data: _CloneData, epochs: int,
+    minibatch: int, shuffle: torch.Generator,
+) -> tuple[float, float]:
+    """Maximise the Beta log-likelihood of the labels; return the last epoch's (nll, mae)."""
+    images = np.stack(data.images)
+    numeric = torch.from_numpy(np.stack(data.numeric))
+    alive = np.stack(data.alive)
+    idx, mask = neighbour_slots(np.stack(data.positions), alive, model.config.max_neighbours)
+    idx_t, mask_t = torch.from_numpy(idx), torch.from_numpy(mask)
+    # Clip into (0.01, 0.99): the Beta density (and its log) is unbounded at the edges.
+    targets = torch.from_numpy(np.clip(np.stack(data.labels), 0.01, 0.99))
+    valid = torch.from_numpy(alive)
+    num_frames = images.shape[0]
+    frames_per_mb = max(1, minibatch // images.shape[1])
+    model.train()
+    nll = mae = float("nan")
+    for _ in range(epochs):
+        order = torch.randperm(num_frames, generator=shuffle)
+        sum_nll = sum_mae = 0.0
+        count = 0
+        for start in range(0, num_frames, frames_per_mb):
+            mb = order[start : start + frames_per_mb]
+            x = images_to_tensor(images[mb.numpy()].reshape(-1, *images.shape[2:]))
+            out, _ = forward_frames(
+                model, x, numeric[mb].reshape(-1, numeric.shape[-1]), idx_t[mb], mask_t[mb]
+            )
+            mb_valid = valid[mb].reshape(-1)
+            target = targets[mb].reshape(-1, 2)
+            loss = -losses.masked_mean(out.distribution().log_prob(target), mb_valid)
+            optimizer.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            with torch.no_grad():
+                err = (out.mean() - target).abs().mean(dim=1)
+            n_valid = int(mb_valid.sum())
+            sum_nll += float(loss.detach()) * n_valid
+            sum_mae += float((err * mb_valid).sum())
+            count += n_valid
+        nll, mae = sum_nll / max(count, 1), sum_mae / max(count, 1)
+    model.eval()
+    return nll, mae
+
+
+def behaviour_clone(
+    out_path: str | Path,
+    samples: int = 2000,
+    epochs: int = 6,
+    dagger_rounds: int = 4,
+    minibatch: int = 64,
+    lr: float = 3e-4,
+    seed: int = 0,
+    scenario: str = "S1",
+    max_ticks: int | None = None,
+    steer_noise: float = 0.1,
+    model_config: ModelConfig | None = None,
+    num_threads: int = 2,
+    sim_overrides: dict[str, Any] | None = None,
+    tb_dir: str | Path | None = None,
+) -> dict[str, float]:
+    """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
+
+    Round 0 lets ``sim_node.core.autopilot`` drive (its command plus uniform steering noise of
+    +-``steer_noise`` executed, the clean command as the label). Plain cloning drifts off the
+    road (compounding errors), so ``dagger_rounds`` DAgger rounds (Ross et al. 2011) follow:
+    the policy's Beta mean drives, the autopilot labels the states the policy reaches, and the
+    policy is refit on everything collected. Each round adds ``samples`` agent-ticks and runs
+    ``epochs`` epochs of Beta log-likelihood maximisation (neighbour slots as at run time).
+    With ``tb_dir`` it writes TensorBoard scalars per round (``bc/nll``,
+    ``bc/mean_abs_error``, ``bc/goal_rate`` over the agents that ended, ``bc/agents_ended``,
+    ``bc/samples``) as the PPO runs do under ``<out>/tb``.
+    """
+    from sim_node.core.config import SimConfig
+    from sim_node.core.env import IntersectionEnv
+
+    torch.set_num_threads(num_threads)
+    mcfg = model_config if model_config is not None else ModelConfig()
+    seeds = np.random.SeedSequence(seed).spawn(4)
+    model = _seeded_model(mcfg, int(seeds[0].generate_state(1)[0]))
+    seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
+    noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
+    shuffle = torch.Generator().manual_seed(int(seeds[3].generate_state(1)[0]))
+    sim_kwargs: dict[str, Any] = {"scenario": scenario, "render_images": True}
+    if max_ticks is not None:
+        sim_kwargs["max_ticks"] = max_ticks
+    sim_kwargs.update(sim_overrides or {})
+    env = IntersectionEnv(SimConfig(**sim_kwargs))
+    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    data = _CloneData()
+    result: dict[str, float] = {}
+    writer = None
+    if tb_dir is not None:
+        from torch.utils.tensorboard import SummaryWriter
+
+        writer = SummaryWriter(str(tb_dir))
+    try:
+        for round_ in range(dagger_rounds + 1):
+            roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
+                                   None if round_ == 0 else model)
+            nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle)
+            driver = "autopilot" if round_ == 0 else "policy"
+            ended = int(roll["agents_ended"])
+            # A round can end before any agent does (few samples, long episodes): say so
+            # rather than log a rate of nothing.
+            goals = (f"goal rate {roll['goals'] / ended:.2f} of {ended} agents that ended"
+                     if ended else "no agent ended")
+            _LOG.info("bc round %d/%d (%s drove, %s) | %d samples | nll %.4f | "
+                      "mean-action abs error %.4f", round_, dagger_rounds, driver, goals,
+                      data.samples, nll, mae)
+            round_stats = {"nll": nll, "mean_abs_error": mae, "samples": float(data.samples),
+                           "agents_ended": float(ended)}
+            if ended:
+                round_stats["goal_rate"] = roll["goals"] / ended
+                result[f"goal_rate_round{round_}"] = round_stats["goal_rate"]
+            result.update({k: v for k, v in round_stats.items() if k != "goal_rate"})
+            if writer is not None:
+                for key, value in round_stats.items():
+                    writer.add_scalar(f"bc/{key}", value, round_)
+                writer.flush()
+    finally:
+        env.close()
+        if writer is not None:
+            writer.close()
+    ckpt_id = save_checkpoint(
+        out_path, model, method="bc",
+        extra={"samples": data.samples, "epochs": epochs, "dagger_rounds": dagger_rounds,
+               "seed": seed, "scenario": scenario, "final_nll": result["nll"],
+               "final_mean_abs_error": result["mean_abs_error"],
+               "note": "behaviour clone (DAgger) of sim_node.core.autopilot"},
+    )
+    _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
+    return result
+
+
+# ---------------------------------------------------------------------- CLI
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The command-line interface (see the module docstring)."""
+    p = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--method", required=True, choices=[*METHODS, "bc"])
+    p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
+    p.add_argument("--episodes-per-iter", type=int, default=TrainConfig.episodes_per_iter)
+    p.add_argument("--memory-size", type=int, default=TrainConfig.memory_size)
+    p.add_argument("--scenario", default="S1", choices=["S1", "S2"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-ticks", type=int, default=None, help="episode length override")
+    p.add_argument("--out", required=True, help="run folder (checkpoints, tb events)")
+    p.add_argument("--resume", default=None, help="ckpt_last.pt of the run to continue")
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop once this many iterations are done (resume later, same schedule)")
+    p.add_argument("--init-checkpoint", default=None, help="start from these weights")
+    p.add_argument("--data", nargs="+", default=None,
+                   help="learn offline from these bags (recorded live or by the collector)")
+    p.add_argument("--epochs", type=int, default=TrainConfig.update_epochs)
+    p.add_argument("--minibatches", type=int, default=TrainConfig.num_minibatches)
+    p.add_argument("--credit-sign", default=TrainConfig.credit_sign, choices=CREDIT_SIGNS,
+                   help="penalise (default) the risk an agent adds, or add it as eq. 14 prints")
+    p.add_argument("--critic-warmup", type=int, default=TrainConfig.critic_warmup_iters,
+                   help="first iterations that fit only the critic and safety heads")
+    p.add_argument("--target-kl", type=float, default=TrainConfig.target_kl,
+                   help="stop an epoch before a step whose approx-KL exceeds 1.5x this")
+    p.add_argument("--train-attack-steps", type=int, default=TrainConfig.train_attack_steps,
+                   help="rccmarl: PGD steps (after a random start) of the fresh s_A")
+    p.add_argument("--train-attack-loss", default=TrainConfig.train_attack_loss,
+                   choices=TRAIN_ATTACK_LOSSES,
+                   help="rccmarl: what the fresh s_A maximises: kl (the regulariser's own D) "
+                        "or intent (the evaluation attacker's loss)")
+    p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
+                   help="rccmarl: share of each minibatch's ticks given a fresh s_A")
+    p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
+                   help="rccmarl: fixed weight of the KL regulariser (alpha adds to it)")
+    p.add_argument("--reg-form", default=TrainConfig.reg_form, choices=REG_FORMS,
+                   help="rccmarl: D compares the full policies (paper: eq. 21's KL), their "
+                        "mean actions at the clean concentration (mean), or the distance of "
+                        "the mean actions (action)")
+    p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
+                   help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
+    p.add_argument("--attack-eps-ramp", type=int, default=TrainConfig.attack_eps_ramp_iters,
+                   help="rccmarl, ernie: grow the training attacks' eps linearly to "
+                        "attack_eps over this many actor iterations (0 = full from the start)")
+    p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
+                   help="rccmarl: cap of the Lagrange multipliers alpha and beta")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
+    p.add_argument("--bc-epochs", type=int, default=6, help="bc: epochs per round")
+    p.add_argument("--bc-dagger-rounds", type=int, default=4,
+                   help="bc: rounds where the policy drives and the autopilot labels")
+    return p
+
+
+@guarded("python -m trainer.train")
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
+    parser = build_parser()
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace an existing --out run (else refused unless --resume)")
+    args = parser.parse_args(argv)
+    if args.resume is None and os.environ.get("RANK", "0") == "0":
+        # One rank decides (under torchrun the others would find rank 0's fresh folder).
+        prepare_output(args.out, overwrite=args.overwrite, what="run folder",
+                       resume_hint=True)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    world = SINGLE
+    try:
+        world = init_from_env()
+        if world.active and args.method == "bc":
+            raise TrainerError("behaviour cloning runs in one process; start it without torchrun")
+        if args.method == "bc":
+            behaviour_clone(
+                Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
+                epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
+                scenario=args.scenario,
+                max_ticks=args.max_ticks, num_threads=args.threads,
+                tb_dir=Path(args.out) / "tb",
+            )
+            return 0
+        model_config = ModelConfig()
+        if args.init_checkpoint is not None:
+            # Fine-tuning adopts the initial checkpoint's network shape.
+            model_config = load_checkpoint(args.init_checkpoint).config
+        elif args.resume is not None:
+            model_config = load_checkpoint(args.resume).config
+        cfg = TrainConfig(
+            method=args.method, seed=args.seed, scenario=args.scenario,
+            iterations=args.iterations, episodes_per_iter=args.episodes_per_iter,
+            memory_size=args.memory_size, max_ticks=args.max_ticks,
+            update_epochs=args.epochs, num_minibatches=args.minibatches,
+            credit_sign=args.credit_sign, critic_warmup_iters=args.critic_warmup,
+            target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
+            adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
+            reg_coef=args.reg_coef, reg_form=args.reg_form,
+            train_attack_loss=args.train_attack_loss,
+            multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
+            num_threads=args.threads, model=model_config,
+        )
+        trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
+                          progress=not args.no_progress, world=world)
+        if args.resume is not None:
+            trainer.resume(args.resume)
+        trainer.train(stop_after=args.stop_after)
+    except (TrainerError, CheckpointError, ConfigError) as exc:
+        _LOG.error("%s", " ".join(str(exc).split()))  # one line, however long the cause
+        return 2
+    finally:
+        world.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,2 @@
+"""Reporting: the in-process evaluation (the paper's tables and figures) and episode videos. Pure:
+no rclpy."""

@@ -1,0 +1,687 @@
+"""Evaluation of policies under no attack and BIM attacks (paper 4.2: Tables 2-5, Fig. 6-9).
+
+``python -m trainer.evaluate --checkpoints a.pt b.pt --labels MAPPO R-CCMARL --scenario S1
+--episodes 50 --eps 0.1 --iterations 20 --variant projected --out results/s1``
+
+For every checkpoint (method) and every condition (``none``, ``agent1``, ``agent2``,
+``agent3``, ``all``) it runs the same episodes (episode ``i`` uses env seed ``seed + i``) of the
+in-process simulator. The agents act deterministically with the Beta mean. A targeted agent's
+camera image is replaced each tick by its BIM-attacked image: the attack uses the agent's own
+numeric features and its neighbours' (clean) features of the same tick, batched over the targets;
+the agent then acts on its attacked features, and its neighbours fuse those attacked features
+too, which is how the attack spreads through the communication.
+
+Metrics (docs/architecture.md conventions): per agent the success rate (final status GOAL),
+the return (sum of rewards) and the risk (``-sum P_tot`` over the agent's live ticks); per team
+the reward (sum of the agents' returns) and the risk (``-sum P_tot_system`` over the ticks). In
+the ``all`` condition the per-tick action deviation ``|a_attacked - a_clean|`` (steer, throttle;
+the clean action computed on the clean observation at the same state) is kept for Fig. 8.
+
+Outputs under ``--out``: ``table_normal.{md,csv}`` (Tables 3/4), ``table_attacks.{md,csv}``
+(Tables 2/5), ``table_team.{md,csv}`` (team reward / risk per method x condition),
+``fig_team_reward.png`` (Fig. 6-7), ``fig_action_deviation_<method>.png`` (Fig. 8),
+``fig_team_risk.png`` (Fig. 9) and ``results.json`` (config and every raw number).
+
+``--bags`` computes the same metrics from recorded bags
+(:func:`trainer.bags.dataset.load_episodes`) instead of running episodes: one bag list per method
+(``--bags A.bag --bags B.bag``), all taken as the ``none`` condition unless ``--bag-conditions``
+names one condition per ``--bags``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from rccmarl_ros.contract import Status
+
+from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
+                         unique_labels)
+from trainer.learning.distributed import SINGLE, Dist, init_from_env
+from trainer.errors import TrainerError
+from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
+from trainer.bags.schema import pre_action_risk
+
+__all__ = [
+    "CONDITIONS",
+    "EvalConfig",
+    "EpisodeMetrics",
+    "evaluate_checkpoints",
+    "metrics_from_episode",
+    "results_from_bags",
+    "write_outputs",
+    "main",
+]
+
+_LOG = logging.getLogger(__name__)
+
+#: Condition name -> targeted agent indices (agents in vehicle-id order 1, 2, 3).
+CONDITIONS: dict[str, tuple[int, ...]] = {
+    "none": (),
+    "agent1": (0,),
+    "agent2": (1,),
+    "agent3": (2,),
+    "all": (0, 1, 2),
+}
+_CONDITION_TITLES = {
+    "none": "No attack",
+    "agent1": "Attack on Agent 1",
+    "agent2": "Attack on Agent 2",
+    "agent3": "Attack on Agent 3",
+    "all": "Attack on all",
+}
+_N_AGENTS = 3
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Settings of one evaluation run (stored in ``results.json``)."""
+
+    scenario: str = "S1"
+    episodes: int = 50
+    seed: int = 0
+    eps: float = 0.1
+    iterations: int = 20
+    variant: str = DEFAULT_VARIANT
+    loss: str = "intent"
+    conditions: tuple[str, ...] = tuple(CONDITIONS)
+    max_ticks: int | None = None
+
+    def __post_init__(self) -> None:
+        unknown = [c for c in self.conditions if c not in CONDITIONS]
+        if unknown:
+            raise TrainerError(
+                f"unknown condition(s) {unknown}; use a comma-separated subset of "
+                f"{list(CONDITIONS)}"
+            )
+        if not self.conditions:
+            raise TrainerError("no conditions given; use e.g. --conditions none,all")
+        if self.episodes < 1:
+            raise TrainerError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.max_ticks is not None and self.max_ticks < 1:
+            raise TrainerError(f"--max-ticks must be >= 1, got {self.max_ticks}")
+
+    def episode_seeds(self) -> list[int]:
+        """Env seed of each episode: ``seed + i`` (the same for every method and condition)."""
+        return [self.seed + i for i in range(self.episodes)]
+
+
+@dataclass
+class EpisodeMetrics:
+    """Metrics of one episode (agents in vehicle-id order)."""
+
+    seed: int
+    success: list[bool]
+    returns: list[float]
+    risks: list[float]
+    team_reward: float
+    team_risk: float
+    ticks: int
+    statuses: list[int]
+    #: (T, N, 2) |steer|, |throttle| deviation (NaN where the agent is done); ``all`` only.
+    deviation: npt.NDArray[np.float64] | None = field(default=None, repr=False)
+
+
+def metrics_from_episode(ep: Any) -> EpisodeMetrics:
+    """Metrics of a :class:`trainer.bags.schema.EpisodeData` (e.g. read from a bag)."""
+    alive = np.asarray(ep.alive, bool)
+    rewards = np.where(alive, np.asarray(ep.rewards, np.float64), 0.0)
+    # The risk of each state a vehicle acted in, as the in-process runner sums it.
+    pre_p, _, pre_sys = pre_action_risk(ep)
+    p_tot = np.where(alive, pre_p.astype(np.float64), 0.0)
+    final = np.asarray(ep.status)[-1]
+    returns = rewards.sum(axis=0)
+    return EpisodeMetrics(
+        seed=int(ep.seed),
+        success=[bool(int(s) == Status.GOAL) for s in final],
+        returns=[float(r) for r in returns],
+        risks=[float(-r) for r in p_tot.sum(axis=0)],
+        team_reward=float(returns.sum()),
+        team_risk=float(-pre_sys.astype(np.float64).sum()),
+        ticks=int(alive.shape[0]),
+        statuses=[int(s) for s in final],
+    )
+
+
+class _Runner:
+    """Runs evaluation episodes of one model in an IntersectionEnv (no ROS)."""
+
+    def __init__(self, model: Any, cfg: EvalConfig) -> None:
+        from attacker_node.bim import AttackConfig
+        from sim_node.core.config import SimConfig
+        from sim_node.core.env import IntersectionEnv
+
+        self.model = model
+        self.cfg = cfg
+        kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
+        if cfg.max_ticks is not None:
+            kwargs["max_ticks"] = cfg.max_ticks
+        self.env = IntersectionEnv(SimConfig(**kwargs))
+        from attacker_node.errors import AttackError
+
+        try:
+            self.attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations,
+                                       variant=cfg.variant, loss=cfg.loss, seed=cfg.seed)
+        except AttackError as exc:
+            raise TrainerError(f"bad attack settings: {exc}") from exc
+        self.attack_s = 0.0
+
+    def close(self) -> None:
+        """Release the simulator."""
+        self.env.close()
+
+    @torch.no_grad()
+    def episode(self, seed: int, targets: tuple[int, ...], deviation: bool,
+                video: Path | None = None, video_label: str = "") -> EpisodeMetrics:
+        """Run one episode with ``targets`` (agent indices) attacked every tick; with ``video``
+        also write its video there (trainer.reporting.video)."""
+        from agent_node.model import images_to_tensor, raw_to_command
+        from attacker_node.bim import bim_attack, quantize_to_uint8
+
+        model = self.model
+        obs = self.env.reset(seed=seed)
+        rec = None
+        if video is not None:
+            from trainer.reporting.video import EpisodeRecorder
+
+            rec = EpisodeRecorder(self.env)
+        vids = sorted(obs)
+        n = len(vids)
+        returns = np.zeros(n)
+        risks = np.zeros(n)
+        team_risk = 0.0
+        devs: list[npt.NDArray[np.float64]] = []
+        info = self.env.last_info
+        eps_q = self.attack.eps if self.attack.variant == "projected" else None
+        ticks = 0
+        while True:
+            tick = observe(obs, vids)
+            alive = tick.alive
+            sel = [i for i in targets if i < n and alive[i]]
+            attacked = None
+
+            def attack(x: Any, num: Any, clean: Any, idx: Any, mask: Any) -> Any:
+                """BIM on the targets' images; they act on and share the attacked features."""
+                nonlocal attacked
+                start = time.perf_counter()
+                s = torch.tensor(sel, dtype=torch.long)
+                res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], self.attack)
+                adv_u8 = quantize_to_uint8(res.adv_images, x[s], eps_q)
+                feats = clean.clone()
+                with torch.no_grad():
+                    feats[s] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])
+                self.attack_s += time.perf_counter() - start
+                attacked = tick.images.copy()
+                attacked[sel] = adv_u8.numpy()
+                return feats
+
+            on = bool(sel) and self.attack.iterations > 0 and self.attack.eps > 0
+            step = policy_step(model, tick, attack if on else None)
+            out = step.out
+            steer, throttle = raw_to_command(out.mean())
+            if deviation:
+                with torch.no_grad():
+                    clean = model.heads(step.clean_features, step.clean_features[step.idx],
+                                        step.mask)
+                c_steer, c_throttle = raw_to_command(clean.mean())
+                d = torch.stack(((steer - c_steer).abs(), (throttle - c_throttle).abs()), 1)
+                d_np = d.double().numpy()
+                d_np[~alive] = np.nan
+                devs.append(d_np)
+            if info is not None:
+                risks -= np.where(alive, in_vehicle_order(info, "p_tot", vids), 0.0)
+                team_risk -= float(info.p_tot_system)
+            if rec is not None:
+                rec.before_step(obs, out.mean().double().numpy(), attacked)
+            res_step = self.env.step(commands(tick, steer, throttle))
+            if rec is not None:
+                rec.after_step(res_step)
+            returns += np.array([res_step.rewards.get(v, 0.0) if alive[i] else 0.0
+                                 for i, v in enumerate(vids)])
+            ticks += 1
+            info = res_step.info
+            obs = res_step.observations
+            if bool(getattr(info, "episode_done", False)) or all(obs[v].done for v in vids):
+                break
+        statuses = [int(obs[v].status) for v in vids]
+        if rec is not None and video is not None:
+            from trainer.reporting.video import write_video
+
+            write_video(rec.episode(), video, label=video_label)
+        return EpisodeMetrics(
+            seed=seed,
+            success=[s == Status.GOAL for s in statuses],
+            returns=[float(r) for r in returns],
+            risks=[float(r) for r in risks],
+            team_reward=float(returns.sum()),
+            team_risk=team_risk,
+            ticks=ticks,
+            statuses=statuses,
+            deviation=np.stack(devs) if deviation else None,
+        )
+
+
+def _load_models(paths: list[str]) -> list[Any]:
+    """Load every checkpoint; all must share the first one's network shape."""
+    from agent_node.checkpoint import CheckpointError, LoadedCheckpoint, load_checkpoint
+
+    if not paths:
+        raise TrainerError("no checkpoints given; pass --checkpoints A.pt [B.pt ...]")
+    loaded: list[LoadedCheckpoint] = []
+    for path in paths:
+        if not Path(path).is_file():
+            raise TrainerError(f"checkpoint {path} does not exist")
+        expect = loaded[0].config if loaded else None
+        try:
+            loaded.append(load_checkpoint(path, expect_config=expect))
+        except CheckpointError as exc:
+            if expect is not None and "differs from the expected" in str(exc):
+                raise TrainerError(
+                    f"checkpoint {path} has another network shape than {paths[0]} "
+                    f"(all evaluated checkpoints must share one ModelConfig): {exc}"
+                ) from exc
+            raise TrainerError(f"cannot load checkpoint {path}: {exc}") from exc
+    return loaded
+
+
+def evaluate_checkpoints(
+    paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
+    videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
+    world: Dist = SINGLE,
+) -> dict[str, Any]:
+    """Run every checkpoint under every condition; return the raw results (``results.json``).
+
+    ``videos`` > 0 writes a video of each of the first ``videos`` episodes per method and
+    condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``). With several
+    ranks (``torchrun``), rank r runs the episodes ``i`` with ``i % world_size == r`` of every
+    condition and the metrics are gathered in episode order: an episode depends only on its
+    seed, so the results equal a one-process run's (``seconds_per_episode`` is the wall time
+    of the condition over its episode count).
+    """
+    if videos and video_dir is not None:
+        Path(video_dir).mkdir(parents=True, exist_ok=True)
+    from tqdm import tqdm
+
+    if len(labels) != len(paths):
+        raise TrainerError(f"{len(labels)} labels for {len(paths)} checkpoints; give one each")
+    if len(set(labels)) != len(labels):
+        raise TrainerError(f"labels must be unique, got {labels}")
+    loaded = _load_models(paths)
+    seeds = cfg.episode_seeds()
+    methods: dict[str, Any] = {}
+    timing: dict[str, float] = {}
+    total = len(paths) * len(cfg.conditions) * len(seeds)
+    bar = tqdm(total=total, desc="evaluate", unit="ep", disable=not progress)
+    try:
+        for label, path, ck in zip(labels, paths, loaded):
+            runner = _Runner(ck.model, cfg)
+            per_cond: dict[str, list[EpisodeMetrics]] = {}
+            try:
+                for cond in cfg.conditions:
+                    start = time.perf_counter()
+                    eps_list = []
+                    for i, seed in enumerate(seeds):
+                        if i % world.world_size != world.rank:
+                            continue
+                        bar.set_postfix_str(f"{label}/{cond}")
+                        video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
+                                 if i < videos and video_dir is not None else None)
+                        eps_list.append(runner.episode(
+                            seed, CONDITIONS[cond], cond == "all", video,
+                            f"{label}: {_CONDITION_TITLES[cond]}"))
+                        bar.update(1)
+                    if world.active:
+                        # rank r holds episodes r, r + W, ...: interleave them back in order
+                        parts = world.gather(eps_list)
+                        eps_list = [parts[i % world.world_size][i // world.world_size]
+                                    for i in range(len(seeds))]
+                    per_cond[cond] = eps_list
+                    timing[f"{label}/{cond}"] = (time.perf_counter() - start) / len(seeds)
+            finally:
+                runner.close()
+            methods[label] = {"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,
+                              "method": ck.method, "conditions": per_cond}
+    finally:
+        bar.close()
+    return {"config": _config_dict(cfg), "seeds": seeds, "methods": methods,
+            "seconds_per_episode": timing, "source": "in-process"}
+
+
+def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
+    d = asdict(cfg)
+    d["conditions"] = list(cfg.conditions)
+    return d
+
+
+# ---------------------------------------------------------------------------- aggregation
+def _agg(eps: list[EpisodeMetrics]) -> dict[str, Any]:
+    succ = np.array([e.success for e in eps], float)
+    ret = np.array([e.returns for e in eps], float)
+    risk = np.array([e.risks for e in eps], float)
+    team_r = np.array([e.team_reward for e in eps], float)
+    team_k = np.array([e.team_risk for e in eps], float)
+    return {
+        "success_rate": succ.mean(0).tolist(),
+        "return": ret.mean(0).tolist(),
+        "risk": risk.mean(0).tolist(),
+        "team_reward_mean": float(team_r.mean()),
+        "team_reward_std": float(team_r.std()),
+        "team_risk_mean": float(team_k.mean()),
+        "team_risk_std": float(team_k.std()),
+        "team_rewards": team_r.tolist(),
+        "team_risks": team_k.tolist(),
+    }
+
+
+def _serialise(results: dict[str, Any]) -> dict[str, Any]:
+    """JSON-ready copy: episodes as dicts, summaries added, deviations as lists (NaN -> null)."""
+    out = {k: v for k, v in results.items() if k != "methods"}
+    out["methods"] = {}
+    for label, m in results["methods"].items():
+        conds = {}
+        for cond, eps in m["conditions"].items():
+            episodes = []
+            for e in eps:
+                d = {k: v for k, v in asdict(e).items() if k != "deviation"}
+                if e.deviation is not None:
+                    d["deviation"] = [[[None if math.isnan(x) else x for x in a] for a in t]
+                                      for t in e.deviation.tolist()]
+                episodes.append(d)
+            conds[cond] = {"summary": _agg(eps), "episodes": episodes}
+        out["methods"][label] = {**{k: v for k, v in m.items() if k != "conditions"},
+                                 "conditions": conds}
+    return out
+
+
+# ---------------------------------------------------------------------------- tables
+_METRICS = (("Success rate", "success_rate"), ("Return", "return"), ("Risk", "risk"))
+_AGENT_COLS = [f"Agent {i + 1}" for i in range(_N_AGENTS)]
+
+
+def _write_table(out: Path, name: str, header: list[str], rows: list[list[str]],
+                 title: str) -> None:
+    with open(out / f"{name}.csv", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(header)
+        w.writerows(rows)
+    lines = [f"**{title}**", "", "| " + " | ".join(header) + " |",
+             "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+
+
+def _fmt(v: float) -> str:
+    return f"{v:.2f}"
+
+
+def _write_tables(out: Path, ser: dict[str, Any]) -> list[str]:
+    methods = ser["methods"]
+    conds = ser["config"]["conditions"]
+    written = []
+    if "none" in conds:
+        rows = []
+        for label, m in methods.items():
+            s = m["conditions"]["none"]["summary"]
+            for i, (title, key) in enumerate(_METRICS):
+                rows.append([label if i == 0 else "", title, *map(_fmt, s[key])])
+        _write_table(out, "table_normal", ["Method", "Metrics", *_AGENT_COLS], rows,
+                     "Individual performance, normal (no attack) observations "
+                     f"({ser['config']['scenario']})")
+        written.append("table_normal")
+    attacks = [c for c in conds if c != "none"]
+    if attacks:
+        header = ["Method", "Metrics"] + [f"{_CONDITION_TITLES[c]}: {a}"
+                                          for c in attacks for a in _AGENT_COLS]
+        rows = []
+        for label, m in methods.items():
+            for i, (title, key) in enumerate(_METRICS):
+                vals = [_fmt(v) for c in attacks for v in m["conditions"][c]["summary"][key]]
+                rows.append([label if i == 0 else "", title, *vals])
+        _write_table(out, "table_attacks", header, rows,
+                     "Individual performance under attacks "
+                     f"({ser['config']['scenario']}, eps={ser['config']['eps']}, "
+                     f"BIM-{ser['config']['iterations']} {ser['config']['variant']})")
+        written.append("table_attacks")
+    rows = []
+    for label, m in methods.items():
+        for c in conds:
+            s = m["conditions"][c]["summary"]
+            rows.append([label, _CONDITION_TITLES[c],
+                         f"{s['team_reward_mean']:.2f} ± {s['team_reward_std']:.2f}",
+                         f"{s['team_risk_mean']:.2f} ± {s['team_risk_std']:.2f}"])
+    _write_table(out, "table_team", ["Method", "Condition", "Team reward", "Team risk"], rows,
+                 "Team reward and team risk (mean ± std over episodes)")
+    written.append("table_team")
+    return written
+
+
+# ---------------------------------------------------------------------------- figures
+def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = ser["methods"]
+    conds = ser["config"]["conditions"]
+    written = []
+    # Fig. 6-7: team reward per episode, one subplot per condition, one line per method.
+    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.4), squeeze=False)
+    for ax, c in zip(axes[0], conds):
+        for j, (label, m) in enumerate(methods.items()):
+            s = m["conditions"][c]["summary"]
+            r = np.array(s["team_rewards"])
+            x = np.arange(1, len(r) + 1)
+            color = f"C{j}"
+            ax.plot(x, r, color=color, lw=1.2, label=label)
+            ax.axhline(s["team_reward_mean"], color=color, lw=0.7, ls="--")
+            ax.fill_between(x, s["team_reward_mean"] - s["team_reward_std"],
+                            s["team_reward_mean"] + s["team_reward_std"], color=color,
+                            alpha=0.15)
+        ax.set_title(_CONDITION_TITLES[c])
+        ax.set_xlabel("episode")
+        ax.set_ylabel("team reward")
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig_team_reward.png", dpi=100)
+    plt.close(fig)
+    written.append("fig_team_reward.png")
+    # Fig. 8: action deviation over the first all-attacked episode, per agent.
+    if "all" in conds:
+        for label, m in results["methods"].items():
+            dev = m["conditions"]["all"][0].deviation
+            if dev is None:  # from bags: no clean counterfactual action
+                continue
+            name = f"fig_action_deviation_{_safe(label)}.png"
+            series = {a + 1: (np.arange(dev.shape[0]), dev[:, a, 0], dev[:, a, 1])
+                      for a in range(dev.shape[1])}
+            plot_action_deviation(out / name, label, series)
+            written.append(name)
+    # Fig. 9: team risk per method, no attack vs all attacked.
+    shown = [c for c in ("none", "all") if c in conds]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(methods), 3.4))
+    width = 0.8 / max(len(shown), 1)
+    for k, c in enumerate(shown):
+        means = [m["conditions"][c]["summary"]["team_risk_mean"] for m in methods.values()]
+        stds = [m["conditions"][c]["summary"]["team_risk_std"] for m in methods.values()]
+        ax.bar(np.arange(len(methods)) + k * width, means, width, yerr=stds, capsize=3,
+               label=_CONDITION_TITLES[c])
+    ax.set_xticks(np.arange(len(methods)) + width * (len(shown) - 1) / 2, list(methods))
+    ax.set_ylabel("team risk")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "fig_team_risk.png", dpi=100)
+    plt.close(fig)
+    written.append("fig_team_risk.png")
+    return written
+
+
+def _safe(label: str) -> str:
+    return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
+
+
+def plot_action_deviation(path: Path, title: str,
+                          series: dict[int, tuple[Any, Any, Any]]) -> None:
+    """Fig. 8: |attacked - clean| steer and throttle per agent over one episode.
+
+    ``series`` maps agent id -> (ticks, steer deviations, throttle deviations).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = ("tab:blue", "tab:red", "tab:green")
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for j, (agent, (ticks, steer, throttle)) in enumerate(sorted(series.items())):
+        for a, values in enumerate((steer, throttle)):
+            axes[a].plot(ticks, values, color=colours[j % 3], label=f"Agent {agent}")
+    for a, name in enumerate(("steering", "throttle")):
+        axes[a].set_title(f"{title}: {name} deviation (all attacked)")
+        axes[a].set_xlabel("time step")
+        axes[a].set_ylabel(f"|{name} attacked - clean|")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def write_outputs(out: str | os.PathLike[str], results: dict[str, Any]) -> dict[str, Any]:
+    """Write tables, figures and ``results.json`` under ``out``; return the JSON dict."""
+    target = Path(out)
+    target.mkdir(parents=True, exist_ok=True)
+    ser = _serialise(results)
+    tables = _write_tables(target, ser)
+    figures = _write_figures(target, results, ser)
+    ser["outputs"] = {"tables": tables, "figures": figures}
+    (target / "results.json").write_text(json.dumps(ser, indent=1, allow_nan=False))
+    _LOG.info("wrote %d tables, %d figures and results.json to %s", len(tables),
+              len(figures), target)
+    return ser
+
+
+def results_from_bags(bag_groups: list[list[str]], labels: list[str],
+                      conditions: list[str], cfg: EvalConfig) -> dict[str, Any]:
+    """Metrics of recorded episodes; one bag list per method, one condition per list.
+
+    A label may repeat (one group per condition of a method); the raw results go to
+    :func:`write_outputs` like :func:`evaluate_checkpoints`'.
+    """
+    from trainer.bags.dataset import load_episodes
+
+    if len(labels) != len(bag_groups):
+        raise TrainerError(f"{len(labels)} labels for {len(bag_groups)} --bags groups")
+    methods: dict[str, Any] = {}
+    for label, bags, cond in zip(labels, bag_groups, conditions):
+        try:
+            eps = load_episodes(bags).episodes
+        except TrainerError as exc:
+            raise TrainerError(f"--bags {bags}: {exc} (record the sim's step info and the "
+                               "agents' vehicle state / action topics)") from exc
+        if not eps:
+            raise TrainerError(f"--bags {bags}: no episodes found")
+        entry = methods.setdefault(label, {"checkpoint": "", "checkpoint_id": "",
+                                           "method": "", "conditions": {}})
+        entry["conditions"][cond] = [metrics_from_episode(e) for e in eps]
+    return {"config": _config_dict(cfg), "seeds": [], "methods": methods,
+            "seconds_per_episode": {}, "source": "bags"}
+
+
+@guarded("python -m trainer.evaluate")
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; see the module docstring."""
+    parser = argparse.ArgumentParser(
+        prog="python -m trainer.evaluate",
+        description="Evaluate policies under no attack and BIM attacks (paper Tables 2-5, "
+        "Figures 6-9).")
+    parser.add_argument("--checkpoints", nargs="+", default=[], type=existing_file,
+                        help="policy checkpoints")
+    parser.add_argument("--labels", nargs="+", default=None, help="one name per method")
+    parser.add_argument("--bags", nargs="+", action="append", default=None,
+                        help="recorded bags of one method instead of in-process runs "
+                        "(repeat per method)")
+    parser.add_argument("--bag-conditions", default=None,
+                        help="comma-separated condition of each --bags group (default none)")
+    parser.add_argument("--scenario", default="S1")
+    parser.add_argument("--episodes", type=positive_int, default=50)
+    parser.add_argument("--eps", type=float, default=0.1)
+    parser.add_argument("--iterations", type=nonnegative_int, default=20)
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
+    parser.add_argument("--loss", default="intent")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--max-ticks", type=positive_int, default=None)
+    parser.add_argument("--threads", type=positive_int, default=2)
+    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--videos", type=int, default=0, metavar="N",
+                        help="write a video of each of the first N episodes per method and "
+                        "condition into <out>/videos")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    args = parser.parse_args(argv)
+    if not args.checkpoints and not args.bags:
+        parser.error("give --checkpoints or --bags")
+    if args.labels is not None and len(set(args.labels)) != len(args.labels):
+        parser.error(f"--labels must be unique, got {args.labels}")
+    if os.environ.get("RANK", "0") == "0":  # one rank decides (torchrun)
+        prepare_output(args.out, overwrite=args.overwrite)
+    if args.videos < 0:
+        parser.error(f"--videos must be >= 0, got {args.videos}")
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    torch.set_num_threads(args.threads)
+    conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    if args.bags:
+        bag_conds = ([c.strip() for c in args.bag_conditions.split(",")]
+                     if args.bag_conditions else ["none"] * len(args.bags))
+        if len(bag_conds) != len(args.bags):
+            raise TrainerError("--bag-conditions needs one condition per --bags group")
+        conditions = tuple(dict.fromkeys(bag_conds))
+    cfg = EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
+                     eps=args.eps, iterations=args.iterations, variant=args.variant,
+                     loss=args.loss, conditions=conditions, max_ticks=args.max_ticks)
+    if args.bags:
+        labels = args.labels or [f"bags{i + 1}" for i in range(len(args.bags))]
+        results = results_from_bags(args.bags, labels, bag_conds, cfg)
+        missing = [(lb, c) for lb, m in results["methods"].items() for c in conditions
+                   if c not in m["conditions"]]
+        if missing:
+            raise TrainerError(f"--bags: method/condition pairs without bags: {missing}; "
+                               "give every label a bag for every condition")
+        for label, bags, cond in zip(labels, args.bags, bag_conds):
+            for bag in bags if args.videos > 0 else []:
+                from trainer.reporting.render_episode import render_bag
+
+                render_bag(bag, Path(args.out) / "videos", max_episodes=args.videos,
+                           prefix=f"{_safe(label)}_{cond}_{Path(bag).name}_")
+    else:
+        labels = args.labels or unique_labels(args.checkpoints)
+        world = init_from_env()
+        try:
+            results = evaluate_checkpoints(
+                args.checkpoints, labels, cfg, progress=not args.no_progress and world.is_main,
+                videos=args.videos, video_dir=Path(args.out) / "videos", world=world)
+        finally:
+            world.close()
+        if not world.is_main:
+            return 0
+    write_outputs(args.out, results)
+    for key, sec in results["seconds_per_episode"].items():
+        _LOG.info("%s: %.2f s per episode", key, sec)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
