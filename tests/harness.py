@@ -132,7 +132,7 @@ class NodeProcess:
 
 
 @dataclass
-class Collector:
+class TopicMessages:
     """Messages received by the probe on one topic."""
 
     topic: str
@@ -406,11 +406,11 @@ class RosSystem:
             raise HarnessError(f"service {name} not available within {timeout_s:.0f} s")
         return self.wait_future(client.call_async(request), timeout_s)
 
-    def collect(self, topic: str, msg_type: Any, depth: int = 1000) -> Collector:
+    def collect(self, topic: str, msg_type: Any, depth: int = 1000) -> TopicMessages:
         """Subscribe the probe to ``topic`` (reliable, deep history) and collect messages."""
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
-        collector = Collector(topic)
+        collector = TopicMessages(topic)
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         sub = self.probe.node.create_subscription(msg_type, topic, collector._cb, qos)
         self._subscriptions.setdefault(topic, []).append(sub)

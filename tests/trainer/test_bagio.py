@@ -88,6 +88,12 @@ def test_typestore_from_source_tree_equals_installed() -> None:
     assert a.hash_rihs01(bagio.T_CONTROL) == b.hash_rihs01(bagio.T_CONTROL)
 
 
+def test_msg_dir_falls_back_to_the_checkout(monkeypatch: pytest.MonkeyPatch) -> None:
+    # no installed rccmarl_msgs in AMENT_PREFIX_PATH: the checkout's own .msg folder is used
+    monkeypatch.setenv("AMENT_PREFIX_PATH", "")
+    assert bagio.find_msg_dir() == Path(__file__).resolve().parents[2] / "rccmarl_msgs" / "msg"
+
+
 def test_round_trip_every_field(tmp_path: Path) -> None:
     eps = [make_episode(0, ticks=6, done_at={1: 3}, features_dim=4),
            make_episode(1, ticks=4, done_at={0: 3, 1: 3, 2: 3}, features_dim=4)]

@@ -125,8 +125,8 @@ def find_msg_dir() -> Path:
         msg_dir = Path(prefix, "share", "rccmarl_msgs", "msg")
         if marker.is_file() and msg_dir.is_dir():
             return msg_dir
-    # trainer/trainer/bags/bagio.py -> repository root is three levels up.
-    repo_dir = Path(__file__).resolve().parents[2] / "rccmarl_msgs" / "msg"
+    # trainer/trainer/bags/bagio.py: parents[3] is the repository root
+    repo_dir = Path(__file__).resolve().parents[3] / "rccmarl_msgs" / "msg"
     if repo_dir.is_dir():
         return repo_dir
     raise BagError(
