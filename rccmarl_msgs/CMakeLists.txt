@@ -18,18 +18,14 @@ rosidl_generate_interfaces(${PROJECT_NAME}
   DEPENDENCIES std_msgs
 )
 
-# rccmarl_ros: the wire contract (topics, QoS, frame ids, image codec, statuses, actions) and
-# the helpers shared by the nodes' ROS shells (parameters from configs, clean exit)
-ament_python_install_package(rccmarl_ros)
+# The Python helpers of the nodes (wire contract, signing, node lifecycle) are the package
+# rccmarl_common (ament_python); this package holds the interfaces only.
 
 if(BUILD_TESTING)
   # `colcon test` runs this package's tests with ctest: the suite's message tests (the one copy,
   # which `make test` runs too), from the repository root so that its pytest.ini applies.
   find_package(ament_cmake_pytest REQUIRED)
   ament_add_pytest_test(messages "${CMAKE_CURRENT_SOURCE_DIR}/../tests/workspace/test_messages.py"
-    WORKING_DIRECTORY "${CMAKE_CURRENT_SOURCE_DIR}/.."
-    TIMEOUT 300)
-  ament_add_pytest_test(auth "${CMAKE_CURRENT_SOURCE_DIR}/../tests/workspace/test_auth.py"
     WORKING_DIRECTORY "${CMAKE_CURRENT_SOURCE_DIR}/.."
     TIMEOUT 300)
 endif()

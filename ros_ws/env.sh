@@ -73,7 +73,7 @@ fi
 # RCCMARL_AUTH_KEY_FILE names another; `ros2 run sim_node keygen --overwrite` makes a new one.
 export RCCMARL_AUTH_KEY_FILE="${RCCMARL_AUTH_KEY_FILE:-$RCCMARL_WS/auth/run.key}"
 if [ ! -e "$RCCMARL_AUTH_KEY_FILE" ]; then
-  python -c 'import sys; from rccmarl_ros.auth import create_key_file as c; c(sys.argv[1])' \
+  python -c 'import sys; from rccmarl_common.auth import create_key_file as c; c(sys.argv[1])' \
     "$RCCMARL_AUTH_KEY_FILE" || echo "rccmarl: could not create $RCCMARL_AUTH_KEY_FILE" >&2
 fi
 # Unbuffered Python output, so node logs appear as they happen when piped to files.

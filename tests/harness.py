@@ -33,7 +33,7 @@ from typing import Any
 
 import pytest
 
-from rccmarl_ros.node_util import format_param, ros2_run_command  # noqa: F401 (re-exported)
+from rccmarl_common.node_util import format_param, ros2_run_command  # noqa: F401 (re-exported)
 
 # The network rule: this process (the probe) and every child stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -222,7 +222,7 @@ class RosSystem:
             RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}]: {message}",
         )
         # a message-auth key of the test's own (docs/security.md); tests sign with auth()
-        from rccmarl_ros.auth import ENV_KEY_FILE, create_key_file
+        from rccmarl_common.auth import ENV_KEY_FILE, create_key_file
 
         self.key_file = create_key_file(workdir / "run.key", overwrite=True)
         self.env[ENV_KEY_FILE] = str(self.key_file)
@@ -232,9 +232,9 @@ class RosSystem:
         self._names = itertools.count()
 
     def auth(self) -> Any:
-        """An :class:`rccmarl_ros.auth.Authenticator` with the test's key (to sign as the
+        """An :class:`rccmarl_common.auth.Authenticator` with the test's key (to sign as the
         system's own nodes do)."""
-        from rccmarl_ros.auth import Authenticator, load_key
+        from rccmarl_common.auth import Authenticator, load_key
 
         return Authenticator(load_key(self.key_file))
 

@@ -12,6 +12,7 @@
   <exec_depend>sensor_msgs</exec_depend>
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>rccmarl_msgs</exec_depend>
+  <exec_depend>rccmarl_common</exec_depend>
   <exec_depend>sim_node</exec_depend>
   <exec_depend>agent_node</exec_depend>
   <exec_depend>attacker_node</exec_depend>

@@ -35,11 +35,11 @@ from agent_node.convert import (
 from agent_node.runner import AgentConfig, CameraWatch, PolicyRunner, TickExchange
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
-from rccmarl_ros import contract as wire
-from rccmarl_ros.auth import AuthError, Authenticator
-from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
-from rccmarl_ros.throttle import KindThrottle
-from rccmarl_ros.writers import WriterWatch, new_strangers
+from rccmarl_common import contract as wire
+from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_common.throttle import KindThrottle
+from rccmarl_common.writers import WriterWatch, new_strangers
 
 QOS = wire.rclpy_qos()
 READER_QOS = wire.rclpy_qos(wire.READER_QOS)

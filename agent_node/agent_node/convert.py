@@ -13,7 +13,7 @@ import numpy as np
 import numpy.typing as npt
 
 from agent_node.errors import AgentError
-from rccmarl_ros.contract import ImageError, decode_image, encode_image
+from rccmarl_common.contract import ImageError, decode_image, encode_image
 
 #: order of the paper's 5 numeric features in VehicleState (docs/architecture.md)
 NUMERIC_FIELDS = ("throttle", "velocity_mps", "steer", "center_offset_m", "heading_error_rad")

@@ -35,7 +35,7 @@ import torch.nn.functional as nnf
 from torch import nn
 
 from agent_node.errors import ModelError
-from rccmarl_ros import contract as wire
+from rccmarl_common import contract as wire
 
 __all__ = [
     "NUMERIC_FEATURES",
@@ -205,7 +205,7 @@ class PolicyOutput:
 
 def raw_to_command(raw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Map raw actions ``(..., 2)`` in [0, 1] to ``(steer [-1, 1], throttle [0, 1])`` (the
-    wire contract's mapping, :func:`rccmarl_ros.contract.raw_to_command`)."""
+    wire contract's mapping, :func:`rccmarl_common.contract.raw_to_command`)."""
     return wire.raw_to_command(raw[..., 0], raw[..., 1])
 
 

@@ -20,7 +20,7 @@ import torch
 from agent_node.checkpoint import LoadedCheckpoint, default_checkpoint_path, load_checkpoint
 from agent_node.errors import AgentError
 from agent_node.model import images_to_tensor, order_neighbours, raw_to_command
-from rccmarl_ros.writers import DEFAULT_TRUSTED
+from rccmarl_common.writers import DEFAULT_TRUSTED
 
 
 @dataclass(frozen=True)

@@ -38,9 +38,9 @@ from attacker_node.errors import AttackError
 from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, AttackJob, Emit, \
     StateInfo
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
-from rccmarl_ros import contract as wire
-from rccmarl_ros.node_util import ParameterError, declare_config, run
-from rccmarl_ros.throttle import KindThrottle
+from rccmarl_common import contract as wire
+from rccmarl_common.node_util import ParameterError, declare_config, run
+from rccmarl_common.throttle import KindThrottle
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = wire.rclpy_qos()

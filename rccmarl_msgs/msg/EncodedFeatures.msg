@@ -11,4 +11,4 @@ float64 x_m                      # sender position, lets receivers order neighbo
 float64 y_m
 bool done                        # sender's vehicle is done: receivers stop waiting for it
 float32[] features               # feature vector, length = model feature_dim
-uint8[] auth_tag                 # HMAC-SHA256 of the fields above (rccmarl_ros.auth); empty = unsigned
+uint8[] auth_tag                 # HMAC-SHA256 of the fields above (rccmarl_common.auth); empty = unsigned

@@ -19,4 +19,4 @@ bool deterministic               # true: Beta mean was taken; false: sampled
 uint8 neighbours_used            # neighbours' feature vectors fused into this decision
 bool neighbours_timed_out        # true: acted without some neighbour's features for this tick
 string checkpoint_id             # identity of the policy that produced the command
-uint8[] auth_tag                 # HMAC-SHA256 of the fields above (rccmarl_ros.auth); empty = unsigned
+uint8[] auth_tag                 # HMAC-SHA256 of the fields above (rccmarl_common.auth); empty = unsigned

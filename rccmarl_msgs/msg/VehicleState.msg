@@ -35,4 +35,4 @@ uint8 STATUS_OFF_ROUTE=4         # deviation or angle limit exceeded
 uint8 STATUS_TIME_LIMIT=5
 uint8 status
 bool done
-uint8[] auth_tag                 # HMAC-SHA256 of the fields above by the sim (rccmarl_ros.auth); empty = unsigned
+uint8[] auth_tag                 # HMAC-SHA256 of the fields above by the sim (rccmarl_common.auth); empty = unsigned

@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
-from rccmarl_ros.contract import FRAME_ID, encode_image
+from rccmarl_common.contract import FRAME_ID, encode_image
 from sensor_msgs.msg import Image
 from sim_node.core.env import AgentObservation, StepInfoData, TrafficData, VehicleCommand
 from sim_node.core.errors import SimError

@@ -15,9 +15,9 @@ from dataclasses import dataclass
 from rclpy.node import Node
 
 from rccmarl_msgs.msg import VehicleControl, VehicleState
-from rccmarl_ros import contract as wire
-from rccmarl_ros.auth import AuthError, Authenticator
-from rccmarl_ros.node_util import ParameterError, declare_config, run
+from rccmarl_common import contract as wire
+from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.node_util import ParameterError, declare_config, run
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 

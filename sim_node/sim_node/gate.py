@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from rccmarl_ros.writers import DEFAULT_TRUSTED
+from rccmarl_common.writers import DEFAULT_TRUSTED
 from sim_node.core.env import StepInfoData, VehicleCommand
 from sim_node.core.errors import SimError
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from rccmarl_ros.auth import ENV_KEY_FILE, AuthError, create_key_file, resolve_key_file
+from rccmarl_common.auth import ENV_KEY_FILE, AuthError, create_key_file, resolve_key_file
 
 
 def main(argv: list[str] | None = None) -> int:

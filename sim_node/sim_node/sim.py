@@ -30,10 +30,10 @@ from sensor_msgs.msg import Image
 
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ResetEpisode
-from rccmarl_ros import contract as wire
-from rccmarl_ros.auth import AuthError, Authenticator
-from rccmarl_ros.node_util import ParameterError, Throttle, declare_config, run
-from rccmarl_ros.writers import WriterWatch, new_strangers
+from rccmarl_common import contract as wire
+from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_common.writers import WriterWatch, new_strangers
 from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
                               traffic_msg)
 from sim_node.core.config import SCENARIOS, SimConfig

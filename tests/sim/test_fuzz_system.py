@@ -55,7 +55,7 @@ class Fuzzer:
 
     def __init__(self, ros_system, infos) -> None:
         from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
-        from rccmarl_ros.auth import Authenticator
+        from rccmarl_common.auth import Authenticator
         from sensor_msgs.msg import Image
 
         self.infos = infos

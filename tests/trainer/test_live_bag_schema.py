@@ -1,6 +1,6 @@
 """A bag recorded from the live ROS system and one from the in-process collector look the same
 to the trainer: same topics, same EpisodeData layout, and both train; message by message they
-carry the same wire contract (rccmarl_ros.contract: topics, types, frame ids, image codec,
+carry the same wire contract (rccmarl_common.contract: topics, types, frame ids, image codec,
 stamps) and, for the same episode seed, the same tick-0 observations."""
 
 from __future__ import annotations
@@ -59,7 +59,7 @@ def test_live_and_collector_bags_give_the_same_schema(ros_system, tmp_path):
 def _messages_by_tick(bag):
     """``{topic: {tick: message}}`` of a bag (images by their stamp's tick), its topic types,
     and the stamp of tick 0."""
-    from rccmarl_ros import contract as wire
+    from rccmarl_common import contract as wire
     from trainer.bags.bagio import deserialize, open_bag, stamp_to_ns
 
     opened = open_bag(bag)
@@ -82,7 +82,7 @@ def _messages_by_tick(bag):
 def test_collector_and_live_bags_carry_the_same_wire_contract(ros_system, tmp_path):
     """Field by field, for the fields the contract governs, and tick 0's observations (they
     precede any action, so the policies' samples do not matter) for the same episode seed."""
-    from rccmarl_ros import contract as wire
+    from rccmarl_common import contract as wire
     from trainer.bags.bagio import stamp_to_ns
     from trainer.rollout.collector import main as collect_main
 

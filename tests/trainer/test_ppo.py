@@ -8,7 +8,7 @@ import torch
 
 from agent_node.model import ModelConfig, UniversalPolicy
 from attacker_node.bim import intent_loss
-from rccmarl_ros.contract import Status
+from rccmarl_common.contract import Status
 from trainer.learning import losses
 from trainer.learning import ppo
 from trainer.learning.config import METHODS, TrainConfig

@@ -17,7 +17,7 @@ import yaml
 
 REPO = Path(__file__).resolve().parents[2]
 WS = REPO / "ros_ws"
-PYTHON_PACKAGES = ["sim_node", "agent_node", "attacker_node", "trainer"]
+PYTHON_PACKAGES = ["rccmarl_common", "sim_node", "agent_node", "attacker_node", "trainer"]
 
 
 def test_every_test_area_belongs_to_exactly_one_package():

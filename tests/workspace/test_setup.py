@@ -55,7 +55,8 @@ def test_clean_clone_builds_and_runs(tmp_path):
     build = subprocess.run(["bash", str(clone / "ros_ws" / "setup.sh")], env=env, text=True,
                            capture_output=True, timeout=600)
     assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
-    for pkg in ["rccmarl_msgs", "sim_node", "agent_node", "attacker_node", "trainer"]:
+    for pkg in ["rccmarl_msgs", "rccmarl_common", "sim_node", "agent_node", "attacker_node",
+                "trainer"]:
         assert (clone / "ros_ws" / "install" / pkg).is_dir(), pkg
     check = subprocess.run(
         ["bash", "-c", f'source "{clone}/ros_ws/env.sh" && ros2 pkg prefix sim_node && '

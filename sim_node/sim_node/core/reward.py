@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rccmarl_ros.contract import Status
+from rccmarl_common.contract import Status
 from sim_node.core.config import SimConfig
 
 __all__ = ["Status", "angle_factor", "deviation_factor", "step_reward", "terminal_reward",

@@ -43,8 +43,8 @@ from rosbags.rosbag2.storage_mcap import McapWriter
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from rccmarl_ros import contract as wire
-from rccmarl_ros.contract import (GLOBAL_TOPIC_TYPES, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE,
+from rccmarl_common import contract as wire
+from rccmarl_common.contract import (GLOBAL_TOPIC_TYPES, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE,
                                   LEAF_CONTROL, LEAF_FEATURES, LEAF_IMAGE, LEAF_STATE,
                                   T_ATTACK_REPORT, T_CLOCK, T_CONTROL, T_FEATURES, T_IMAGE,
                                   T_STATE, T_STEP_INFO, T_TRAFFIC, TOPIC_ATTACK_REPORT,
@@ -83,14 +83,14 @@ class BagError(TrainerError):
     """A bag is missing, empty, damaged, foreign, or lacks the topics the reader needs."""
 
 
-# --- names: topics and types, QoS (the wire contract, rccmarl_ros.contract) ------------------
+# --- names: topics and types, QoS (the wire contract, rccmarl_common.contract) ------------------
 
 #: The custom message types of the project, registered from their .msg files.
 RCCMARL_MSG_NAMES = ("AttackReport", "EncodedFeatures", "StepInfo", "TrafficState",
                      "VehicleControl", "VehicleState")
 
 #: Offered QoS written into the bag's topic metadata: what the live system uses
-#: (:data:`rccmarl_ros.contract.QOS`), so ``ros2 bag play`` republishes with the same contract.
+#: (:data:`rccmarl_common.contract.QOS`), so ``ros2 bag play`` republishes with the same contract.
 LIVE_QOS = Qos(
     history=QosHistory.KEEP_LAST,
     depth=wire.QOS.depth,

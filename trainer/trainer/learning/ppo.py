@@ -29,7 +29,7 @@ from torch import nn
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from attacker_node.bim import LOSSES as ATTACK_LOSSES
-from rccmarl_ros.contract import Status
+from rccmarl_common.contract import Status
 from trainer.learning import losses
 from trainer.learning.config import TrainConfig
 from trainer.learning.distributed import SINGLE, Dist

@@ -35,7 +35,7 @@ from tqdm import tqdm
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
-from rccmarl_ros.contract import Status, command_to_raw, raw_to_command
+from rccmarl_common.contract import Status, command_to_raw, raw_to_command
 from trainer.learning import losses
 from trainer.cli import guarded, prepare_output
 from trainer.learning.config import (

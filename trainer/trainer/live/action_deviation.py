@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
-from rccmarl_ros import contract as wire
+from rccmarl_common import contract as wire
 
 from trainer.bags.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.cli import existing_file, guarded, prepare_output

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT
-from rccmarl_ros import contract as wire
+from rccmarl_common import contract as wire
 
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (

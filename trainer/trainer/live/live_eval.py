@@ -36,7 +36,7 @@ from types import TracebackType
 from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
-from rccmarl_ros import contract as wire
+from rccmarl_common import contract as wire
 
 from trainer.cli import existing_file, guarded, positive_int, prepare_output, unique_labels
 from trainer.errors import TrainerError
@@ -113,7 +113,7 @@ class NodeGroup:
                         PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0",
                         RCUTILS_LOGGING_BUFFERED_STREAM="0")
         # a fresh message-auth key per group: its nodes trust each other and nobody else
-        from rccmarl_ros.auth import ENV_KEY_FILE, create_key_file
+        from rccmarl_common.auth import ENV_KEY_FILE, create_key_file
 
         key = self.log_dir / "run.key"
         create_key_file(key, overwrite=True)
@@ -130,7 +130,7 @@ class NodeGroup:
               params: Mapping[str, Any] | None = None, remaps: Mapping[str, str] | None = None,
               namespace: str | None = None) -> Node:
         """Start ``ros2 run package executable --ros-args -p ... -r ...``; log to a file."""
-        from rccmarl_ros.node_util import ros2_run_command
+        from rccmarl_common.node_util import ros2_run_command
 
         cmd = ros2_run_command(package, executable, params=params, remaps=remaps,
                                namespace=namespace)

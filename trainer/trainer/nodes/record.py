@@ -5,7 +5,7 @@ It polls the ROS graph for topics (all rccmarl topics and ``/clock`` by default,
 deserialised) and writes them through :class:`trainer.bags.bagio.BagWriter` into a rosbag2 MCAP
 bag.
 
-QoS: the wire contract's (:data:`rccmarl_ros.contract.QOS`: keep-last, reliable, volatile) with
+QoS: the wire contract's (:data:`rccmarl_common.contract.QOS`: keep-last, reliable, volatile) with
 depth ``qos_depth`` (100: the design card measured no loss at the lockstep rate), best effort
 only where a publisher of the topic offers no more (a reliable reader would not match it);
 volatile durability matches transient-local publishers too.
@@ -40,8 +40,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from rccmarl_ros import contract as wire
-from rccmarl_ros.node_util import declare_config, message_class, run
+from rccmarl_common import contract as wire
+from rccmarl_common.node_util import declare_config, message_class, run
 from trainer.bags.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
 

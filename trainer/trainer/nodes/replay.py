@@ -2,7 +2,7 @@
 
 Publishes a bag's topics so agents and the attacker can run open-loop on recorded inputs.
 Messages go out as the CDR bytes stored in the bag (``Publisher.publish(bytes)``), never
-deserialised, on publishers with the wire contract's QoS (:data:`rccmarl_ros.contract.QOS`:
+deserialised, on publishers with the wire contract's QoS (:data:`rccmarl_common.contract.QOS`:
 reliable, volatile) and keep-last depth ``qos_depth``.
 
 Pacing:
@@ -41,8 +41,8 @@ from collections import Counter
 from dataclasses import dataclass
 from typing import Any
 
-from rccmarl_ros import contract as wire
-from rccmarl_ros.node_util import declare_config, message_class, run
+from rccmarl_common import contract as wire
+from rccmarl_common.node_util import declare_config, message_class, run
 from trainer.bags.bagio import REPAIR, BagError, OpenedBag, RawMessage, open_bag
 from trainer.errors import ConfigError, TrainerError
 

@@ -46,7 +46,7 @@ import numpy.typing as npt
 import torch
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
-from rccmarl_ros.contract import Status
+from rccmarl_common.contract import Status
 
 from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
                          unique_labels)

@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from rccmarl_ros.contract import raw_to_command
+from rccmarl_common.contract import raw_to_command
 from sim_node.core.api import Status
 from sim_node.core.birdseye import (AGENT_COLORS, STATUS_COLORS, STATUS_LABELS, BirdseyeConfig,
                                     BirdseyeRenderer, VehicleMark, draw_text)

@@ -35,7 +35,7 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import UniversalPolicy, raw_to_command
-from rccmarl_ros.contract import Status
+from rccmarl_common.contract import Status
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.learning.config import TrainConfig
 from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step, vehicle_order

@@ -5,7 +5,7 @@ the graph can: ``node.get_publishers_info_by_topic(topic)`` names every writer's
 and GID. :class:`WriterWatch` keeps, per guarded topic, the writers whose node is not one of the
 trusted names, says which are new (to log them once) and how many are there now (for
 StepInfo). It detects a stranger that does not disguise its node name; a stranger that does is
-stopped by the message tags (:mod:`rccmarl_ros.auth`). Pure: fed plain tuples, no rclpy.
+stopped by the message tags (:mod:`rccmarl_common.auth`). Pure: fed plain tuples, no rclpy.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The wire contract (rccmarl_ros.contract) is pure, self-consistent, and what the generated
+"""The wire contract (rccmarl_common.contract) is pure, self-consistent, and what the generated
 messages and the nodes' helpers use."""
 
 from __future__ import annotations
@@ -10,13 +10,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rccmarl_ros import contract as wire
+from rccmarl_common import contract as wire
 
 REPO = Path(__file__).resolve().parents[2]
 
 
 def test_importing_the_contract_loads_no_ros():
-    code = ("import sys; import rccmarl_ros.contract; "
+    code = ("import sys; import rccmarl_common.contract; "
             "bad = [m for m in sys.modules if m.startswith(('rclpy', 'rccmarl_msgs', "
             "'sensor_msgs'))]; print(bad); raise SystemExit(1 if bad else 0)")
     res = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True,

@@ -10,7 +10,7 @@ recorder and player (``ros2 run trainer record|replay``) with the options mapped
 parameters; ``ros2 bag info`` reads the bag's metadata with rosbags.
 
 The message/YAML conversion, rate statistics and parameter typing live in
-:mod:`rccmarl_ros.cli_core` (pure); this module only talks to ROS. It imports rclpy inside the
+:mod:`rccmarl_common.cli_core` (pure); this module only talks to ROS. It imports rclpy inside the
 verbs, so ``ros2 run`` stays as fast as before. Bad input gives one line on stderr and exit 1.
 """
 
@@ -30,12 +30,12 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from rccmarl_ros.cli_core import (CliError, RateWindow, bag_info_from_metadata,
+from rccmarl_common.cli_core import (CliError, RateWindow, bag_info_from_metadata,
                                   describe_parameter,
                                   fill_message, get_field, parse_parameter_value,
                                   parse_yaml_mapping, qos_for_publishers, split_type_name,
                                   to_plain, to_yaml)
-from rccmarl_ros.node_util import format_param
+from rccmarl_common.node_util import format_param
 
 __all__ = ["RunRequest", "add_verbs", "Graph"]
 

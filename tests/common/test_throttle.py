@@ -1,10 +1,10 @@
-"""rccmarl_ros.throttle: a new kind of warning is always told, a repeat at most 1/period."""
+"""rccmarl_common.throttle: a new kind of warning is always told, a repeat at most 1/period."""
 
 from __future__ import annotations
 
 import pytest
 
-from rccmarl_ros.throttle import KindThrottle, warning_kind
+from rccmarl_common.throttle import KindThrottle, warning_kind
 
 
 def test_kind_blanks_ticks_and_values_but_keeps_vehicle_ids():

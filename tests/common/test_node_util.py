@@ -1,4 +1,4 @@
-"""rccmarl_ros.node_util.run() maps errors once for every ``ros2 run`` executable: a bad
+"""rccmarl_common.node_util.run() maps errors once for every ``ros2 run`` executable: a bad
 parameter or a user error is one line and exit status 2, anything else is a bug (its traceback,
 a line saying so, status 1), never "bad parameter"."""
 
@@ -17,7 +17,7 @@ PROGRAM = textwrap.dedent("""
     import sys
     from dataclasses import dataclass
 
-    from rccmarl_ros.node_util import ParameterError, declare_config, run
+    from rccmarl_common.node_util import ParameterError, declare_config, run
 
 
     class UserError(Exception):

@@ -1,4 +1,4 @@
-"""Message tags (rccmarl_ros.auth) and the graph's writer check (rccmarl_ros.writers)."""
+"""Message tags (rccmarl_common.auth) and the graph's writer check (rccmarl_common.writers)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,8 @@ from types import SimpleNamespace
 
 import pytest
 
-from rccmarl_ros.auth import AuthError, Authenticator, create_key_file, load_key, payload
-from rccmarl_ros.writers import Writer, WriterWatch, is_trusted, writers_from_infos
+from rccmarl_common.auth import AuthError, Authenticator, create_key_file, load_key, payload
+from rccmarl_common.writers import Writer, WriterWatch, is_trusted, writers_from_infos
 
 
 def control(**over):
@@ -143,7 +143,7 @@ def test_a_tag_covers_every_field_of_its_message(kind, msg_name):
     added later cannot travel unsigned (a forged state once steered agents: issue 13)."""
     from pathlib import Path
 
-    from rccmarl_ros import auth
+    from rccmarl_common import auth
 
     root = Path(__file__).resolve().parents[2]
     lines = (root / "rccmarl_msgs" / "msg" / f"{msg_name}.msg").read_text().splitlines()

@@ -3,7 +3,7 @@
 Nothing here imports rclpy or a message package: messages are handled through the rosidl
 introspection every generated Python message has (``get_fields_and_field_types()`` and the
 field attributes), so the same functions serve any type, and are tested without ROS.
-:mod:`rccmarl_ros.ros2cli` is the thin rclpy shell around them.
+:mod:`rccmarl_common.ros2cli` is the thin rclpy shell around them.
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from rccmarl_ros.cli_core import (CliError, RateWindow, bag_info_from_metadata,
+from rccmarl_common.cli_core import (CliError, RateWindow, bag_info_from_metadata,
                                   describe_parameter, fill_message, get_field,
                                   parse_parameter_value, parse_yaml_mapping, qos_for_publishers,
                                   split_type_name, to_plain, to_yaml)
