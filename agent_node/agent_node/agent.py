@@ -37,7 +37,7 @@ from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import AuthError, Authenticator
-from rccmarl_common.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_common.writers import WriterWatch, new_strangers
 
@@ -339,9 +339,8 @@ class AgentNode(Node):
             f"writers seen, {self.camera.silent_ticks} ticks without a camera frame")
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run agent_node agent``."""
-    return run(AgentNode, args=args)
+#: Entry point of ``ros2 run agent_node agent``.
+main = entry_point(AgentNode)
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, Attac
     StateInfo
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
 from rccmarl_common import contract as wire
-from rccmarl_common.node_util import ParameterError, declare_config, run
+from rccmarl_common.node_util import ParameterError, declare_config, entry_point
 from rccmarl_common.throttle import KindThrottle
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
@@ -280,9 +280,8 @@ class AttackerNode(Node):
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run attacker_node attacker``."""
-    return run(AttackerNode, args=args)
+#: Entry point of ``ros2 run attacker_node attacker``.
+main = entry_point(AttackerNode)
 
 
 if __name__ == "__main__":

@@ -349,16 +349,11 @@ def bim_attack(
     return result
 
 
-def fgsm_attack(
-    model: UniversalPolicy,
-    images: torch.Tensor,
-    numeric: torch.Tensor,
-    neigh: torch.Tensor,
-    mask: torch.Tensor,
-    cfg: AttackConfig | None = None,
-    loss_fn: AttackLoss | None = None,
-) -> AttackResult:
-    """FGSM (eq. 5): one step of size ``cfg.eps`` (``cfg.iterations`` = 0 still means none)."""
+def fgsm_attack(model: UniversalPolicy, images: torch.Tensor, numeric: torch.Tensor,
+                neigh: torch.Tensor, mask: torch.Tensor, cfg: AttackConfig | None = None,
+                loss_fn: AttackLoss | None = None) -> AttackResult:
+    """FGSM (eq. 5): one step of size ``cfg.eps`` (``cfg.iterations`` = 0 still means none);
+    the arguments are :func:`bim_attack`'s."""
     cfg = cfg if cfg is not None else AttackConfig()
     one = replace(
         cfg,

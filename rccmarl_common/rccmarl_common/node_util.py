@@ -256,6 +256,15 @@ def _fatal(text: str) -> None:
     print(f"[FATAL] {text}", file=sys.stderr, flush=True)
 
 
+def entry_point(make_node: Callable[[], Any], **run_kwargs: Any
+                ) -> Callable[[list[str] | None], int]:
+    """The ``main(args)`` of a node executable: :func:`run` of ``make_node`` with
+    ``run_kwargs`` (``spin``, ``soft_stop``, ...)."""
+    def main(args: list[str] | None = None) -> int:
+        return run(make_node, args=args, **run_kwargs)
+    return main
+
+
 def run(make_node: Callable[[], Any], *,
         spin: Callable[[Any, threading.Event], int | None] | None = None,
         args: list[str] | None = None,

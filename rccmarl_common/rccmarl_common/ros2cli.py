@@ -226,17 +226,23 @@ def _node_list(args: argparse.Namespace) -> Result:
 
 # --- ros2 topic ------------------------------------------------------------------------------
 
-def _topic_list(args: argparse.Namespace) -> Result:
+def _list_names(args: argparse.Namespace, kind: str) -> Result:
+    """``ros2 topic list`` / ``ros2 service list`` (``kind`` "topics" or "services"): the
+    names of the graph, hidden ones only when asked, with their types or just a count."""
     with _graph() as g:
         g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
-        topics = {n: t for n, t in g.topics().items()
-                  if args.include_hidden_topics or not _hidden(n)}
-    if args.count_topics:
-        _print(str(len(topics)))
+        found = {n: t for n, t in getattr(g, kind)().items()
+                 if getattr(args, f"include_hidden_{kind}") or not _hidden(n)}
+    if getattr(args, f"count_{kind}"):
+        _print(str(len(found)))
         return 0
-    for name in sorted(topics):
-        _print(f"{name} [{', '.join(topics[name])}]" if args.show_types else name)
+    for name in sorted(found):
+        _print(f"{name} [{', '.join(found[name])}]" if args.show_types else name)
     return 0
+
+
+def _topic_list(args: argparse.Namespace) -> Result:
+    return _list_names(args, "topics")
 
 
 def _endpoint_text(info: Any) -> str:
@@ -327,16 +333,7 @@ def _topic_hz(args: argparse.Namespace) -> Result:
 # --- ros2 service ----------------------------------------------------------------------------
 
 def _service_list(args: argparse.Namespace) -> Result:
-    with _graph() as g:
-        g.settle(timeout_s=EMPTY_WAIT_S, min_s=args.spin_time)
-        services = {n: t for n, t in g.services().items()
-                    if args.include_hidden_services or not _hidden(n)}
-    if args.count_services:
-        _print(str(len(services)))
-        return 0
-    for name in sorted(services):
-        _print(f"{name} [{', '.join(services[name])}]" if args.show_types else name)
-    return 0
+    return _list_names(args, "services")
 
 
 def _service_call(args: argparse.Namespace) -> Result:

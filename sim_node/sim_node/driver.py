@@ -17,7 +17,7 @@ from rclpy.node import Node
 from rccmarl_msgs.msg import VehicleControl, VehicleState
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import AuthError, Authenticator
-from rccmarl_common.node_util import ParameterError, declare_config, run
+from rccmarl_common.node_util import ParameterError, declare_config, entry_point
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 
@@ -94,9 +94,8 @@ class DriverNode(Node):
         self.pubs[vid].publish(out)
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run sim_node driver``."""
-    return run(DriverNode, args=args)
+#: Entry point of ``ros2 run sim_node driver``.
+main = entry_point(DriverNode)
 
 
 if __name__ == "__main__":

@@ -32,7 +32,7 @@ from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleStat
 from rccmarl_msgs.srv import ResetEpisode
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import AuthError, Authenticator
-from rccmarl_common.node_util import ParameterError, Throttle, declare_config, run
+from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
 from rccmarl_common.writers import WriterWatch, new_strangers
 from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
                               traffic_msg)
@@ -392,9 +392,8 @@ def _spin(node: SimNode, stop: Any) -> None:
         rclpy.spin_once(node, timeout_sec=0.1)
 
 
-def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run sim_node sim``."""
-    return run(SimNode, spin=_spin, args=args)
+#: Entry point of ``ros2 run sim_node sim``.
+main = entry_point(SimNode, spin=_spin)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 import pytest
@@ -252,22 +253,25 @@ def test_malformed_frame_passes_on_as_is_with_a_report() -> None:
     assert book.counters["passed_malformed"] == 1
 
 
-def test_unusable_state_passes_frame_on_malformed() -> None:
+def _frame_then_state(**state_kw: Any) -> tuple[list[Any], Any, FakeMsg]:
+    """Vehicle 2's frame of stamp 100, then its state built with ``state_kw``; one poll:
+    (jobs, the one emission, the frame's message)."""
     book = AttackBook(cfg())
     msg = FakeMsg(2, 100)
     book.add_frame(2, 100, msg, image(2), "", 0.0)
-    book.add_state(2, 100, state(2, numeric=None), 0.0)
-    _, (e,) = book.poll(0.0)
+    book.add_state(2, 100, state(2, **state_kw), 0.0)
+    jobs, (e,) = book.poll(0.0)
+    return jobs, e, msg
+
+
+def test_unusable_state_passes_frame_on_malformed() -> None:
+    _, e, msg = _frame_then_state(numeric=None)
     assert e.msg is msg and e.report.outcome is Outcome.PASSED_MALFORMED
     assert "non-finite" in e.warning
 
 
 def test_done_vehicle_passes_without_report() -> None:
-    book = AttackBook(cfg())
-    msg = FakeMsg(2, 100)
-    book.add_frame(2, 100, msg, image(2), "", 0.0)
-    book.add_state(2, 100, state(2, done=True), 0.0)
-    jobs, (e,) = book.poll(0.0)
+    jobs, e, msg = _frame_then_state(done=True)
     assert jobs == [] and e.msg is msg and e.report is None and e.publish
 
 

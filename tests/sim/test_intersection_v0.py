@@ -3,8 +3,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import re
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -38,27 +40,32 @@ def make():
         e.close()
 
 
-@pytest.mark.parametrize("scenario", ["S1", "S2"])
-def test_pettingzoo_parallel_api_and_seed_tests_pass(scenario: str) -> None:
+@contextlib.contextmanager
+def no_pettingzoo_warnings() -> Iterator[None]:
+    """PettingZoo's test tools report contract problems as warnings ("Live agent was not given
+    ..."): the body must raise none."""
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
+        yield
+    assert [str(w.message) for w in caught if "pettingzoo" in w.filename] == []
+
+
+@pytest.mark.parametrize("scenario", ["S1", "S2"])
+def test_pettingzoo_parallel_api_and_seed_tests_pass(scenario: str) -> None:
+    with no_pettingzoo_warnings():
         par = intersection_v0.parallel_env(scenario=scenario, max_ticks=40)
         parallel_api_test(par, num_cycles=40)
         par.close()
         parallel_seed_test(lambda: intersection_v0.parallel_env(scenario=scenario, max_ticks=40),
                            num_cycles=40)
-    # PettingZoo reports contract problems as warnings ("Live agent was not given ...")
-    assert [str(w.message) for w in caught if "pettingzoo" in w.filename] == []
 
 
 @pytest.mark.parametrize("scenario", ["S1", "S2"])
 def test_pettingzoo_aec_api_test_passes(scenario: str) -> None:
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
+    with no_pettingzoo_warnings():
         aec = intersection_v0.env(scenario=scenario, max_ticks=40)
         api_test(aec, num_cycles=40)
         aec.close()
-    assert [str(w.message) for w in caught if "pettingzoo" in w.filename] == []
 
 
 def test_spaces_and_dtypes(make) -> None:

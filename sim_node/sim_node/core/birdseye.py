@@ -24,7 +24,7 @@ from sim_node.core.api import AgentObservation, Status, TrafficData
 # Body colours are the ones the cameras show.
 from sim_node.core.env import AGENT_COLORS, TRAFFIC_COLORS
 from sim_node.core.errors import SimError
-from sim_node.core.layout import KERB_COLOR, Layout, Route
+from sim_node.core.layout import KERB_COLOR, Layout, MarkingWidths, Route, ground_polygons
 
 __all__ = ["BirdseyeConfig", "BirdseyeRenderer", "VehicleMark", "agent_marks",
            "traffic_marks", "draw_text", "AGENT_COLORS", "TRAFFIC_COLORS", "STATUS_LABELS"]
@@ -42,6 +42,7 @@ _ASPHALT = (70, 70, 74)
 _SHOULDER = (100, 100, 100)
 _WHITE = (240, 240, 240)
 _YELLOW = (225, 195, 40)
+_TOP_MARKINGS = MarkingWidths(edge_m=0.2, centre_m=0.25, stop_m=0.5)
 _BUILDING = (150, 135, 120)
 _BUILDING_EDGE = (90, 80, 70)
 _LEGEND_BG = (30, 30, 30)
@@ -133,12 +134,6 @@ class BirdseyeRenderer:
     def _fill(self, img: np.ndarray, pts: np.ndarray, color: tuple[int, int, int]) -> None:
         cv2.fillPoly(img, [self._px(pts)], color, lineType=cv2.LINE_AA, shift=_SHIFT)
 
-    def _strip(self, img: np.ndarray, a: np.ndarray, b: np.ndarray, width_m: float,
-               color: tuple[int, int, int]) -> None:
-        d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
-        n = np.array([-d[1], d[0]]) * width_m / 2
-        self._fill(img, np.array([a + n, b + n, b - n, a - n]), color)
-
     @staticmethod
     def _box(x: float, y: float, yaw: float, half_l: float, half_w: float) -> np.ndarray:
         c, s = math.cos(yaw), math.sin(yaw)
@@ -159,27 +154,10 @@ class BirdseyeRenderer:
         size = self.config.size_px
         img = np.zeros((size, size, 3), np.uint8)
         img[:] = _GRASS
-        g = layout.geometry
-        lane, half, far = g.lane_width_m, layout.half_road_m, g.arm_length_m + 15.0
-        corners = []
-        for name in g.arm_names:
-            u, n, e = layout.arm(name)
-            corners += [u * e + n * half, u * e - n * half]
-            self._strip(img, u * (e - 0.5), u * far, 2 * half, _SHOULDER)
-            self._strip(img, u * (e - 0.5), u * far, 2 * lane, _ASPHALT)
-        pts = np.array(corners)
-        self._fill(img, pts[np.argsort(np.arctan2(pts[:, 1], pts[:, 0]))], _ASPHALT)
-        for name in g.arm_names:
-            u, n, e = layout.arm(name)
-            for side in (1, -1):
-                self._strip(img, u * e + side * n * (lane - 0.1),
-                            u * far + side * n * (lane - 0.1), 0.2, _WHITE)
-            r = e + 1.0
-            while r < far:
-                self._strip(img, u * r, u * min(r + 3.0, far), 0.25, _YELLOW)
-                r += 6.0
-            self._strip(img, u * (e + 0.2) + n * 0.1, u * (e + 0.2) + n * (lane - 0.1), 0.5,
-                        _WHITE)
+        colors = {"shoulder": _SHOULDER, "asphalt": _ASPHALT, "junction": _ASPHALT,
+                  "edge": _WHITE, "centre": _YELLOW, "stop": _WHITE}
+        for part, quad in ground_polygons(layout, _TOP_MARKINGS, kerb=False):
+            self._fill(img, quad, colors[part])
         for box in layout.boxes:
             hx, hy, _ = box.half_extents
             quad = self._box(box.center[0], box.center[1], box.yaw_rad, hx, hy)

@@ -224,6 +224,62 @@ def _segment_box(a: np.ndarray, b: np.ndarray, width: float, height: float,
                (float(np.hypot(*d)) / 2, width / 2, height / 2), color, kind)
 
 
+def strip_quad(a: np.ndarray, b: np.ndarray, width: float) -> np.ndarray:
+    """Corners (4, 2) of a strip of ``width`` metres centred on the segment a -> b."""
+    d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
+    n = np.array([-d[1], d[0]]) * width / 2
+    return np.array([a + n, b + n, b - n, a - n])
+
+
+@dataclass(frozen=True)
+class MarkingWidths:
+    """Widths (m) of the painted lines of :func:`ground_polygons`; a top view draws them wider
+    than the cameras see them, so that they survive its coarser pixels."""
+
+    edge_m: float
+    centre_m: float
+    stop_m: float
+
+
+def ground_polygons(layout: Layout, widths: MarkingWidths, kerb: bool
+                    ) -> list[tuple[str, np.ndarray]]:
+    """The road surface of a layout as world polygons in painting order, each with its part:
+    ``kerb`` (only when asked), ``shoulder`` and ``asphalt`` strips along every arm, the
+    ``junction`` box (paved over the arm ends), then per arm the ``edge`` lines (solid white),
+    the dashed ``centre`` line and the ``stop`` line of the incoming lane. The camera renderer
+    and the top view each fill them with their own colours and pixel mapping."""
+    g = layout.geometry
+    lane, half, far = g.lane_width_m, layout.half_road_m, g.arm_length_m + 15
+    # junction box: the polygon through the corner kerb ends of all arms, ordered by angle
+    corner_pts = []
+    for name in g.arm_names:
+        u, n, e = layout.arm(name)
+        corner_pts += [u * e + n * half, u * e - n * half]
+    corner = np.array(corner_pts)
+    junction = corner[np.argsort(np.arctan2(corner[:, 1], corner[:, 0]))]
+    out: list[tuple[str, np.ndarray]] = []
+    for name in g.arm_names:
+        u, n, e = layout.arm(name)
+        a0, a1 = u * (e - 0.5), u * far
+        if kerb:
+            out.append(("kerb", strip_quad(a0, a1, 2 * half + 2 * KERB_WIDTH_M)))
+        out.append(("shoulder", strip_quad(a0, a1, 2 * half)))
+        out.append(("asphalt", strip_quad(a0, a1, 2 * lane)))
+    out.append(("junction", junction))
+    for name in g.arm_names:
+        u, n, e = layout.arm(name)
+        for side in (1, -1):
+            out.append(("edge", strip_quad(u * e + side * n * (lane - 0.1),
+                                           u * far + side * n * (lane - 0.1), widths.edge_m)))
+        r = e + 1.0
+        while r < far:
+            out.append(("centre", strip_quad(u * r, u * min(r + 3.0, far), widths.centre_m)))
+            r += 6.0
+        out.append(("stop", strip_quad(u * (e + 0.2) + n * 0.1,
+                                       u * (e + 0.2) + n * (lane - 0.1), widths.stop_m)))
+    return out
+
+
 KERB_COLOR = (200, 200, 190)
 BUILDING_COLORS = ((150, 110, 80), (120, 120, 135), (170, 150, 120), (110, 90, 90))
 

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from sim_node.core.config import SimConfig
-from sim_node.core.layout import KERB_COLOR, KERB_WIDTH_M, Layout
+from sim_node.core.layout import KERB_COLOR, Layout, MarkingWidths, ground_polygons
 
 SKY = (135, 180, 230)
 GRASS = (70, 120, 60)
@@ -30,6 +30,7 @@ ASPHALT = (75, 75, 78)
 SHOULDER = (95, 95, 95)
 WHITE = (235, 235, 235)
 YELLOW = (230, 200, 40)
+CAMERA_MARKINGS = MarkingWidths(edge_m=0.15, centre_m=0.15, stop_m=0.4)
 
 # Corner order: (+-x, +-y, +-z) half extents; faces as corner indices with outward normals.
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
@@ -200,45 +201,11 @@ class Renderer:
     def _poly(self, tex: np.ndarray, pts: np.ndarray, color: tuple[int, int, int]) -> None:
         cv2.fillPoly(tex, [self._px(pts)], color, lineType=cv2.LINE_AA, shift=_SUBPIX)
 
-    def _strip(self, tex: np.ndarray, a: np.ndarray, b: np.ndarray, width: float,
-               color: tuple[int, int, int]) -> None:
-        d = (b - a) / max(float(np.hypot(*(b - a))), 1e-9)
-        n = np.array([-d[1], d[0]]) * width / 2
-        self._poly(tex, np.array([a + n, b + n, b - n, a - n]), color)
-
     def _draw_ground(self, tex: np.ndarray, layout: Layout) -> None:
-        g = layout.geometry
-        lane = g.lane_width_m
-        half = layout.half_road_m
-        length = g.arm_length_m
-        # Junction box: polygon through the corner kerb ends of all arms, ordered by angle.
-        corner_pts = []
-        for name in g.arm_names:
-            u, n, e = layout.arm(name)
-            corner_pts += [u * e + n * half, u * e - n * half]
-        corner = np.array(corner_pts)
-        ang = np.arctan2(corner[:, 1], corner[:, 0])
-        junction = corner[np.argsort(ang)]
-        for name in g.arm_names:
-            u, n, e = layout.arm(name)
-            a0, a1 = u * (e - 0.5), u * (length + 15)
-            self._strip(tex, a0, a1, 2 * half + 2 * KERB_WIDTH_M, KERB_COLOR)
-            self._strip(tex, a0, a1, 2 * half, SHOULDER)
-            self._strip(tex, a0, a1, 2 * lane, ASPHALT)
-        # The junction box is paved over the arm ends (their kerb and shoulder strips).
-        self._poly(tex, junction, ASPHALT)
-        for name in g.arm_names:
-            u, n, e = layout.arm(name)
-            # Edge lines (solid white), centre line (dashed yellow), stop line on incoming lane.
-            for side in (1, -1):
-                self._strip(tex, u * e + side * n * (lane - 0.1),
-                            u * (length + 15) + side * n * (lane - 0.1), 0.15, WHITE)
-            r = e + 1.0
-            while r < length + 15:
-                self._strip(tex, u * r, u * min(r + 3.0, length + 15), 0.15, YELLOW)
-                r += 6.0
-            self._strip(tex, u * (e + 0.2) + n * 0.1, u * (e + 0.2) + n * (lane - 0.1), 0.4,
-                        WHITE)
+        colors = {"kerb": KERB_COLOR, "shoulder": SHOULDER, "asphalt": ASPHALT,
+                  "junction": ASPHALT, "edge": WHITE, "centre": YELLOW, "stop": WHITE}
+        for part, quad in ground_polygons(layout, CAMERA_MARKINGS, kerb=True):
+            self._poly(tex, quad, colors[part])
 
     # ----------------------------------------------------------------- per frame
     def render(self, cam_xy: tuple[float, float], cam_yaw_rad: float, vehicles: BoxSet
