@@ -182,21 +182,20 @@ def _read_tables(path: Path, report: DatasetReport, attacked_frames: bool = Fals
     return tables
 
 
+def _file_once(table: dict[Any, Any], key: Any, value: Any, topic: str,
+               report: DatasetReport) -> None:
+    """Keep the first message of a join key; count the others as duplicates of ``topic``."""
+    if key in table:
+        report.duplicates[topic] += 1
+    else:
+        table[key] = value
+
+
 def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None:
     """File one decoded message under its join key; count duplicates."""
-    if topic == TOPIC_STEP_INFO:
-        key2 = (int(msg.episode), int(msg.tick))
-        if key2 in tables.step:
-            report.duplicates[topic] += 1
-        else:
-            tables.step[key2] = msg
-        return
-    if topic == TOPIC_TRAFFIC:
-        key_t = (int(msg.episode), int(msg.tick))
-        if key_t in tables.traffic:
-            report.duplicates[topic] += 1
-        else:
-            tables.traffic[key_t] = msg
+    if topic in (TOPIC_STEP_INFO, TOPIC_TRAFFIC):
+        table = tables.step if topic == TOPIC_STEP_INFO else tables.traffic
+        _file_once(table, (int(msg.episode), int(msg.tick)), msg, topic, report)
         return
     parsed = parse_vehicle_topic(topic)
     if parsed is None:
@@ -218,14 +217,10 @@ def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None
            LEAF_FEATURES: tables.features}.get(leaf)
     if tbl is None:
         return
-    key3 = (vid, int(msg.episode), int(msg.tick))
     if int(msg.vehicle_id) != vid:
         report.undecodable[f"{topic} (vehicle_id {msg.vehicle_id} on vehicle {vid}'s topic)"] += 1
         return
-    if key3 in tbl:
-        report.duplicates[topic] += 1
-    else:
-        tbl[key3] = msg
+    _file_once(tbl, (vid, int(msg.episode), int(msg.tick)), msg, topic, report)
 
 
 def _check_topics(path: Path, tables: _Tables, require_adversarial: bool) -> list[int]:
