@@ -241,10 +241,6 @@ def _list_names(args: argparse.Namespace, kind: str) -> Result:
     return 0
 
 
-def _topic_list(args: argparse.Namespace) -> Result:
-    return _list_names(args, "topics")
-
-
 def _endpoint_text(info: Any) -> str:
     qos = info.qos_profile
     return "\n".join([
@@ -331,10 +327,6 @@ def _topic_hz(args: argparse.Namespace) -> Result:
 
 
 # --- ros2 service ----------------------------------------------------------------------------
-
-def _service_list(args: argparse.Namespace) -> Result:
-    return _list_names(args, "services")
-
 
 def _service_call(args: argparse.Namespace) -> Result:
     service = _absolute(args.service_name)
@@ -500,6 +492,19 @@ def _sub(verbs: Any, name: str, help_: str) -> argparse.ArgumentParser:
     return parser
 
 
+def _list_parser(verbs: Any, kind: str, call: Callable[..., Result]) -> None:
+    """``ros2 topic list`` / ``ros2 service list`` (``kind`` "topic" or "service")."""
+    p = _sub(verbs, "list", f"Output a list of available {kind}s")
+    p.add_argument("-t", "--show-types", action="store_true",
+                   help=f"Additionally show the {kind} type")
+    p.add_argument("-c", f"--count-{kind}s", action="store_true",
+                   help=f"Only display the number of {kind}s discovered")
+    p.add_argument(f"--include-hidden-{kind}s", action="store_true",
+                   help=f"Consider hidden {kind}s as well")
+    _spin_time(p)
+    p.set_defaults(handler=partial(call, partial(_list_names, kind=f"{kind}s")))
+
+
 def _verbs(parser: argparse.ArgumentParser, name: str) -> Any:
     sub = parser.add_subparsers(dest=f"{name}_verb", metavar=f"Call `ros2 {name} <command> -h`")
     sub.required = True
@@ -519,15 +524,7 @@ def add_verbs(verbs: Any) -> None:
     p.set_defaults(handler=partial(call, _node_list))
 
     topic = _verbs(_sub(verbs, "topic", "Various topic related sub-commands"), "topic")
-    p = _sub(topic, "list", "Output a list of available topics")
-    p.add_argument("-t", "--show-types", action="store_true", help="Additionally show the "
-                   "topic type")
-    p.add_argument("-c", "--count-topics", action="store_true",
-                   help="Only display the number of topics discovered")
-    p.add_argument("--include-hidden-topics", action="store_true",
-                   help="Consider hidden topics as well")
-    _spin_time(p)
-    p.set_defaults(handler=partial(call, _topic_list))
+    _list_parser(topic, "topic", call)
     p = _sub(topic, "info", "Print information about a topic")
     p.add_argument("topic_name", help="Name of the ROS topic to get info (e.g. '/chatter')")
     p.add_argument("-v", "--verbose", action="store_true",
@@ -562,15 +559,7 @@ def add_verbs(verbs: Any) -> None:
 
     service = _verbs(_sub(verbs, "service", "Various service related sub-commands"),
                      "service")
-    p = _sub(service, "list", "Output a list of available services")
-    p.add_argument("-t", "--show-types", action="store_true",
-                   help="Additionally show the service type")
-    p.add_argument("-c", "--count-services", action="store_true",
-                   help="Only display the number of services discovered")
-    p.add_argument("--include-hidden-services", action="store_true",
-                   help="Consider hidden services as well")
-    _spin_time(p)
-    p.set_defaults(handler=partial(call, _service_list))
+    _list_parser(service, "service", call)
     p = _sub(service, "call", "Call a service")
     p.add_argument("service_name", help="Name of the ROS service to call to (e.g. "
                    "'/add_two_ints')")
