@@ -178,6 +178,14 @@ def claim_domain(requested: int | None = None) -> DomainClaim:
                       f", except the shell's {skip}) is held by other runs ({folder})")
 
 
+def default_stop_signals() -> tuple[int, ...]:
+    """SIGINT (Ctrl-C) then SIGTERM; SIGTERM alone where this process ignores SIGINT (a
+    background job of a script), since its children inherit that and would ignore it too."""
+    if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+        return (signal.SIGTERM,)
+    return (signal.SIGINT, signal.SIGTERM)
+
+
 def node_env(domain_id: int, base: Mapping[str, str] | None = None) -> dict[str, str]:
     """The environment of a node on ``domain_id``: loopback discovery, unbuffered output."""
     env = dict(os.environ if base is None else base)
@@ -339,11 +347,12 @@ class ProcessGroup:
 
     ``domain``: a :class:`DomainClaim` the caller holds (and releases), or None to claim a
     private one that the group releases on exit. ``stop_signals`` are sent in turn (each waited
-    for ``stop_timeout_s``, the later ones ``escalate_timeout_s``) before SIGKILL.
+    for ``stop_timeout_s``, the later ones ``escalate_timeout_s``) before SIGKILL; by default
+    :func:`default_stop_signals`.
     """
 
     def __init__(self, log_dir: str | os.PathLike[str], domain: DomainClaim | None = None, *,
-                 stop_signals: Sequence[int] = (signal.SIGINT, signal.SIGTERM),
+                 stop_signals: Sequence[int] | None = None,
                  stop_timeout_s: float = 10.0, escalate_timeout_s: float = 3.0,
                  env: Mapping[str, str] | None = None, cwd: str | os.PathLike[str] | None = None,
                  key_file: bool = True, require_ros2: bool = True) -> None:
@@ -354,7 +363,8 @@ class ProcessGroup:
         self._own_claim = domain is None
         self.claim = claim_domain() if domain is None else domain
         self.domain_id = self.claim.domain_id
-        self.stop_signals = tuple(stop_signals)
+        self.stop_signals = tuple(default_stop_signals() if stop_signals is None
+                                  else stop_signals)
         self.stop_timeout_s = float(stop_timeout_s)
         self.escalate_timeout_s = float(escalate_timeout_s)
         self.cwd = Path(cwd) if cwd is not None else None

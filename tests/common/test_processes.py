@@ -228,3 +228,21 @@ def test_wait_ready_waits_for_a_real_graph_endpoint(tmp_path: Path) -> None:
                                       name="quitter")
         with pytest.raises(ProcessError, match=r"quitter exited early \(exited with status 3"):
             group.wait_ready([publisher("/never")], 60.0, watch=[quitter])
+
+
+def test_a_process_that_ignores_sigint_stops_its_nodes_with_sigterm(lock_folder: Path) -> None:
+    """A background job of a script ignores SIGINT, and so would its children: its groups
+    stop them with SIGTERM first."""
+    import rccmarl_common.processes as under_test
+
+    src = str(Path(under_test.__file__).resolve().parents[1])
+    code = ("import signal; signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+            "from rccmarl_common.processes import default_stop_signals as d\n"
+            "print([signal.Signals(s).name for s in d()])")
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([src, os.environ.get("PYTHONPATH", "")]))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=60, env=env)
+    assert out.stdout.split() == ["['SIGTERM']"], out.stderr
+    from rccmarl_common.processes import default_stop_signals
+
+    assert default_stop_signals() == (under_test.signal.SIGINT, under_test.signal.SIGTERM)
