@@ -2,10 +2,13 @@
 
 The ``ros_system`` fixture gives each test
 
-* its own ``ROS_DOMAIN_ID`` and ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (nothing leaves
-  loopback, and concurrent tests never see each other's nodes);
-* :meth:`RosSystem.start`, which runs ``ros2 run PKG EXE --ros-args ...`` as a subprocess in a
-  process group of its own, its stdout and stderr captured in a log file per node;
+* its own ``ROS_DOMAIN_ID``, a private domain claimed with a lock
+  (:func:`rccmarl_common.processes.claim_domain`, never the shell's own ``ROS_DOMAIN_ID``), and
+  ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (nothing leaves loopback, and concurrent tests
+  never see each other's nodes);
+* :meth:`RosSystem.start`, which runs ``ros2 run PKG EXE --ros-args ...`` through the project's
+  one process runner (:class:`rccmarl_common.processes.ProcessGroup`): a process group of its
+  own, its stdout and stderr captured in a log file per node;
 * a probe node living in the test process (own rclpy context on the test's domain) to wait for
   topics, collect messages and publish;
 * at teardown, every process it started is stopped (SIGINT, then SIGTERM, then SIGKILL for the
@@ -21,8 +24,6 @@ from __future__ import annotations
 import itertools
 import os
 import re
-import shutil
-import signal
 import subprocess
 import threading
 import time
@@ -34,72 +35,26 @@ from typing import Any
 import pytest
 
 from rccmarl_common.node_util import format_param, ros2_run_command  # noqa: F401 (re-exported)
+from rccmarl_common.processes import (
+    DomainClaim,
+    Endpoint,
+    ManagedProcess,
+    ProcessError,
+    ProcessGroup,
+    claim_domain,
+)
 
 # The network rule: this process (the probe) and every child stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-
-_domain_counter = itertools.count()
-_LOCK_DIR = Path(os.environ.get("TMPDIR", "/tmp")) / "rccmarl_ros_domains"
-
-
-def _claim_domain_id() -> tuple[int, Any]:
-    """A domain of its own for one test, held with a file lock for the test's duration.
-
-    Concurrent pytest runs on one machine (two developers' shells, or a run beside CI) thus
-    never share a domain; within a run the counter moves on so consecutive tests do not
-    meet each other's late messages either. Returns ``(domain_id, lock file)``.
-    """
-    import fcntl
-
-    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
-    start = os.getpid() * 7 + next(_domain_counter)
-    for offset in range(100):
-        domain = 1 + (start + offset) % 100
-        fh = open(_LOCK_DIR / f"{domain}.lock", "w")  # noqa: SIM115 - held until release
-        try:
-            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except OSError:
-            fh.close()
-            continue
-        return domain, fh
-    raise HarnessError(f"all ROS domains 1..100 are held by other test runs ({_LOCK_DIR})")
 
 
 class HarnessError(AssertionError):
     """A harness expectation (topic, message, log line, process state) was not met."""
 
 
-@dataclass
-class NodeProcess:
-    """One process started by the harness."""
-
-    name: str
-    cmd: list[str]
-    proc: subprocess.Popen[bytes]
-    log_path: Path
-    stop_requested: bool = False
-    stopped_cleanly: bool | None = None
-
-    @property
-    def pid(self) -> int:
-        """Process id (the node itself: the ros2 stand-in execs it)."""
-        return self.proc.pid
-
-    @property
-    def returncode(self) -> int | None:
-        """Exit status, or None while running."""
-        return self.proc.poll()
-
-    def is_running(self) -> bool:
-        """True while the process has not exited."""
-        return self.proc.poll() is None
-
-    def log(self) -> str:
-        """Everything the process wrote so far (stdout and stderr)."""
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return ""
+class NodeProcess(ManagedProcess):
+    """One process started by the harness (a :class:`ManagedProcess` with waits that fail the
+    test with the process's log)."""
 
     def wait_for_log(self, pattern: str, timeout_s: float = 20.0) -> re.Match[str]:
         """Wait until the log matches ``pattern`` (regex); fail with the log if it does not."""
@@ -202,31 +157,25 @@ class Probe:
 
 
 class RosSystem:
-    """The per-test system: processes started with ``ros2 run`` plus a probe node."""
+    """The per-test system: processes started with ``ros2 run`` plus a probe node.
 
-    def __init__(self, workdir: Path, domain_id: int) -> None:
-        if shutil.which("ros2") is None:
-            raise HarnessError(
-                "no `ros2` command on PATH: run the tests in a shell that did "
-                "`source ros_ws/env.sh` (`make test` does)"
-            )
+    ``domain``: a claim the caller holds (and releases); None claims a private domain that
+    :meth:`shutdown` releases.
+    """
+
+    def __init__(self, workdir: Path, domain: DomainClaim | None = None) -> None:
+        try:
+            self.group = ProcessGroup(
+                workdir, domain, cwd=workdir,
+                env={"RCUTILS_CONSOLE_OUTPUT_FORMAT": "[{severity}] [{name}]: {message}"})
+        except ProcessError as exc:
+            raise HarnessError(f"{exc} (`make test` does)") from None
+        self.group.process_class = NodeProcess
         self.workdir = workdir
-        self.domain_id = domain_id
-        self.env = dict(os.environ)
-        self.env.update(
-            ROS_DOMAIN_ID=str(domain_id),
-            ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-            PYTHONUNBUFFERED="1",
-            RCUTILS_COLORIZED_OUTPUT="0",
-            RCUTILS_LOGGING_BUFFERED_STREAM="0",
-            RCUTILS_CONSOLE_OUTPUT_FORMAT="[{severity}] [{name}]: {message}",
-        )
-        # a message-auth key of the test's own (docs/security.md); tests sign with auth()
-        from rccmarl_common.auth import ENV_KEY_FILE, create_key_file
-
-        self.key_file = create_key_file(workdir / "run.key", overwrite=True)
-        self.env[ENV_KEY_FILE] = str(self.key_file)
-        self.processes: list[NodeProcess] = []
+        self.domain_id = self.group.domain_id
+        self.env = self.group.env
+        self.key_file = self.group.key_file
+        self.processes: list[NodeProcess] = self.group.processes  # type: ignore[assignment]
         self._probe: Probe | None = None
         self._subscriptions: dict[str, list[Any]] = {}
         self._names = itertools.count()
@@ -236,6 +185,7 @@ class RosSystem:
         system's own nodes do)."""
         from rccmarl_common.auth import Authenticator, load_key
 
+        assert self.key_file is not None
         return Authenticator(load_key(self.key_file))
 
     # --- processes -----------------------------------------------------------------------
@@ -260,89 +210,49 @@ class RosSystem:
         self, cmd: Sequence[str], *, name: str, env: Mapping[str, str] | None = None
     ) -> NodeProcess:
         """Start any command under the harness (same environment, log capture, cleanup)."""
-        log_path = self.workdir / f"{next(self._names):02d}_{name}.log"
-        full_env = dict(self.env)
-        full_env.update(env or {})
-        log_file = open(log_path, "wb")  # noqa: SIM115 - handed to the child, closed below
-        try:
-            proc = subprocess.Popen(
-                list(cmd),
-                stdout=log_file,
-                stderr=subprocess.STDOUT,
-                stdin=subprocess.DEVNULL,
-                env=full_env,
-                cwd=self.workdir,
-                start_new_session=True,  # own process group: we can signal all of it
-            )
-        finally:
-            log_file.close()
-        node = NodeProcess(name=name, cmd=list(cmd), proc=proc, log_path=log_path)
-        self.processes.append(node)
+        node = self.group.start_command(cmd, name=name, env=env,
+                                        log_name=f"{next(self._names):02d}_{name}")
+        assert isinstance(node, NodeProcess)
         return node
 
     def stop(self, node: NodeProcess, timeout_s: float = 10.0) -> int:
-        """Stop a process as a user would (Ctrl-C), escalating if it does not exit."""
-        node.stop_requested = True
-        if node.is_running():
-            self._signal_group(node, signal.SIGINT)
-            try:
-                node.proc.wait(timeout=timeout_s)
-                node.stopped_cleanly = True
-            except subprocess.TimeoutExpired:
-                node.stopped_cleanly = False
-                self._signal_group(node, signal.SIGTERM)
-                try:
-                    node.proc.wait(timeout=3.0)
-                except subprocess.TimeoutExpired:
-                    self._signal_group(node, signal.SIGKILL)
-                    node.proc.wait(timeout=5.0)
-        else:
-            node.stopped_cleanly = True
-        # children of the node (if any) go with the group
-        self._signal_group(node, signal.SIGKILL)
-        return int(node.proc.returncode)
+        """Stop a process as a user would (Ctrl-C: SIGINT), escalating to SIGTERM and then
+        SIGKILL (for its whole process group) if it does not exit."""
+        return self.group.stop(node, timeout_s)
 
     def kill(self, node: NodeProcess) -> None:
         """SIGKILL a process group now (a crash as far as its peers can tell)."""
-        node.stop_requested = True
-        node.stopped_cleanly = True
-        self._signal_group(node, signal.SIGKILL)
-        node.proc.wait(timeout=5.0)
+        self.group.kill(node)
 
     def pause(self, node: NodeProcess) -> None:
         """SIGSTOP a process group: a hung node (alive, matched, reading nothing)."""
-        self._signal_group(node, signal.SIGSTOP)
-
-    @staticmethod
-    def _signal_group(node: NodeProcess, sig: int) -> None:
-        try:
-            os.killpg(node.proc.pid, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
+        self.group.pause(node)
 
     def problems(self) -> list[str]:
         """Crashed processes and processes that would not stop."""
-        out = []
-        for node in self.processes:
-            if node.stopped_cleanly is False:
-                out.append(f"{node.name} did not stop on SIGINT within the timeout")
-            rc = node.returncode
-            if not node.stop_requested and rc not in (None, 0):
-                out.append(f"{node.name} crashed (exit status {rc})")
-        return out
+        return self.group.problems()
 
     def shutdown(self) -> list[str]:
-        """Stop everything still running; return the problems found."""
-        for node in self.processes:
-            if node.is_running() or node.stopped_cleanly is None:
+        """Stop everything still running, release an own domain; return the problems found."""
+        try:
+            for node in self.processes:
                 if node.is_running():
                     self.stop(node)
-                else:
-                    self._signal_group(node, signal.SIGKILL)
-        if self._probe is not None:
-            self._probe.close()
-            self._probe = None
+            self.group.close()
+        finally:
+            if self._probe is not None:
+                self._probe.close()
+                self._probe = None
         return self.problems()
+
+    def wait_ready(self, needs: Sequence[Endpoint], timeout_s: float = 30.0,
+                   watch: Sequence[NodeProcess] = ()) -> None:
+        """Wait until the graph shows every endpoint of ``needs`` (see
+        :mod:`rccmarl_common.processes`); fail with what is missing."""
+        try:
+            self.group.wait_ready(needs, timeout_s, watch=watch)
+        except ProcessError as exc:
+            raise HarnessError(str(exc)) from None
 
     # --- the probe -----------------------------------------------------------------------
     @property
@@ -442,17 +352,16 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
 @pytest.fixture
 def ros_system(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[RosSystem]:
     """A fresh :class:`RosSystem` for one test; everything it started is stopped after it."""
-    domain, lock = _claim_domain_id()
-    system = RosSystem(tmp_path, domain)
-    try:
-        yield system
-    finally:
-        problems = system.shutdown()
-        lock.close()  # releases the domain
-        for node in system.processes:
-            request.node.add_report_section(
-                "teardown", f"log of {node.name}", f"$ {' '.join(node.cmd)}\n{node.log()}"
-            )
-        failed = getattr(request.node, "rep_call", None)
-        if problems and not (failed is not None and failed.failed):
-            pytest.fail("; ".join(problems), pytrace=False)
+    with claim_domain() as claim:
+        system = RosSystem(tmp_path, claim)
+        try:
+            yield system
+        finally:
+            problems = system.shutdown()
+            for node in system.processes:
+                request.node.add_report_section(
+                    "teardown", f"log of {node.name}", f"$ {' '.join(node.cmd)}\n{node.log()}"
+                )
+            failed = getattr(request.node, "rep_call", None)
+            if problems and not (failed is not None and failed.failed):
+                pytest.fail("; ".join(problems), pytrace=False)

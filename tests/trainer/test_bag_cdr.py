@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib
-import os
 import time
 from pathlib import Path
 from typing import Any
@@ -78,9 +77,11 @@ def test_rosbags_bytes_deserialise_with_rclpy(tmp_path: Path) -> None:
 
 def test_type_hashes_equal_the_graphs() -> None:
     """The RIHS01 hash written into bags is the one rclpy announces in the graph."""
-    domain = int(os.environ.get("ROS_DOMAIN_ID", "57"))
+    from rccmarl_common.processes import claim_domain
+
+    claim = claim_domain()  # a private domain, never the shell's
     ctx = rclpy.Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(context=ctx, domain_id=claim.domain_id)
     try:
         node = rclpy.create_node("hash_probe", context=ctx)
         names = [bagio.T_STEP_INFO, bagio.T_STATE, bagio.T_FEATURES, bagio.T_CONTROL,
@@ -99,3 +100,4 @@ def test_type_hashes_equal_the_graphs() -> None:
         node.destroy_node()
     finally:
         rclpy.shutdown(context=ctx)
+        claim.release()

@@ -1,8 +1,10 @@
 """The recorder node: live record -> dataset round trip, SIGKILL recovery, bad parameters.
 
 The recorder runs as a user would start it (a process of its own: ``python -m trainer.record
---ros-args ...``, the same ``main`` as ``ros2 run trainer record``); messages are published by
-rclpy publishers of a probe node in the test process, on the test's own ROS domain.
+--ros-args ...``, the same ``main`` as ``ros2 run trainer record``) in the project's process
+runner (:class:`rccmarl_common.processes.ProcessGroup`, on a private domain claimed for the
+test); messages are published by rclpy publishers of a probe node in the test process, on that
+domain.
 """
 
 from __future__ import annotations
@@ -10,18 +12,18 @@ from __future__ import annotations
 import importlib
 import os
 import signal
-import subprocess
 import sys
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
 
 import trainer
+from rccmarl_common.node_util import ros2_run_command
+from rccmarl_common.processes import ManagedProcess, ProcessGroup
 from trainer.bags.bagio import open_bag, write_episodes
 from trainer.bags.dataset import load_episodes
 
@@ -35,61 +37,30 @@ from test_bagio import assert_same, make_episode  # noqa: E402  (tests/trainer i
 TRAINER_SRC = Path(trainer.__file__).resolve().parents[1]
 
 
-def domain_id() -> int:
-    """The ROS domain of this test run (the environment's, else 57)."""
-    return int(os.environ.get("ROS_DOMAIN_ID", "57"))
+@pytest.fixture
+def group(tmp_path: Path) -> Iterator[ProcessGroup]:
+    """The test's processes, on a private domain; trainer imported from source."""
+    path = os.pathsep.join([str(TRAINER_SRC), os.environ.get("PYTHONPATH", "")])
+    with ProcessGroup(tmp_path / "logs", cwd=tmp_path, require_ros2=False,
+                      env={"PYTHONPATH": path}) as g:
+        yield g
 
 
-def node_env() -> dict[str, str]:
-    """Environment for node processes: loopback only, our domain, trainer from source."""
-    env = dict(os.environ)
-    env.update(ROS_DOMAIN_ID=str(domain_id()), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-               PYTHONUNBUFFERED="1",
-               PYTHONPATH=os.pathsep.join([str(TRAINER_SRC), env.get("PYTHONPATH", "")]))
-    return env
-
-
-@dataclass
-class Proc:
-    """A node process with its output captured in files."""
-
-    popen: subprocess.Popen[bytes]
-    out: Path
-    err: Path
-
-    def output(self) -> str:
-        return self.out.read_text() + self.err.read_text()
-
-    def stop(self, sig: int = signal.SIGINT, timeout_s: float = 15.0) -> int:
-        if self.popen.poll() is None:
-            self.popen.send_signal(sig)
-        return self.popen.wait(timeout=timeout_s)
-
-
-def start_node(module: str, params: dict[str, Any], workdir: Path, name: str) -> Proc:
-    """Start ``python -m module --ros-args -p k:=v ...`` in ``workdir``."""
-    args = []
-    for key, value in params.items():
-        if isinstance(value, bool):
-            value = "true" if value else "false"
-        elif isinstance(value, (list, tuple)):
-            value = "[" + ",".join(str(v) for v in value) + "]"
-        args += ["-p", f"{key}:={value}"]
-    out, err = workdir / f"{name}.out", workdir / f"{name}.err"
-    popen = subprocess.Popen([sys.executable, "-m", module, "--ros-args", *args],
-                             stdout=out.open("wb"), stderr=err.open("wb"), cwd=workdir,
-                             env=node_env(), stdin=subprocess.DEVNULL)
-    return Proc(popen, out, err)
+def start_node(group: ProcessGroup, module: str, params: dict[str, Any],
+               name: str) -> ManagedProcess:
+    """Start ``python -m module --ros-args -p k:=v ...`` in the group (cwd: the test's)."""
+    ros_args = ros2_run_command("-", "-", params=params)[4:]  # ["--ros-args", "-p", ...]
+    return group.start_command([sys.executable, "-m", module, *ros_args], name=name)
 
 
 class Probe:
     """An rclpy node in its own context on the test's domain, spun in a thread."""
 
-    def __init__(self) -> None:
+    def __init__(self, domain_id: int) -> None:
         from rclpy.executors import SingleThreadedExecutor
 
         self.context = rclpy.Context()
-        rclpy.init(context=self.context, domain_id=domain_id())
+        rclpy.init(context=self.context, domain_id=domain_id)
         self.node = rclpy.create_node("bag_probe", context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -112,8 +83,8 @@ class Probe:
 
 
 @pytest.fixture
-def probe() -> Iterator[Probe]:
-    p = Probe()
+def probe(group: ProcessGroup) -> Iterator[Probe]:
+    p = Probe(group.domain_id)
     try:
         yield p
     finally:
@@ -139,7 +110,7 @@ def wait_until(cond: Any, timeout_s: float, what: str) -> None:
         time.sleep(0.02)
 
 
-def publish_bag_live(probe: Probe, bag: Path, recorder: Proc) -> dict[str, int]:
+def publish_bag_live(probe: Probe, bag: Path, recorder: ManagedProcess) -> dict[str, int]:
     """Publish every message of ``bag`` as rclpy message objects, tick by tick."""
     from rclpy.duration import Duration
     from rclpy.serialization import deserialize_message
@@ -151,8 +122,8 @@ def publish_bag_live(probe: Probe, bag: Path, recorder: Proc) -> dict[str, int]:
             pubs[raw.topic] = probe.node.create_publisher(msg_class(raw.msgtype), raw.topic,
                                                          reliable_qos())
     wait_until(lambda: all(p.get_subscription_count() > 0 for p in pubs.values())
-               or recorder.popen.poll() is not None, 20.0, "the recorder to subscribe")
-    assert recorder.popen.poll() is None, recorder.output()
+               or not recorder.running(), 20.0, "the recorder to subscribe")
+    assert recorder.running(), recorder.log()
     counts: dict[str, int] = {}
     last_stamp = None
     for raw in msgs:
@@ -166,19 +137,19 @@ def publish_bag_live(probe: Probe, bag: Path, recorder: Proc) -> dict[str, int]:
     return counts
 
 
-def test_live_record_round_trip(probe: Probe, tmp_path: Path) -> None:
+def test_live_record_round_trip(group: ProcessGroup, probe: Probe, tmp_path: Path) -> None:
     eps = [make_episode(0, ticks=4, done_at={1: 2}, features_dim=8),
            make_episode(1, ticks=3, adversarial=False, features_dim=8)]
     write_episodes(tmp_path / "src", eps)
-    rec = start_node("trainer.record", {"output": "rec", "discovery_period_s": 0.1}, tmp_path,
+    rec = start_node(group, "trainer.record", {"output": "rec", "discovery_period_s": 0.1},
                      "record")
     try:
         sent = publish_bag_live(probe, tmp_path / "src", rec)
         time.sleep(0.5)
     finally:
-        rc = rec.stop(signal.SIGINT)
-    log = rec.output()
-    assert rc == 0, log
+        rc = group.stop(rec, timeout_s=15.0)  # SIGINT, as Ctrl-C
+    log = rec.log()
+    assert rc == 0 and rec.stopped_cleanly, log
     assert "recorded" in log and str(sum(sent.values())) in log, log
     res = load_episodes(tmp_path / "rec")
     assert res.report.message_counts == sent, res.report.summary()
@@ -191,12 +162,13 @@ def test_live_record_round_trip(probe: Probe, tmp_path: Path) -> None:
     assert abs(first.log_time_ns - time.time_ns()) < 120e9
 
 
-def test_sigkilled_recorder_bag_is_recovered(probe: Probe, tmp_path: Path) -> None:
+def test_sigkilled_recorder_bag_is_recovered(group: ProcessGroup, probe: Probe,
+                                             tmp_path: Path) -> None:
     ep0, ep1 = make_episode(0, ticks=5), make_episode(1, ticks=5)
     write_episodes(tmp_path / "first", [ep0])
     write_episodes(tmp_path / "second", [ep1], start_time_ns=10**9)
-    rec = start_node("trainer.record", {"output": "rec", "discovery_period_s": 0.1,
-                                        "flush_period_s": 0.1}, tmp_path, "record")
+    rec = start_node(group, "trainer.record", {"output": "rec", "discovery_period_s": 0.1,
+                                               "flush_period_s": 0.1}, "record")
     try:
         sent = publish_bag_live(probe, tmp_path / "first", rec)
         time.sleep(0.6)  # several flush periods: everything so far is in closed chunks
@@ -209,8 +181,8 @@ def test_sigkilled_recorder_bag_is_recovered(probe: Probe, tmp_path: Path) -> No
             if raw.topic == "/clock":
                 pub.publish(deserialize_message(bytes(raw.data), msg_class(raw.msgtype)))
     finally:
-        rec.stop(signal.SIGKILL)
-    assert rec.popen.returncode == -signal.SIGKILL
+        group.kill(rec)
+    assert rec.returncode == -signal.SIGKILL
     assert not (tmp_path / "rec" / "metadata.yaml").exists()
     res = load_episodes(tmp_path / "rec")
     assert res.report.recovered == [str(tmp_path / "rec")]
@@ -226,10 +198,10 @@ def test_sigkilled_recorder_bag_is_recovered(probe: Probe, tmp_path: Path) -> No
     ({"output": "new", "topics": ["/vehicle_1/state", "vehicle 2!"]}, "not a valid filter"),
     ({"output": "new", "qos_depth": -1}, "qos_depth=-1"),
 ])
-def test_bad_parameters_stop_at_start(tmp_path: Path, params: dict[str, Any],
-                                      expect: str) -> None:
+def test_bad_parameters_stop_at_start(group: ProcessGroup, tmp_path: Path,
+                                      params: dict[str, Any], expect: str) -> None:
     (tmp_path / "exists").mkdir()
-    proc = start_node("trainer.record", params, tmp_path, "record")
-    assert proc.popen.wait(timeout=20) == 2
-    assert expect in proc.output()
+    proc = start_node(group, "trainer.record", params, "record")
+    assert group.wait_exit(proc, 20.0) == 2
+    assert expect in proc.log()
     assert not (tmp_path / "new").exists()
