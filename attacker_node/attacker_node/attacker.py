@@ -69,6 +69,11 @@ class AttackerNode(Node):
         self.foreign_ids: set[tuple[int, str]] = set()
         self.reports = 0
 
+        # the checkpoint is loaded and the attack warmed up before any output publisher exists:
+        # the graph showing them means ready (rccmarl_common.processes, "Readiness")
+        warm = "no attack: pure relay"
+        if cfg.targets:
+            warm = f"warm-up attack {self.engine.warm_up():.1f} ms"
         out_topic = wire.LEAF_ADV_IMAGE if cfg.shadow else wire.LEAF_ATTACKED_IMAGE
         # the relay passes on whatever comes in, junk included: a deep writer history keeps a
         # slow reader (a recorder writing a 4K junk frame) from losing genuine frames to a flood
@@ -93,9 +98,7 @@ class AttackerNode(Node):
         self.results: queue.Queue[tuple[int, list[Any], float, str]] = queue.Queue()
         self.result_guard = self.create_guard_condition(self.on_results)
         self.worker: threading.Thread | None = None
-        warm = "no attack: pure relay"
         if cfg.targets:
-            warm = f"warm-up attack {self.engine.warm_up():.1f} ms"
             self.worker = threading.Thread(target=self._work, name="bim", daemon=True)
             self.worker.start()
             self.create_timer(0.005, self.pump)

@@ -32,7 +32,9 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
     errors: list[type[BaseException]] = [TrainerError, OSError, ValueError]
     for module, name in (("agent_node.errors", "AgentError"),
                          ("attacker_node.errors", "AttackError"),
-                         ("sim_node.core.errors", "SimError")):
+                         ("sim_node.core.errors", "SimError"),
+                         # the live tools' process runner (a node that did not get ready)
+                         ("rccmarl_common.processes", "ProcessError")):
         try:
             mod = __import__(module, fromlist=[name])
             errors.append(getattr(mod, name))

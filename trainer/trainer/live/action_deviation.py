@@ -4,14 +4,15 @@
 --iterations 20 --out results/fig8``
 
 The clean bag is a recorded run without attack (``trainer.live.live_eval --conditions none``, or
-the demo) of the same checkpoint. On a ``ROS_DOMAIN_ID`` of its own it starts with ``ros2 run``
-the recorder (the agents' ``control`` and ``/attacker/report`` into ``<out>/bags/attacked``),
-the attacker on all agents (``targets:=[1,2,3]``), the three agents (camera remapped to
-``camera/image_attacked``) and ``trainer replay`` in timed mode on the bag's
-``/vehicle_*/camera/image_raw`` and ``/vehicle_*/state`` only: the bag's ``features`` are not
-replayed, so the agents fuse each other's live (attacked) features, and its ``/clock`` is not
-needed (the agents key ticks by header stamp). The replay is open loop: the states come from
-the clean run, so both controls of a tick answer the same state.
+the demo) of the same checkpoint. On a ``ROS_DOMAIN_ID`` of its own (private, or ``--domain-id``
+claimed exactly) it starts with ``ros2 run`` the recorder (the agents' ``control`` and
+``/attacker/report`` into ``<out>/bags/attacked``), the attacker on all agents
+(``targets:=[1,2,3]``), the three agents (camera remapped to ``camera/image_attacked``) and
+``trainer replay`` in timed mode on the bag's ``/vehicle_*/camera/image_raw`` and
+``/vehicle_*/state`` only: the bag's ``features`` are not replayed, so the agents fuse each
+other's live (attacked) features, and its ``/clock`` is not needed (the agents key ticks by
+header stamp). The replay is open loop: the states come from the clean run, so both controls of
+a tick answer the same state.
 
 Pacing: the attack of a tick must finish before the agents' tick bookkeeping (8 ticks) has
 moved on, so by default the bag is replayed at ``--seconds-per-tick`` wall seconds per tick
@@ -44,18 +45,18 @@ from rccmarl_common import contract as wire
 
 from trainer.bags.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.cli import existing_file, guarded, prepare_output
+from rccmarl_common.processes import ProcessError
+
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (
     AGENT_IDS,
-    READY_AGENT,
-    READY_ATTACKER,
-    READY_RECORDER,
-    NodeGroup,
     NodeStartError,
     agent_nodes,
+    agent_ready,
     attacker_params,
-    default_domain_id,
-    wait_for_graph,
+    attacker_ready,
+    node_group,
+    recorder_ready,
 )
 
 __all__ = ["DeviationConfig", "Control", "read_controls", "join_controls", "run_replay",
@@ -83,7 +84,7 @@ class DeviationConfig:
     seconds_per_tick: float = 1.0  # replay pace (wall seconds per recorded tick)
     rate: float | None = None  # the player's rate factor; overrides seconds_per_tick
     episode: int | None = None  # episode plotted; None = the bag's first
-    domain_id: int | None = None
+    domain_id: int | None = None  # claimed exactly; None: a private domain
     start_timeout_s: float = 120.0
     neighbour_timeout_s: float = 5.0
     idle_s: float | None = None  # recorder stops this long after the last control
@@ -195,10 +196,11 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
     rate = cfg.rate if cfg.rate is not None else clean.tick_period_s / cfg.seconds_per_tick
     tick_wall = clean.tick_period_s / rate
     idle = cfg.idle_s if cfg.idle_s is not None else max(5.0, 4.0 * tick_wall)
-    domain = cfg.domain_id if cfg.domain_id is not None else default_domain_id(50)
-    _LOG.info("replaying %s at rate %.3g (%.2f s per tick) on ROS_DOMAIN_ID=%d", cfg.bag, rate,
-              tick_wall, domain)
-    with NodeGroup(out / "logs", domain) as group:
+    from rccmarl_common.processes import claim_domain, publisher, subscription
+
+    with claim_domain(cfg.domain_id) as domain, node_group(out / "logs", domain) as group:
+        _LOG.info("replaying %s at rate %.3g (%.2f s per tick) on ROS_DOMAIN_ID=%d", cfg.bag,
+                  rate, tick_wall, domain.domain_id)
         rec = group.start("record", "trainer", "record",
                           params={"output": str(bag), "discovery_period_s": 0.1,
                                   "topics": [wire.vehicle_topic_glob(wire.LEAF_CONTROL),
@@ -212,20 +214,21 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
         # agents of this replay act on them unverified (docs/security.md)
         agents = agent_nodes(group, cfg.checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s,
                              verify_states=False)
-        group.wait_ready([(rec, READY_RECORDER), (att, READY_ATTACKER)]
-                         + [(a, READY_AGENT) for a in agents]
-                         + [(rec, f"recording {wire.vehicle_topic(k, wire.LEAF_CONTROL)}")
-                            for k in AGENT_IDS],
-                         cfg.start_timeout_s)
-        # every endpoint the replayed ticks go through must be matched before the first one
-        needs = []
+        # ready (every node's own endpoints), then every endpoint the replayed ticks go
+        # through, matched before the first one (1 s to settle)
+        needs = (recorder_ready([wire.vehicle_topic(k, wire.LEAF_CONTROL) for k in AGENT_IDS])
+                 + attacker_ready() + [agent_ready(k) for k in AGENT_IDS])
         for k in AGENT_IDS:
-            needs += [(wire.vehicle_topic(k, wire.LEAF_ATTACKED_IMAGE), 1, 1),
-                      (wire.vehicle_topic(k, wire.LEAF_IMAGE), 0, 1),
-                      (wire.vehicle_topic(k, wire.LEAF_STATE), 0, 2),
-                      (wire.vehicle_topic(k, wire.LEAF_FEATURES), 1, len(AGENT_IDS) - 1),
-                      (wire.vehicle_topic(k, wire.LEAF_CONTROL), 1, 1)]
-        wait_for_graph(domain, needs, cfg.start_timeout_s, watch=[rec, att, *agents])
+            needs += [publisher(wire.vehicle_topic(k, wire.LEAF_ATTACKED_IMAGE)),
+                      subscription(wire.vehicle_topic(k, wire.LEAF_ATTACKED_IMAGE)),
+                      subscription(wire.vehicle_topic(k, wire.LEAF_IMAGE)),
+                      subscription(wire.vehicle_topic(k, wire.LEAF_STATE), count=2),
+                      publisher(wire.vehicle_topic(k, wire.LEAF_FEATURES)),
+                      subscription(wire.vehicle_topic(k, wire.LEAF_FEATURES),
+                                   count=len(AGENT_IDS) - 1),
+                      publisher(wire.vehicle_topic(k, wire.LEAF_CONTROL)),
+                      subscription(wire.vehicle_topic(k, wire.LEAF_CONTROL))]
+        group.wait_ready(needs, cfg.start_timeout_s, watch=[rec, att, *agents], settle_s=1.0)
         n_ticks = len({c.stamp_ns for c in clean.controls.values()})
         play = group.start("replay", "trainer", "replay",
                            params={"bag": str(Path(cfg.bag).resolve()), "mode": "timed",
@@ -343,7 +346,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate", type=float, default=None,
                         help="the player's rate factor (overrides --seconds-per-tick)")
     parser.add_argument("--episode", type=int, default=None, help="episode to plot")
-    parser.add_argument("--domain-id", type=int, default=None)
+    parser.add_argument("--domain-id", type=int, default=None,
+                        help="the ROS_DOMAIN_ID to claim exactly (default: a private one, "
+                        "never the shell's ROS_DOMAIN_ID)")
     parser.add_argument("--start-timeout-s", type=float, default=120.0)
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
@@ -361,7 +366,7 @@ def main(argv: list[str] | None = None) -> int:
                               start_timeout_s=args.start_timeout_s)
         Path(cfg.out).mkdir(parents=True, exist_ok=True)
         compute(cfg)
-    except TrainerError as exc:
+    except (TrainerError, ProcessError) as exc:
         _LOG.error("%s", exc)
         return 2
     return 0

@@ -27,13 +27,12 @@ from rccmarl_common import contract as wire
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (
     AGENT_IDS,
-    READY_AGENT,
-    READY_ATTACKER,
-    READY_RECORDER,
-    NodeGroup,
     NodeStartError,
+    agent_ready,
     attacker_params,
-    default_domain_id,
+    attacker_ready,
+    node_group,
+    recorder_ready,
 )
 
 _LOG = logging.getLogger(__name__)
@@ -50,15 +49,17 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
     if episodes < 1:
         raise TrainerError(f"episodes must be >= 1, got {episodes}")
     logs = bag.parent / f"{bag.name}_logs"
-    with NodeGroup(logs, default_domain_id()) as group:
+    with node_group(logs) as group:  # on a private domain
         rec = group.start("record", "trainer", "record",
                           params={"output": str(bag), "discovery_period_s": 0.1})
-        ready = [(rec, READY_RECORDER)]
+        ready = recorder_ready()
+        watch = [rec]
         if adversarial:
             att = group.start("attacker", "attacker_node", "attacker", params={
                 **attacker_params(AGENT_IDS, checkpoint, 0.1, attack_iterations, DEFAULT_VARIANT,
                                   "intent", seed), "shadow": True})
-            ready.append((att, READY_ATTACKER))
+            ready += attacker_ready(shadow=True)
+            watch.append(att)
         sim_params: dict[str, Any] = {"scenario": scenario, "seed": seed,
                                       "episodes": episodes, "settle_s": settle_s,
                                       "start_timeout_s": start_timeout_s,
@@ -66,13 +67,14 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
         if max_ticks is not None:
             sim_params["max_ticks"] = max_ticks
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
-        group.wait_ready(ready, start_timeout_s)
+        group.wait_ready(ready, start_timeout_s, watch=[*watch, sim])
         agents = [group.start(f"agent{k}", "agent_node", "agent",
                               namespace=wire.vehicle_namespace(k),
                               params={"vehicle_id": k, "checkpoint": checkpoint,
                                       "deterministic": False, "seed": seed * 10 + k})
                   for k in AGENT_IDS]
-        group.wait_ready([(a, READY_AGENT) for a in agents], start_timeout_s)
+        group.wait_ready([agent_ready(k) for k in AGENT_IDS], start_timeout_s,
+                         watch=[*watch, sim, *agents])
         t0 = time.perf_counter()
         rc = group.wait_exit(sim, episode_timeout_s * episodes, watch=[rec, *agents])
         if rc != 0:

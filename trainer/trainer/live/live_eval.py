@@ -4,7 +4,9 @@
 --episodes 3 --scenario S1 --seed 0 --eps 0.1 --iterations 20 --variant projected --out results/x``
 
 For every checkpoint (method) and every condition it starts, with ``ros2 run`` and on a
-``ROS_DOMAIN_ID`` of its own (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), the recorder
+``ROS_DOMAIN_ID`` of its own (a private one claimed with
+:func:`rccmarl_common.processes.claim_domain`, or ``--domain-id D`` + k for condition k,
+claimed exactly; ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), the recorder
 (``<out>/bags/<label>_<condition>``), the attacker with the condition's targets (``[]`` for
 ``none``: frames pass through byte for byte), the three agents (camera remapped to
 ``camera/image_attacked``, the evaluated checkpoint) and last the simulator (``episodes:=N
@@ -15,249 +17,87 @@ tables, figures and ``results.json`` as ``trainer.reporting.evaluate``
 (:func:`trainer.reporting.evaluate.write_outputs`). Node logs go to
 ``<out>/logs/<label>_<condition>/``.
 
-:class:`NodeGroup` (start ``ros2 run`` processes, wait for their readiness line, stop them) is
-shared with :mod:`trainer.live.action_deviation`.
+The processes run in a :class:`rccmarl_common.processes.ProcessGroup` (the project's one
+runner, shared with :mod:`trainer.live.action_deviation` and :mod:`trainer.live.live_collect`);
+a node is ready when the ROS graph shows the endpoint it creates once its checkpoint or bag is
+loaded (:func:`recorder_ready`, :func:`attacker_ready`, :func:`agent_ready`), not when its log
+says so.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
-import os
 import re
-import shutil
 import signal
-import subprocess
 import time
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 from rccmarl_common import contract as wire
+from rccmarl_common.processes import (
+    DomainClaim,
+    Endpoint,
+    ManagedProcess,
+    ProcessError,
+    ProcessGroup,
+    claim_domain,
+    publisher,
+    subscription,
+)
 
 from trainer.cli import existing_file, guarded, positive_int, prepare_output, unique_labels
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import CONDITIONS, EvalConfig, results_from_bags, write_outputs
 
-__all__ = ["LiveEvalConfig", "NodeGroup", "NodeStartError", "run_live_eval", "wait_for_graph",
-           "main"]
+__all__ = ["LiveEvalConfig", "NodeStartError", "agent_ready", "attacker_ready", "node_group",
+           "recorder_ready", "run_live_eval", "main"]
 
 _LOG = logging.getLogger(__name__)
 
-#: Readiness lines of the nodes (regexes on their logs).
-READY_RECORDER = r"recording into"
-READY_ATTACKER = r"targets .* of vehicles"
-READY_AGENT = r"vehicle \d+: checkpoint"
 AGENT_IDS = (1, 2, 3)
+#: Fully qualified names of the nodes whose endpoints mean "ready".
+RECORDER_NODE = "/recorder"
+ATTACKER_NODE = "/attacker"
 
 
 class NodeStartError(TrainerError):
     """A node did not start, or stopped while it was needed (names it, with its log tail)."""
 
 
-def default_domain_id(offset: int = 0) -> int:
-    """A domain per run and offset, spread by pid (10..99, as the demo's)."""
-    return 10 + (os.getpid() * 11 + offset) % 90
+def node_group(log_dir: Path, domain: DomainClaim | None = None) -> ProcessGroup:
+    """The process group of one live run: SIGTERM stops its nodes (every rccmarl node shuts
+    down cleanly on it), SIGKILL after 10 s; a private domain unless ``domain`` is given."""
+    return ProcessGroup(log_dir, domain, stop_signals=(signal.SIGTERM,), stop_timeout_s=10.0)
 
 
-@dataclass
-class Node:
-    """One process started by a :class:`NodeGroup`."""
-
-    name: str
-    cmd: list[str]
-    proc: subprocess.Popen[bytes]
-    log_path: Path
-
-    def log(self) -> str:
-        """Everything the process wrote so far."""
-        try:
-            return self.log_path.read_text(errors="replace")
-        except FileNotFoundError:
-            return ""
-
-    def tail(self, lines: int = 25) -> str:
-        """The last ``lines`` lines of the log, indented."""
-        text = self.log().rstrip().splitlines()[-lines:]
-        return "\n".join("    " + ln for ln in text) or "    (empty log)"
-
-    def running(self) -> bool:
-        """True while the process has not exited."""
-        return self.proc.poll() is None
+def recorder_ready(topics: Sequence[str] = ()) -> list[Endpoint]:
+    """The recorder is ready when its graph marker subscription exists (made once its bag is
+    open) and its subscriptions to ``topics`` (it makes those of the core topics at start)."""
+    return ([subscription((wire.RECORDER_PENDING, wire.RECORDER_READY), node=RECORDER_NODE)]
+            + [subscription(t, node=RECORDER_NODE) for t in topics])
 
 
-@dataclass
-class NodeGroup:
-    """``ros2 run`` processes on one private domain, each in a process group of its own.
-
-    Use as a context manager: on exit every process still running gets SIGTERM (which every
-    rccmarl node handles; a script's background jobs ignore SIGINT, so SIGTERM is the stop
-    signal here too), then SIGKILL after ``stop_timeout_s``.
-    """
-
-    log_dir: Path
-    domain_id: int
-    stop_timeout_s: float = 10.0
-    nodes: list[Node] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        if shutil.which("ros2") is None:
-            raise TrainerError("no `ros2` command on PATH: run inside `source ros_ws/env.sh`")
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        self.env = dict(os.environ)
-        self.env.update(ROS_DOMAIN_ID=str(self.domain_id),
-                        ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
-                        PYTHONUNBUFFERED="1", RCUTILS_COLORIZED_OUTPUT="0",
-                        RCUTILS_LOGGING_BUFFERED_STREAM="0")
-        # a fresh message-auth key per group: its nodes trust each other and nobody else
-        from rccmarl_common.auth import ENV_KEY_FILE, create_key_file
-
-        key = self.log_dir / "run.key"
-        create_key_file(key, overwrite=True)
-        self.env[ENV_KEY_FILE] = str(key)
-
-    def __enter__(self) -> NodeGroup:
-        return self
-
-    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
-                 tb: TracebackType | None) -> None:
-        self.stop_all()
-
-    def start(self, name: str, package: str, executable: str, *,
-              params: Mapping[str, Any] | None = None, remaps: Mapping[str, str] | None = None,
-              namespace: str | None = None) -> Node:
-        """Start ``ros2 run package executable --ros-args -p ... -r ...``; log to a file."""
-        from rccmarl_common.node_util import ros2_run_command
-
-        cmd = ros2_run_command(package, executable, params=params, remaps=remaps,
-                               namespace=namespace)
-        log_path = self.log_dir / f"{name}.log"
-        with open(log_path, "wb") as fh:
-            proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT,
-                                    stdin=subprocess.DEVNULL, env=self.env,
-                                    start_new_session=True)
-        node = Node(name, cmd, proc, log_path)
-        self.nodes.append(node)
-        _LOG.debug("started %s (pid %d): %s", name, proc.pid, " ".join(cmd))
-        return node
-
-    def wait_ready(self, nodes: Sequence[tuple[Node, str]], timeout_s: float) -> None:
-        """Wait until every node's log matches its regex; NodeStartError names the first
-        that exited or did not get there in time, with its log tail."""
-        deadline = time.monotonic() + timeout_s
-        pending = [(n, re.compile(p, re.MULTILINE)) for n, p in nodes]
-        while pending:
-            still = []
-            for node, regex in pending:
-                if regex.search(node.log()):
-                    continue
-                if not node.running():
-                    raise NodeStartError(
-                        f"{node.name} failed to start (exit status {node.proc.returncode}) "
-                        f"[{' '.join(node.cmd)}]; log tail ({node.log_path}):\n{node.tail()}")
-                still.append((node, regex))
-            pending = still
-            if pending and time.monotonic() > deadline:
-                node = pending[0][0]
-                raise NodeStartError(
-                    f"{node.name} did not get ready within {timeout_s:.0f} s (no "
-                    f"{pending[0][1].pattern!r} in its log) [{' '.join(node.cmd)}]; log tail "
-                    f"({node.log_path}):\n{node.tail()}")
-            if pending:
-                time.sleep(0.1)
-
-    def check_alive(self, nodes: Sequence[Node]) -> None:
-        """NodeStartError if one of ``nodes`` has exited."""
-        for node in nodes:
-            if not node.running():
-                raise NodeStartError(
-                    f"{node.name} exited early (status {node.proc.returncode}); log tail "
-                    f"({node.log_path}):\n{node.tail()}")
-
-    def wait_exit(self, node: Node, timeout_s: float, watch: Sequence[Node] = ()) -> int:
-        """Wait for ``node`` to exit by itself while every ``watch`` node keeps running."""
-        deadline = time.monotonic() + timeout_s
-        while node.running():
-            self.check_alive(watch)
-            if time.monotonic() > deadline:
-                raise NodeStartError(
-                    f"{node.name} still running after {timeout_s:.0f} s; log tail "
-                    f"({node.log_path}):\n{node.tail()}")
-            time.sleep(0.1)
-        return int(node.proc.returncode)
-
-    def stop(self, node: Node) -> int | None:
-        """SIGTERM the node's process group, SIGKILL after the timeout; return its status."""
-        if node.running():
-            _signal(node, signal.SIGTERM)
-            try:
-                node.proc.wait(timeout=self.stop_timeout_s)
-            except subprocess.TimeoutExpired:
-                _LOG.warning("%s did not stop on SIGTERM within %.0f s; killing it", node.name,
-                             self.stop_timeout_s)
-                _signal(node, signal.SIGKILL)
-                node.proc.wait(timeout=5.0)
-        _signal(node, signal.SIGKILL)  # children of the node, if any
-        return node.proc.returncode
-
-    def stop_all(self) -> None:
-        """Stop every node (SIGTERM to all first, so they wind down in parallel)."""
-        for node in self.nodes:
-            if node.running():
-                _signal(node, signal.SIGTERM)
-        for node in self.nodes:
-            self.stop(node)
+def attacker_ready(vehicles: Sequence[int] = AGENT_IDS, shadow: bool = False) -> list[Endpoint]:
+    """The attacker is ready when its output camera publishers exist (made once its checkpoint
+    is loaded and the attack warmed up)."""
+    leaf = wire.LEAF_ADV_IMAGE if shadow else wire.LEAF_ATTACKED_IMAGE
+    return [publisher(wire.vehicle_topic(k, leaf), node=ATTACKER_NODE) for k in vehicles]
 
 
-def _signal(node: Node, sig: int) -> None:
-    try:
-        os.killpg(node.proc.pid, sig)
-    except (ProcessLookupError, PermissionError):
-        pass
+def agent_ready(vehicle_id: int) -> Endpoint:
+    """Agent ``vehicle_id`` is ready when its control publisher exists (made once its
+    checkpoint is loaded)."""
+    return publisher(wire.vehicle_topic(vehicle_id, wire.LEAF_CONTROL),
+                     node=f"{wire.vehicle_namespace(vehicle_id)}/agent")
 
 
-def wait_for_graph(domain_id: int, needs: Sequence[tuple[str, int, int]], timeout_s: float,
-                   settle_s: float = 1.0, watch: Sequence[Node] = ()) -> None:
-    """Wait until every ``(topic, publishers, subscribers)`` of ``needs`` has at least that
-    many endpoints in the graph of ``domain_id`` (seen by a probe node in this process), then
-    ``settle_s`` more so the endpoints have matched each other; NodeStartError on timeout."""
-    import rclpy
-    from rclpy.context import Context
-
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain_id)
-    node = rclpy.create_node("rccmarl_graph_probe", context=ctx)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            short = [(t, node.count_publishers(t), p, node.count_subscribers(t), s)
-                     for t, p, s in needs
-                     if node.count_publishers(t) < p or node.count_subscribers(t) < s]
-            if not short:
-                break
-            for n in watch:
-                if not n.running():
-                    raise NodeStartError(
-                        f"{n.name} exited early (status {n.proc.returncode}); log tail "
-                        f"({n.log_path}):\n{n.tail()}")
-            if time.monotonic() > deadline:
-                text = "; ".join(f"{t}: {hp}/{p} publishers, {hs}/{s} subscribers"
-                                 for t, hp, p, hs, s in short)
-                raise NodeStartError(f"the graph did not come up within {timeout_s:.0f} s: "
-                                     f"{text}")
-            time.sleep(0.1)
-        time.sleep(settle_s)
-    finally:
-        node.destroy_node()
-        rclpy.shutdown(context=ctx)
-
-
-def agent_nodes(group: NodeGroup, checkpoint: str, prefix: str = "agent",
-                neighbour_timeout_s: float = 5.0, verify_states: bool = True) -> list[Node]:
+def agent_nodes(group: ProcessGroup, checkpoint: str, prefix: str = "agent",
+                neighbour_timeout_s: float = 5.0,
+                verify_states: bool = True) -> list[ManagedProcess]:
     """Start the three agents with their camera remapped to ``camera/image_attacked``
     (``verify_states`` false: they act on replayed, not freshly signed, states)."""
     return [group.start(f"{prefix}{k}", "agent_node", "agent",
@@ -292,8 +132,8 @@ class LiveEvalConfig:
     loss: str = "intent"
     conditions: tuple[str, ...] = tuple(CONDITIONS)  # all five, as trainer.reporting.evaluate
     max_ticks: int | None = None
-    domain_id: int | None = None  # first domain; condition k uses domain_id + k
-    start_timeout_s: float = 120.0  # for every node to log its readiness line
+    domain_id: int | None = None  # first domain; condition k claims domain_id + k exactly
+    start_timeout_s: float = 120.0  # for every node to show its ready endpoints
     episode_timeout_s: float = 600.0  # wall time per episode before giving up on the sim
     neighbour_timeout_s: float = 5.0  # agents wait this long for (attacked) neighbours
     control_timeout_s: float = 10.0  # the sim waits this long for a tick's controls
@@ -333,14 +173,14 @@ def _safe(label: str) -> str:
 
 
 def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: str,
-                  domain_id: int) -> dict[str, Any]:
-    """Run one method under one condition through ROS; return its timings (seconds) and the
-    ticks of each episode as the sim logged them."""
+                  domain: DomainClaim) -> dict[str, Any]:
+    """Run one method under one condition through ROS on ``domain``; return its timings
+    (seconds) and the ticks of each episode as the sim logged them."""
     bag = cfg.bag_path(label, condition)
     logs = Path(cfg.out) / "logs" / f"{_safe(label)}_{condition}"
     targets = [i + 1 for i in CONDITIONS[condition]]
     t0 = time.perf_counter()
-    with NodeGroup(logs, domain_id) as group:
+    with node_group(logs, domain) as group:
         rec = group.start("record", "trainer", "record",
                           params={"output": str(bag), "discovery_period_s": 0.1})
         att = group.start("attacker", "attacker_node", "attacker",
@@ -357,13 +197,12 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         # the sim waits for the agents' control publishers before tick 0: start it first, so
         # the recorder holds its topics, and the agents only once the attacker is in the path
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
-        group.wait_ready([(rec, READY_RECORDER), (att, READY_ATTACKER),
-                          (rec, f"recording {wire.TOPIC_STEP_INFO}"),
-                          (rec, f"recording {wire.vehicle_topic(3, wire.LEAF_STATE)}")],
-                         cfg.start_timeout_s)
-        group.check_alive([sim])
+        group.wait_ready(recorder_ready([wire.TOPIC_STEP_INFO,
+                                         wire.vehicle_topic(3, wire.LEAF_STATE)])
+                         + attacker_ready(), cfg.start_timeout_s, watch=[rec, att, sim])
         agents = agent_nodes(group, checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s)
-        group.wait_ready([(a, READY_AGENT) for a in agents], cfg.start_timeout_s)
+        group.wait_ready([agent_ready(k) for k in AGENT_IDS], cfg.start_timeout_s,
+                         watch=[rec, att, sim, *agents])
         t_sim = time.perf_counter()
         rc = group.wait_exit(sim, cfg.episode_timeout_s * cfg.episodes,
                              watch=[rec, att, *agents])
@@ -416,15 +255,15 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
             raise TrainerError(f"cannot load checkpoint {path}: {exc}") from exc
         infos.append({"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,
                       "method": ck.method})
-    base = cfg.domain_id if cfg.domain_id is not None else default_domain_id()
     timing: dict[str, dict[str, float]] = {}
     groups, labels, conds = [], [], []
     k = 0
     for label, path in zip(cfg.labels, cfg.checkpoints):
         for cond in cfg.conditions:
-            domain = base + k if cfg.domain_id is not None else default_domain_id(k)
-            _LOG.info("%s / %s: ROS_DOMAIN_ID=%d", label, cond, domain)
-            timing[f"{label}/{cond}"] = run_condition(cfg, path, label, cond, domain)
+            # a domain per condition: consecutive runs never meet each other's late messages
+            with claim_domain(None if cfg.domain_id is None else cfg.domain_id + k) as domain:
+                _LOG.info("%s / %s: ROS_DOMAIN_ID=%d", label, cond, domain.domain_id)
+                timing[f"{label}/{cond}"] = run_condition(cfg, path, label, cond, domain)
             groups.append([str(cfg.bag_path(label, cond))])
             labels.append(label)
             conds.append(cond)
@@ -476,7 +315,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--loss", default="intent")
     parser.add_argument("--max-ticks", type=int, default=None)
     parser.add_argument("--domain-id", type=int, default=None,
-                        help="first ROS_DOMAIN_ID (condition k uses it + k; default from pid)")
+                        help="first ROS_DOMAIN_ID, claimed exactly (condition k claims it + k; "
+                        "default: private domains, never the shell's ROS_DOMAIN_ID)")
     parser.add_argument("--start-timeout-s", type=float, default=120.0)
     parser.add_argument("--neighbour-timeout-s", type=float, default=5.0)
     parser.add_argument("--control-timeout-s", type=float, default=10.0)
@@ -502,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
             control_timeout_s=args.control_timeout_s, settle_s=args.settle_s,
             videos=args.videos)
         ser = run_live_eval(cfg)
-    except TrainerError as exc:
+    except (TrainerError, ProcessError) as exc:
         _LOG.error("%s", exc)
         return 2
     for key, sec in ser["seconds_per_episode"].items():
