@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -52,14 +50,19 @@ def bench_recorder(rate_hz: float, seconds: float, workdir: Path) -> dict[str, f
 
     from rccmarl_msgs.msg import EncodedFeatures, StepInfo, VehicleControl, VehicleState
 
+    from rccmarl_common.processes import ProcessGroup
+
     out = workdir / f"rec_{int(rate_hz)}"
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(
-        [str(Path(trainer.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")]))
-    rec = subprocess.Popen([sys.executable, "-m", "trainer.record", "--ros-args", "-p",
-                            f"output:={out}", "-p", "discovery_period_s:=0.1"],
-                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=env)
+    env = {"PYTHONPATH": os.pathsep.join(
+        [str(Path(trainer.__file__).resolve().parents[1]), os.environ.get("PYTHONPATH", "")])}
+    # the project's process runner, on a private domain (never the shell's)
+    group = ProcessGroup(workdir / f"logs_{int(rate_hz)}", require_ros2=False, env=env)
+    rec = group.start_command([sys.executable, "-m", "trainer.record", "--ros-args", "-p",
+                               f"output:={out}", "-p", "discovery_period_s:=0.1"],
+                              name="record")
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     ctx = rclpy.Context()
-    rclpy.init(context=ctx)
+    rclpy.init(context=ctx, domain_id=group.domain_id)
     node = rclpy.create_node("bench_pub", context=ctx)
     qos = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)
     image = Image(height=80, width=160, encoding="rgb8", step=480,
@@ -74,6 +77,7 @@ def bench_recorder(rate_hz: float, seconds: float, workdir: Path) -> dict[str, f
     deadline = time.monotonic() + 30
     while not all(p.get_subscription_count() for p in pubs.values()):
         if time.monotonic() > deadline:
+            group.close()
             raise RuntimeError("recorder did not subscribe within 30 s")
         time.sleep(0.05)
     feats = EncodedFeatures(features=np.zeros(FEATURE_DIM, np.float32).tolist())
@@ -106,8 +110,9 @@ def bench_recorder(rate_hz: float, seconds: float, workdir: Path) -> dict[str, f
         p.wait_for_all_acked(Duration(seconds=5))
     time.sleep(0.3)  # let the recorder drain its queues
     cpu1 = proc_cpu_s(rec.pid)
-    rec.send_signal(signal.SIGINT)
-    summary = rec.communicate(timeout=30)[0].decode()
+    group.stop(rec, timeout_s=30.0)  # SIGINT: the recorder closes the bag and reports
+    group.close()
+    summary = rec.log()
     node.destroy_node()
     rclpy.shutdown(context=ctx)
     recorded = int(summary.split("recorded ", 1)[1].split()[0])

@@ -22,9 +22,8 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import statistics
-import subprocess
+import tempfile
 import time
 from collections.abc import Callable
 from typing import Any
@@ -124,15 +123,16 @@ def _node_latency(targets: tuple[int, ...], ticks: int, variant: str, loss: str)
 
     from rccmarl_msgs.msg import AttackReport, VehicleState
 
-    domain = 150 + os.getpid() % 70
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    cmd = ["ros2", "run", "attacker_node", "attacker", "--ros-args",
-           "-p", f"targets:=[{','.join(map(str, targets))}]", "-p", f"variant:={variant}",
-           "-p", f"loss:={loss}", "-p", "eps:=0.1", "-p", "iterations:=20"]
-    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+    from rccmarl_common.processes import ProcessGroup
+
+    # the project's process runner, on a private domain claimed with its lock
+    nodes = ProcessGroup(tempfile.mkdtemp(prefix="bench_bim_node_"))
+    nodes.start("attacker", "attacker_node", "attacker", params={
+        "targets": list(targets), "variant": variant, "loss": loss, "eps": 0.1,
+        "iterations": 20})
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     ctx = Context()
-    rclpy.init(context=ctx, domain_id=domain)
+    rclpy.init(context=ctx, domain_id=nodes.domain_id)
     node = rclpy.create_node("bench_attacker_latency", context=ctx)
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
@@ -188,11 +188,7 @@ def _node_latency(targets: tuple[int, ...], ticks: int, variant: str, loss: str)
             spin_until(lambda: all((k, sec) in arrived for k in ids), 2.0)
             time.sleep(0.02)  # the sim's stepping, roughly
     finally:
-        os.killpg(proc.pid, signal.SIGINT)
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
+        nodes.close()  # SIGINT, SIGKILL after 10 s; releases the domain
         ex.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=ctx)

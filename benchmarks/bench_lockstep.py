@@ -5,8 +5,9 @@ live attack experiment: the same with the attacker node on all three cameras.
         [--cases plain,attack,attack-pinned,realtime,realtime-pinned]
 
 Each case starts ``ros2 run sim_node sim`` and three ``ros2 run agent_node agent`` processes on
-a domain of its own (loopback only), and a probe node that receives every clean camera frame
-and every control:
+a domain of its own (a private one claimed with the project's domain lock; loopback only),
+through the project's process runner (:class:`rccmarl_common.processes.ProcessGroup`), and a
+probe node that receives every clean camera frame and every control:
 
 - ``plain``: sim + 3 agents in lockstep. Target of the agent issue: >= 30 ticks/s, no drops.
 - ``attack``: + ``ros2 run attacker_node attacker`` with ``targets:=[1,2,3]`` (projected
@@ -29,7 +30,6 @@ import argparse
 import os
 import re
 import signal
-import subprocess
 import tempfile
 import threading
 import time
@@ -37,22 +37,28 @@ import time
 import numpy as np
 
 
-def run_case(args: argparse.Namespace, case: str, domain: int) -> dict[str, object]:
-    """Run one case (see the module docstring) on ``domain``; return its figures."""
+def run_case(args: argparse.Namespace, case: str) -> dict[str, object]:
+    """Run one case (see the module docstring) on a private domain; return its figures."""
+    from rccmarl_common.processes import ProcessGroup, publisher
+
     attack = case != "plain"
     realtime = case.startswith("realtime")
     pinned = case.endswith("-pinned")
-    env = dict(os.environ, ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    os.environ.update(ROS_DOMAIN_ID=str(domain), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    logdir = tempfile.mkdtemp(prefix=f"bench_lockstep_{case}_")
+    # SIGTERM stops the nodes (as before); the group claims a private domain
+    group = ProcessGroup(logdir, stop_signals=(signal.SIGTERM,), stop_timeout_s=20.0)
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 
     import rclpy
+    from rclpy.context import Context
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
     from rccmarl_msgs.msg import VehicleControl, VehicleState
 
-    rclpy.init()
-    node = rclpy.create_node("bench_probe")
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=group.domain_id)
+    node = rclpy.create_node("bench_probe", context=ctx)
     qos = QoSProfile(depth=200, reliability=ReliabilityPolicy.RELIABLE)
     frames: dict[tuple[int, int], float] = {}
     controls: dict[tuple[int, int], float] = {}
@@ -74,52 +80,43 @@ def run_case(args: argparse.Namespace, case: str, domain: int) -> dict[str, obje
             lambda m, k=k: live.add((k, stamp(m))) if not m.done else None, qos)
     from rclpy.executors import SingleThreadedExecutor
 
-    executor = SingleThreadedExecutor()
+    executor = SingleThreadedExecutor(context=ctx)
     executor.add_node(node)
     spin = threading.Thread(target=executor.spin, daemon=True)
     spin.start()
 
-    logdir = tempfile.mkdtemp(prefix=f"bench_lockstep_{case}_")
-    procs = []
     cores = os.cpu_count() or 1
     last = str(cores - 1)
     rest = f"0-{cores - 2}" if cores > 2 else "0"
 
-    def start(name: str, cmd: list[str], cpus: str | None = None) -> subprocess.Popen[bytes]:
+    def start(name: str, cmd: list[str], cpus: str | None = None) -> object:
         if pinned and cpus is not None and cores > 1:
             cmd = ["taskset", "-c", cpus, *cmd]
-        log = open(os.path.join(logdir, name + ".log"), "wb")  # noqa: SIM115
-        p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env,
-                             start_new_session=True)
-        procs.append(p)
-        return p
+        return group.start_command(cmd, name=name)
 
     sim_args = ["-p", f"scenario:={args.scenario}", "-p", f"max_ticks:={args.ticks}",
                 "-p", "settle_s:=1.0"]
     if realtime:
         sim_args += ["-p", "mode:=realtime", "-p", "rate_hz:=10.0"]
-    sim = start("sim", ["ros2", "run", "sim_node", "sim", "--ros-args", *sim_args], rest)
-    time.sleep(1.0)
-    if attack:
-        start("attacker", ["ros2", "run", "attacker_node", "attacker", "--ros-args", "-p",
-                           "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20"], last)
-    remap = ["-r", "camera/image_raw:=camera/image_attacked"] if attack else []
-    for k in (1, 2, 3):
-        start(f"agent{k}", ["ros2", "run", "agent_node", "agent", "--ros-args", "-r",
-                            f"__ns:=/vehicle_{k}", "-p", f"vehicle_id:={k}", *remap], rest)
     try:
-        sim.wait(timeout=900)
+        sim = start("sim", ["ros2", "run", "sim_node", "sim", "--ros-args", *sim_args], rest)
+        group.wait_ready([publisher("/sim/step_info", node="/sim")], 60.0, watch=[sim])
+        if attack:
+            start("attacker", ["ros2", "run", "attacker_node", "attacker", "--ros-args", "-p",
+                               "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20"],
+                  last)
+        remap = ["-r", "camera/image_raw:=camera/image_attacked"] if attack else []
+        for k in (1, 2, 3):
+            start(f"agent{k}", ["ros2", "run", "agent_node", "agent", "--ros-args", "-r",
+                                f"__ns:=/vehicle_{k}", "-p", f"vehicle_id:={k}", *remap], rest)
+        group.wait_exit(sim, 900.0)
         time.sleep(0.5)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-        for p in procs:
-            p.wait(timeout=20)
+        group.close()  # stops every node (SIGKILL only if one hangs), releases the domain
         executor.shutdown(timeout_sec=2.0)
         spin.join(timeout=5.0)
         node.destroy_node()
-        rclpy.shutdown()
+        rclpy.shutdown(context=ctx)
 
     sim_log = open(os.path.join(logdir, "sim.log")).read()
     rate = re.search(r"ran (\d+) ticks at ([0-9.]+) ticks/s", sim_log)
@@ -154,13 +151,12 @@ def main() -> int:
     known = {"plain", "attack", "attack-pinned", "realtime", "realtime-pinned"}
     if not cases or set(cases) - known:
         parser.error(f"--cases must be a comma-separated subset of {sorted(known)}")
-    base = 100 - os.getpid() % 20
     print(f"{args.scenario}, {args.ticks} ticks, sim + 3 agents (+ attacker on all, projected "
           f"BIM-20 eps 0.1) on {os.cpu_count()} cores")
     print(f"{'case':16s} {'ticks/s':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'drops':>6s} "
           f"{'timeouts':>8s} {'attacked':>8s} {'late':>6s}")
     for case in cases:
-        r = run_case(args, case, base)
+        r = run_case(args, case)
         print(f"{case:16s} {r['ticks_per_s']:8.1f} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f} "
               f"{r['dropped']:6d} {r['timeouts']:8d} {r.get('attacked', '-')!s:>8s} "
               f"{r.get('late', '-')!s:>6s}")
