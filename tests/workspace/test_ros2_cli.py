@@ -117,7 +117,8 @@ def test_env_sh_prefers_a_real_ros2(tmp_path):
 
 @pytest.mark.parametrize("flag", ["-u", "+u"])
 def test_env_sh_sets_localhost_and_works_under_set_u(flag):
-    script = f'set {flag}; unset ROS_AUTOMATIC_DISCOVERY_RANGE; ' \
+    # the caller's ROS_DOMAIN_ID (if any) is unset: env.sh derives the checkout's
+    script = f'set {flag}; unset ROS_AUTOMATIC_DISCOVERY_RANGE ROS_DOMAIN_ID; ' \
              f'source "{REPO}/ros_ws/env.sh"; ' \
              'echo "$ROS_AUTOMATIC_DISCOVERY_RANGE $ROS_DOMAIN_ID"; ' \
              'python -c "import rccmarl_msgs.msg, rclpy; print(\'ok\')"; ' \
@@ -126,9 +127,26 @@ def test_env_sh_sets_localhost_and_works_under_set_u(flag):
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
     rng, domain = lines[0].split()
-    assert rng == "LOCALHOST" and 0 < int(domain) <= 101
+    assert rng == "LOCALHOST" and 1 <= int(domain) <= 100
     assert lines[1] == "ok"
     assert "sim_node sim" in lines[2:]
+
+
+@pytest.mark.parametrize("preset", ["150", "7"])
+def test_env_sh_keeps_the_callers_domain(preset):
+    """A domain the caller chose is kept (every terminal that sets it shares it)."""
+    script = f'export ROS_DOMAIN_ID={preset}; source "{REPO}/ros_ws/env.sh"; ' \
+             'echo "$ROS_DOMAIN_ID"'
+    out = subprocess.run(["bash", "-c", script], text=True, capture_output=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == [preset]
+
+
+def test_env_sh_derives_one_domain_per_checkout():
+    script = f'unset ROS_DOMAIN_ID; source "{REPO}/ros_ws/env.sh"; echo "$ROS_DOMAIN_ID"'
+    runs = [subprocess.run(["bash", "-c", script], text=True, capture_output=True, timeout=60)
+            for _ in range(2)]
+    assert runs[0].stdout == runs[1].stdout and 1 <= int(runs[0].stdout) <= 100
 
 
 def test_discovery_range_override_is_explicit():

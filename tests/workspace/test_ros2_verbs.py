@@ -17,7 +17,8 @@ import time
 import pytest
 import yaml
 
-from harness import RosSystem, _claim_domain_id
+from harness import RosSystem
+from rccmarl_common.processes import publisher
 
 pytestmark = [pytest.mark.system]
 
@@ -30,19 +31,20 @@ SIM = {"mode": "realtime", "rate_hz": 5.0, "start_timeout_s": 0.0, "wait_for_cam
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
     """The sim and agent 1 on a domain of their own; stopped (and checked) after the module."""
-    domain, lock = _claim_domain_id()
-    system = RosSystem(tmp_path_factory.mktemp("ros2_verbs"), domain)
+    system = RosSystem(tmp_path_factory.mktemp("ros2_verbs"))  # a private domain of its own
     try:
-        system.start("sim_node", "sim", params=SIM)
+        sim = system.start("sim_node", "sim", params=SIM)
         agent = system.start("agent_node", "agent", namespace="/vehicle_1",
                              params={"vehicle_id": 1})
+        # ready: the agent's control publisher exists only once its checkpoint is loaded
+        system.wait_ready([publisher("/sim/step_info", node="/sim"),
+                           publisher("/vehicle_1/control", node="/vehicle_1/agent")],
+                          timeout_s=60.0, watch=[sim, agent])
         system.wait_for_topic("/sim/step_info")
         system.wait_for_topic("/vehicle_1/control")
-        agent.wait_for_log("checkpoint [0-9a-f]{16}")
         yield system
     finally:
         problems = system.shutdown()
-        lock.close()
     logs = "\n".join(f"--- {p.name}\n{p.log()[-2000:]}" for p in system.processes)
     assert not problems, "; ".join(problems) + "\n" + logs
 
