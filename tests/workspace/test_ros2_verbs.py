@@ -86,8 +86,16 @@ def test_node_list(live):
 
 
 def test_topic_list(live):
-    out = ros2(live, "topic", "list", "-t")
-    assert out.returncode == 0, out.stderr
+    want = {"/sim/step_info [rccmarl_msgs/msg/StepInfo]",
+            "/vehicle_1/control [rccmarl_msgs/msg/VehicleControl]",
+            "/vehicle_2/state [rccmarl_msgs/msg/VehicleState]"}
+    for _ in range(3):
+        # a fresh CLI process discovers the graph on its own: on a loaded machine a writer
+        # may still be unknown to it after the spin time; ask again rather than flake
+        out = ros2(live, "topic", "list", "-t", *WHOLE_GRAPH)
+        assert out.returncode == 0, out.stderr
+        if want <= set(out.stdout.splitlines()):
+            break
     lines = out.stdout.splitlines()
     assert "/sim/step_info [rccmarl_msgs/msg/StepInfo]" in lines
     assert "/vehicle_1/control [rccmarl_msgs/msg/VehicleControl]" in lines
