@@ -29,24 +29,10 @@ from collections.abc import Callable
 from typing import Any
 
 import torch
+from timing import time_ms
 
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS, AttackConfig, bim_attack
-
-
-def _time(fn: Callable[[], object], repeats: int, sync: Callable[[], None]) -> tuple[float, float]:
-    for _ in range(3):  # warm-up: allocator, kernel selection
-        fn()
-    sync()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync()
-        samples.append((time.perf_counter() - start) * 1e3)
-    samples.sort()
-    p90 = samples[min(len(samples) - 1, int(round(0.9 * (len(samples) - 1))))]
-    return statistics.median(samples), p90
 
 
 def main() -> int:
@@ -91,8 +77,8 @@ def main() -> int:
         def attack() -> object:
             return bim_attack(model, images, numeric, neigh, mask, cfg)
 
-        fwd = _time(forward, args.repeats * 5, sync)
-        att = _time(attack, args.repeats, sync)
+        fwd = time_ms(forward, args.repeats * 5, sync)
+        att = time_ms(attack, args.repeats, sync)
         print(f"forward       batch={batch}: median {fwd[0]:7.2f} ms  p90 {fwd[1]:7.2f} ms")
         print(
             f"BIM-20 {cfg.variant:<9} batch={batch}: median {att[0]:7.2f} ms  p90 {att[1]:7.2f} ms"

@@ -64,10 +64,11 @@ def main() -> None:
             lines.append("through ROS: skipped (no ros2 on PATH; source ros_ws/env.sh)")
         else:
             with tempfile.TemporaryDirectory(prefix="bench_eval_") as tmp:
-                live = LiveEvalConfig(checkpoints=(args.checkpoint,), labels=("bench",),
-                                      out=str(Path(tmp) / "r"), episodes=args.ros_episodes,
-                                      seed=args.seed, iterations=args.iterations,
-                                      conditions=CONDITIONS, max_ticks=args.max_ticks)
+                live = LiveEvalConfig(
+                    checkpoints=(args.checkpoint,), labels=("bench",), out=str(Path(tmp) / "r"),
+                    evaluation=EvalConfig(episodes=args.ros_episodes, seed=args.seed,
+                                          iterations=args.iterations, conditions=CONDITIONS,
+                                          max_ticks=args.max_ticks))
                 t0 = time.perf_counter()
                 ser = run_live_eval(live)
                 total = time.perf_counter() - t0

@@ -11,27 +11,11 @@ under inference mode, and forward+backward of a PPO-style minibatch (default 64)
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
-from collections.abc import Callable
 
 import torch
+from timing import time_ms
 
 from agent_node.model import ModelConfig, UniversalPolicy
-
-
-def _time(fn: Callable[[], object], repeats: int, sync: Callable[[], None]) -> tuple[float, float]:
-    for _ in range(3):
-        fn()
-    sync()
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        sync()
-        samples.append((time.perf_counter() - start) * 1e3)
-    samples.sort()
-    return statistics.median(samples), samples[int(round(0.9 * (len(samples) - 1)))]
 
 
 def main() -> int:
@@ -72,7 +56,7 @@ def main() -> int:
                 return model(images, numeric, neigh, mask)
 
         for name, fn in (("encode", encode), ("forward", forward)):
-            med, p90 = _time(fn, args.repeats, sync)
+            med, p90 = time_ms(fn, args.repeats, sync)
             print(f"{name:<8} batch={batch:<3}: median {med:6.2f} ms  p90 {p90:6.2f} ms")
 
     model.train()
@@ -86,7 +70,7 @@ def main() -> int:
         loss.backward()
         return loss
 
-    med, p90 = _time(train_step, max(5, args.repeats // 5), sync)
+    med, p90 = time_ms(train_step, max(5, args.repeats // 5), sync)
     print(f"fwd+bwd  batch={args.minibatch:<3}: median {med:6.2f} ms  p90 {p90:6.2f} ms")
     return 0
 

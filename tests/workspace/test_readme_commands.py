@@ -205,9 +205,11 @@ def module_main(module: str, monkeypatch: pytest.MonkeyPatch) -> Callable[..., A
     return mod.main
 
 
-def script_main(path: str) -> Callable[..., Any]:
-    """``main`` of a script run as ``python path.py`` (loaded without running it)."""
+def script_main(path: str, monkeypatch: pytest.MonkeyPatch) -> Callable[..., Any]:
+    """``main`` of a script run as ``python path.py`` (loaded without running it; its folder
+    comes first on sys.path, as ``python path.py`` puts it)."""
     assert (REPO / path).is_file(), f"no script {path}"
+    monkeypatch.syspath_prepend(str((REPO / path).parent))
     spec = importlib.util.spec_from_file_location(Path(path).stem, REPO / path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
@@ -229,7 +231,7 @@ def check_python(tokens: list[str], monkeypatch: pytest.MonkeyPatch, inline: boo
         if not argv and not elided and inline:  # prose names the module: it exists
             return
     else:
-        main = script_main(tokens[1])
+        main = script_main(tokens[1], monkeypatch)
         argv = tokens[2:]
     dry_parse(main, argv, shlex.join(tokens[:3]), monkeypatch, elided)
 
@@ -435,5 +437,5 @@ def test_live_eval_runs_the_five_conditions_by_default(monkeypatch):
                      ["--checkpoint", "a.pt", "--out", "x"], "live_eval", monkeypatch)
     assert args.conditions.split(",") == list(CONDITIONS) and len(CONDITIONS) == 5
     shipped = str(REPO / "agent_node/agent_node/data/default.pt")
-    assert LiveEvalConfig(checkpoints=(shipped,), labels=("A",), out="x").conditions == tuple(
-        CONDITIONS)
+    live = LiveEvalConfig(checkpoints=(shipped,), labels=("A",), out="x")
+    assert live.evaluation.conditions == tuple(CONDITIONS)

@@ -83,6 +83,18 @@ def nonnegative_int(text: str) -> int:
     return _int_at_least(text, 0)
 
 
+def add_attack_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--eps --iterations --variant --loss``: the evaluation attack (BIM), as the attacker
+    node's parameters of the same names."""
+    from attacker_node.bim import DEFAULT_VARIANT, VARIANTS  # torch: only where it is used
+
+    parser.add_argument("--eps", type=float, default=0.1, help="L-inf budget (default 0.1)")
+    parser.add_argument("--iterations", type=nonnegative_int, default=20,
+                        help="BIM iterations (default 20; 0: no attack)")
+    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
+    parser.add_argument("--loss", default="intent", help="attack objective (default intent)")
+
+
 def existing_file(text: str) -> str:
     """argparse type: a path to an existing regular file."""
     p = Path(text)

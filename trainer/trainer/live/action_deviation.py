@@ -40,11 +40,11 @@ from typing import Any
 
 import numpy as np
 
-from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common import contract as wire
 
 from trainer.bags.bagio import BagError, deserialize, open_bag, stamp_to_ns
-from trainer.cli import existing_file, guarded, prepare_output
+from trainer.cli import add_attack_arguments, existing_file, guarded, prepare_output
 from rccmarl_common.processes import ProcessError
 
 from trainer.errors import TrainerError
@@ -336,11 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--bag", required=True, help="clean bag (recorded without attack)")
     parser.add_argument("--checkpoint", required=True, type=existing_file,
                         help="the policy the bag was run with")
-    parser.add_argument("--eps", type=float, default=0.1)
-    parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
-    parser.add_argument("--loss", default="intent")
-    parser.add_argument("--seed", type=int, default=0)
+    add_attack_arguments(parser)
+    parser.add_argument("--seed", type=int, default=0, help="the attacker node's seed")
     parser.add_argument("--seconds-per-tick", type=float, default=1.0,
                         help="replay pace in wall seconds per recorded tick")
     parser.add_argument("--rate", type=float, default=None,

@@ -32,11 +32,10 @@ import re
 import signal
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 from rccmarl_common import contract as wire
 from rccmarl_common.processes import (
     DomainClaim,
@@ -49,9 +48,16 @@ from rccmarl_common.processes import (
     subscription,
 )
 
-from trainer.cli import existing_file, guarded, positive_int, prepare_output, unique_labels
+from trainer.cli import existing_file, guarded, prepare_output, unique_labels
 from trainer.errors import TrainerError
-from trainer.reporting.evaluate import CONDITIONS, EvalConfig, results_from_bags, write_outputs
+from trainer.reporting.evaluate import (
+    CONDITIONS,
+    EvalConfig,
+    add_eval_arguments,
+    eval_config_from_args,
+    results_from_bags,
+    write_outputs,
+)
 
 __all__ = ["LiveEvalConfig", "NodeStartError", "agent_ready", "attacker_ready", "node_group",
            "recorder_ready", "run_live_eval", "main"]
@@ -123,15 +129,9 @@ class LiveEvalConfig:
     checkpoints: tuple[str, ...]
     labels: tuple[str, ...]
     out: str
-    scenario: str = "S1"
-    episodes: int = 3
-    seed: int = 0
-    eps: float = 0.1
-    iterations: int = 20
-    variant: str = DEFAULT_VARIANT
-    loss: str = "intent"
-    conditions: tuple[str, ...] = tuple(CONDITIONS)  # all five, as trainer.reporting.evaluate
-    max_ticks: int | None = None
+    #: scenario, episodes and their seeds, the attack, the conditions (all five by default),
+    #: max_ticks: the in-process evaluation's own settings, so both read the same
+    evaluation: EvalConfig = field(default_factory=lambda: EvalConfig(episodes=3))
     domain_id: int | None = None  # first domain; condition k claims domain_id + k exactly
     start_timeout_s: float = 120.0  # for every node to show its ready endpoints
     episode_timeout_s: float = 600.0  # wall time per episode before giving up on the sim
@@ -143,7 +143,6 @@ class LiveEvalConfig:
     videos: int = 0  # videos of the first N episodes per method and condition, <out>/videos
 
     def __post_init__(self) -> None:
-        self.eval_config()  # validates conditions, episodes, max_ticks
         if self.videos < 0:
             raise TrainerError(f"--videos must be >= 0, got {self.videos}")
         if not self.checkpoints:
@@ -156,12 +155,6 @@ class LiveEvalConfig:
         for path in self.checkpoints:
             if not Path(path).is_file():
                 raise TrainerError(f"checkpoint {path} does not exist")
-
-    def eval_config(self) -> EvalConfig:
-        """The matching :class:`trainer.reporting.evaluate.EvalConfig` (tables, results.json)."""
-        return EvalConfig(scenario=self.scenario, episodes=self.episodes, seed=self.seed,
-                          eps=self.eps, iterations=self.iterations, variant=self.variant,
-                          loss=self.loss, conditions=self.conditions, max_ticks=self.max_ticks)
 
     def bag_path(self, label: str, condition: str) -> Path:
         """Where the bag of one method and condition is recorded."""
@@ -183,17 +176,18 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
     with node_group(logs, domain) as group:
         rec = group.start("record", "trainer", "record",
                           params={"output": str(bag), "discovery_period_s": 0.1})
+        ev = cfg.evaluation
         att = group.start("attacker", "attacker_node", "attacker",
-                          params=attacker_params(targets, checkpoint, cfg.eps, cfg.iterations,
-                                                 cfg.variant, cfg.loss, cfg.seed))
-        sim_params: dict[str, Any] = {"scenario": cfg.scenario, "seed": cfg.seed,
-                                      "episodes": cfg.episodes, "settle_s": cfg.settle_s,
+                          params=attacker_params(targets, checkpoint, ev.eps, ev.iterations,
+                                                 ev.variant, ev.loss, ev.seed))
+        sim_params: dict[str, Any] = {"scenario": ev.scenario, "seed": ev.seed,
+                                      "episodes": ev.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
                                       "control_timeout_s": cfg.control_timeout_s,
                                       # the recorder must see the whole episode
                                       "step_info_subscribers": 1}
-        if cfg.max_ticks is not None:
-            sim_params["max_ticks"] = cfg.max_ticks
+        if cfg.evaluation.max_ticks is not None:
+            sim_params["max_ticks"] = cfg.evaluation.max_ticks
         # the sim waits for the agents' control publishers before tick 0: start it first, so
         # the recorder holds its topics, and the agents only once the attacker is in the path
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
@@ -204,7 +198,7 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         group.wait_ready([agent_ready(k) for k in AGENT_IDS], cfg.start_timeout_s,
                          watch=[rec, att, sim, *agents])
         t_sim = time.perf_counter()
-        rc = group.wait_exit(sim, cfg.episode_timeout_s * cfg.episodes,
+        rc = group.wait_exit(sim, cfg.episode_timeout_s * cfg.evaluation.episodes,
                              watch=[rec, att, *agents])
         sim_s = time.perf_counter() - t_sim
         if rc != 0:
@@ -230,7 +224,7 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                  f"{rec.proc.returncode}); log tail:\n{rec.tail()}")
     wall = time.perf_counter() - t0
     _LOG.info("%s/%s: %d episode(s) in %.1f s (sim running %.1f s), bag %s", label, condition,
-              cfg.episodes, wall, sim_s, bag)
+              cfg.evaluation.episodes, wall, sim_s, bag)
     ticks = [int(n) for n in re.findall(r"episode \d+ finished after (\d+) ticks", sim.log())]
     # the episodes' own wall time, from the sim's "ran N ticks at R ticks/s wall time"
     ran = re.findall(r"ran (\d+) ticks at ([0-9.]+) ticks/s wall time", sim.log())
@@ -243,7 +237,7 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     from agent_node.checkpoint import CheckpointError, load_checkpoint
 
     for label in cfg.labels:
-        for cond in cfg.conditions:
+        for cond in cfg.evaluation.conditions:
             if cfg.bag_path(label, cond).exists():
                 raise TrainerError(f"{cfg.bag_path(label, cond)} exists already (the recorder "
                                    "never overwrites); choose another --out or remove it")
@@ -259,7 +253,7 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     groups, labels, conds = [], [], []
     k = 0
     for label, path in zip(cfg.labels, cfg.checkpoints):
-        for cond in cfg.conditions:
+        for cond in cfg.evaluation.conditions:
             # a domain per condition: consecutive runs never meet each other's late messages
             with claim_domain(None if cfg.domain_id is None else cfg.domain_id + k) as domain:
                 _LOG.info("%s / %s: ROS_DOMAIN_ID=%d", label, cond, domain.domain_id)
@@ -268,23 +262,23 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
             labels.append(label)
             conds.append(cond)
             k += 1
-    results = results_from_bags(groups, labels, conds, cfg.eval_config())
+    results = results_from_bags(groups, labels, conds, cfg.evaluation)
     for label, info in zip(cfg.labels, infos):
         results["methods"][label].update(info)
-    results["seeds"] = cfg.eval_config().episode_seeds()
+    results["seeds"] = cfg.evaluation.episode_seeds()
     results["source"] = "live ROS (bags)"
-    results["seconds_per_episode"] = {key: t["episodes_s"] / cfg.episodes
+    results["seconds_per_episode"] = {key: t["episodes_s"] / cfg.evaluation.episodes
                                       for key, t in timing.items()}
     results["wall_s"] = timing
     if cfg.videos:
         from trainer.reporting.render_episode import render_bag
 
         for label in cfg.labels:
-            for cond in cfg.conditions:
+            for cond in cfg.evaluation.conditions:
                 render_bag(cfg.bag_path(label, cond), Path(cfg.out) / "videos",
                            max_episodes=cfg.videos, prefix=f"{_safe(label)}_{cond}_")
     for label in cfg.labels:
-        for cond in cfg.conditions:
+        for cond in cfg.evaluation.conditions:
             got = [e.ticks for e in results["methods"][label]["conditions"][cond]]
             ran = timing[f"{label}/{cond}"]["sim_ticks"]
             if got != ran:
@@ -304,16 +298,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", nargs="+", required=True, type=existing_file,
                         help="policy checkpoint(s)")
     parser.add_argument("--label", nargs="+", default=None, help="one name per checkpoint")
-    parser.add_argument("--conditions", default=",".join(CONDITIONS),
-                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)")
-    parser.add_argument("--episodes", type=positive_int, default=3)
-    parser.add_argument("--scenario", default="S1")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--eps", type=float, default=0.1)
-    parser.add_argument("--iterations", type=int, default=20)
-    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
-    parser.add_argument("--loss", default="intent")
-    parser.add_argument("--max-ticks", type=int, default=None)
+    add_eval_arguments(parser, episodes=3)
     parser.add_argument("--domain-id", type=int, default=None,
                         help="first ROS_DOMAIN_ID, claimed exactly (condition k claims it + k; "
                         "default: private domains, never the shell's ROS_DOMAIN_ID)")
@@ -334,10 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = LiveEvalConfig(
             checkpoints=tuple(args.checkpoint),
             labels=tuple(args.label or unique_labels(args.checkpoint)),
-            out=args.out, scenario=args.scenario, episodes=args.episodes, seed=args.seed,
-            eps=args.eps, iterations=args.iterations, variant=args.variant, loss=args.loss,
-            conditions=tuple(c.strip() for c in args.conditions.split(",") if c.strip()),
-            max_ticks=args.max_ticks, domain_id=args.domain_id,
+            out=args.out, evaluation=eval_config_from_args(args), domain_id=args.domain_id,
             start_timeout_s=args.start_timeout_s, neighbour_timeout_s=args.neighbour_timeout_s,
             control_timeout_s=args.control_timeout_s, settle_s=args.settle_s,
             videos=args.videos)

@@ -37,7 +37,7 @@ import logging
 import math
 import os
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -45,11 +45,11 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
+from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common.contract import Status
 
-from trainer.cli import (existing_file, guarded, nonnegative_int, positive_int, prepare_output,
-                         unique_labels)
+from trainer.cli import (add_attack_arguments, existing_file, guarded, positive_int,
+                         prepare_output, unique_labels)
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import TrainerError
 from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
@@ -600,6 +600,28 @@ def results_from_bags(bag_groups: list[list[str]], labels: list[str],
             "seconds_per_episode": {}, "source": "bags"}
 
 
+def add_eval_arguments(parser: argparse.ArgumentParser, episodes: int) -> None:
+    """The options of :class:`EvalConfig` (the in-process and the live evaluation share them):
+    ``--scenario --episodes --seed --conditions --max-ticks`` and the attack's."""
+    parser.add_argument("--scenario", default="S1")
+    parser.add_argument("--episodes", type=positive_int, default=episodes)
+    parser.add_argument("--seed", type=int, default=0,
+                        help="episode i of every method and condition uses seed + i")
+    parser.add_argument("--conditions", default=",".join(CONDITIONS),
+                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)")
+    parser.add_argument("--max-ticks", type=positive_int, default=None)
+    add_attack_arguments(parser)
+
+
+def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
+    """The :class:`EvalConfig` of options added by :func:`add_eval_arguments`."""
+    return EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
+                      eps=args.eps, iterations=args.iterations, variant=args.variant,
+                      loss=args.loss, max_ticks=args.max_ticks,
+                      conditions=tuple(c.strip() for c in args.conditions.split(",")
+                                       if c.strip()))
+
+
 @guarded("python -m trainer.evaluate")
 def main(argv: list[str] | None = None) -> int:
     """CLI entry point; see the module docstring."""
@@ -615,15 +637,7 @@ def main(argv: list[str] | None = None) -> int:
                         "(repeat per method)")
     parser.add_argument("--bag-conditions", default=None,
                         help="comma-separated condition of each --bags group (default none)")
-    parser.add_argument("--scenario", default="S1")
-    parser.add_argument("--episodes", type=positive_int, default=50)
-    parser.add_argument("--eps", type=float, default=0.1)
-    parser.add_argument("--iterations", type=nonnegative_int, default=20)
-    parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
-    parser.add_argument("--loss", default="intent")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--conditions", default=",".join(CONDITIONS))
-    parser.add_argument("--max-ticks", type=positive_int, default=None)
+    add_eval_arguments(parser, episodes=EvalConfig.episodes)
     parser.add_argument("--threads", type=positive_int, default=2)
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--videos", type=int, default=0, metavar="N",
@@ -642,16 +656,14 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--videos must be >= 0, got {args.videos}")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
-    conditions = tuple(c.strip() for c in args.conditions.split(",") if c.strip())
+    conditions = eval_config_from_args(args).conditions
     if args.bags:
         bag_conds = ([c.strip() for c in args.bag_conditions.split(",")]
                      if args.bag_conditions else ["none"] * len(args.bags))
         if len(bag_conds) != len(args.bags):
             raise TrainerError("--bag-conditions needs one condition per --bags group")
         conditions = tuple(dict.fromkeys(bag_conds))
-    cfg = EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
-                     eps=args.eps, iterations=args.iterations, variant=args.variant,
-                     loss=args.loss, conditions=conditions, max_ticks=args.max_ticks)
+    cfg = replace(eval_config_from_args(args), conditions=conditions)
     if args.bags:
         labels = args.labels or [f"bags{i + 1}" for i in range(len(args.bags))]
         results = results_from_bags(args.bags, labels, bag_conds, cfg)
