@@ -192,3 +192,58 @@ def test_cli_trains_and_resumes(tmp_path: Path) -> None:
     # a different configuration cannot resume this run
     assert main([*common[:-2], "--seed", "1", "--out", str(out),
                  "--resume", str(out / "ckpt_last.pt")]) == 2
+
+
+def _attacked_nll(model, data, eps: float) -> float:
+    """Mean label NLL of ``data`` under a PGD-2 attack on the images (every agent attacked)."""
+    from agent_node.model import images_to_tensor
+    from trainer.learning.methods import pgd_images
+    from trainer.learning.ppo import forward_frames, neighbour_slots
+
+    images = np.stack(data.images)
+    x = images_to_tensor(images.reshape(-1, *images.shape[2:]))
+    numeric = torch.from_numpy(np.stack(data.numeric)).reshape(-1, 5)
+    idx, mask = neighbour_slots(np.stack(data.positions), np.stack(data.alive),
+                                model.config.max_neighbours)
+    target = torch.from_numpy(np.clip(np.stack(data.labels), 0.01, 0.99)).reshape(-1, 2)
+
+    def policy_fn(z):
+        return forward_frames(model, z, numeric, torch.from_numpy(idx),
+                              torch.from_numpy(mask))[0]
+
+    with torch.no_grad():
+        clean = policy_fn(x)
+    adv = pgd_images(policy_fn, x, clean,
+                     lambda o, _r: -o.distribution().log_prob(target), eps, 2, None,
+                     torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        return float(-policy_fn(adv).distribution().log_prob(target).mean())
+
+
+def test_adversarial_cloning_fits_the_attacked_images() -> None:
+    """_clone_fit with adv_eps: the labels' NLL under a PGD attack ends lower than after the
+    same epochs of plain cloning from the same start (both see the same data and shuffle)."""
+    from trainer.learning.train import _clone_fit, _CloneData, _seeded_model
+
+    from test_ppo import TINY_MODEL
+
+    rng = np.random.default_rng(0)
+    data = _CloneData()
+    for _ in range(12):
+        # 12 ticks of 3 agents: noise images, random labels, no numeric signal. Plain cloning
+        # can only fit them through pixel detail, which is exactly what an attack moves.
+        data.images.append(rng.integers(0, 256, size=(3, 80, 160, 3), dtype=np.uint8))
+        data.numeric.append(np.zeros((3, 5), dtype=np.float32))
+        data.positions.append(rng.normal(size=(3, 2)).astype(np.float32) * 10)
+        data.alive.append(np.ones(3, dtype=bool))
+        data.labels.append(rng.uniform(0.2, 0.8, size=(3, 2)).astype(np.float32))
+        data.samples += 3
+    eps = 0.05
+    result = {}
+    for adv in (0.0, eps):
+        model = _seeded_model(TINY_MODEL, 3)
+        opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+        _clone_fit(model, opt, data, epochs=15, minibatch=12,
+                   shuffle=torch.Generator().manual_seed(1), adv_eps=adv, adv_steps=2)
+        result[adv] = _attacked_nll(model, data, eps)
+    assert result[eps] < result[0.0], result

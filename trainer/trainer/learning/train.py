@@ -34,7 +34,7 @@ from tqdm import tqdm
 
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
-from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
+from agent_node.model import ModelConfig, PolicyOutput, UniversalPolicy, images_to_tensor
 from rccmarl_common.contract import Status, command_to_raw, raw_to_command
 from trainer.learning import losses
 from trainer.cli import guarded, prepare_output
@@ -47,7 +47,7 @@ from trainer.learning.config import (
 )
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
 from trainer.errors import ConfigError, TrainerError
-from trainer.learning.methods import get_method
+from trainer.learning.methods import get_method, pgd_images
 from trainer.learning.ppo import (
     Multipliers,
     build_batch,
@@ -443,9 +443,15 @@ def _clone_rollouts(
 
 def _clone_fit(
     model: UniversalPolicy, optimizer: torch.optim.Optimizer, data: _CloneData, epochs: int,
-    minibatch: int, shuffle: torch.Generator,
+    minibatch: int, shuffle: torch.Generator, adv_eps: float = 0.0, adv_steps: int = 2,
 ) -> tuple[float, float]:
-    """Maximise the Beta log-likelihood of the labels; return the last epoch's (nll, mae)."""
+    """Maximise the Beta log-likelihood of the labels; return the last epoch's (nll, mae).
+
+    With ``adv_eps > 0`` it is adversarial training (Madry et al. 2018) on the images: each
+    minibatch also gets a PGD attack (``adv_steps`` steps, random start, L-inf ``adv_eps``,
+    every agent of a tick attacked) that maximises the labels' NLL, and the loss is the mean
+    of the clean and the attacked NLL; the reported nll and mae stay the clean ones.
+    """
     images = np.stack(data.images)
     numeric = torch.from_numpy(np.stack(data.numeric))
     alive = np.stack(data.alive)
@@ -471,8 +477,26 @@ def _clone_fit(
             mb_valid = valid[mb].reshape(-1)
             target = targets[mb].reshape(-1, 2)
             loss = -losses.masked_mean(out.distribution().log_prob(target), mb_valid)
+            if adv_eps > 0.0:
+                mb_numeric = numeric[mb].reshape(-1, numeric.shape[-1])
+
+                def policy_fn(z: torch.Tensor, mb: torch.Tensor = mb,
+                              mb_numeric: torch.Tensor = mb_numeric) -> PolicyOutput:
+                    return forward_frames(model, z, mb_numeric, idx_t[mb], mask_t[mb])[0]
+
+                def label_nll(o: PolicyOutput, _ref: PolicyOutput,
+                              target: torch.Tensor = target) -> torch.Tensor:
+                    return -o.distribution().log_prob(target)
+
+                adv_x = pgd_images(policy_fn, x, out, label_nll, adv_eps, adv_steps, None,
+                                   shuffle)
+                adv_nll = -losses.masked_mean(
+                    policy_fn(adv_x).distribution().log_prob(target), mb_valid)
+                loss_fit = 0.5 * (loss + adv_nll)
+            else:
+                loss_fit = loss
             optimizer.zero_grad()
-            loss.backward()
+            loss_fit.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             optimizer.step()
             with torch.no_grad():
@@ -501,8 +525,14 @@ def behaviour_clone(
     num_threads: int = 2,
     sim_overrides: dict[str, Any] | None = None,
     tb_dir: str | Path | None = None,
+    adv_eps: float = 0.0,
+    adv_steps: int = 2,
+    init_model: UniversalPolicy | None = None,
 ) -> dict[str, float]:
     """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
+
+    ``init_model`` continues from given weights (e.g. the shipped clone) instead of a seeded
+    initialisation; ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`).
 
     Round 0 lets ``sim_node.core.autopilot`` drive (its command plus uniform steering noise of
     +-``steer_noise`` executed, the clean command as the label). Plain cloning drifts off the
@@ -520,7 +550,8 @@ def behaviour_clone(
     torch.set_num_threads(num_threads)
     mcfg = model_config if model_config is not None else ModelConfig()
     seeds = np.random.SeedSequence(seed).spawn(4)
-    model = _seeded_model(mcfg, int(seeds[0].generate_state(1)[0]))
+    model = (init_model if init_model is not None
+             else _seeded_model(mcfg, int(seeds[0].generate_state(1)[0])))
     seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
     noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
     shuffle = torch.Generator().manual_seed(int(seeds[3].generate_state(1)[0]))
@@ -541,7 +572,8 @@ def behaviour_clone(
         for round_ in range(dagger_rounds + 1):
             roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
                                    None if round_ == 0 else model)
-            nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle)
+            nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle,
+                                  adv_eps, adv_steps)
             driver = "autopilot" if round_ == 0 else "policy"
             ended = int(roll["agents_ended"])
             # A round can end before any agent does (few samples, long episodes): say so
@@ -570,7 +602,9 @@ def behaviour_clone(
         extra={"samples": data.samples, "epochs": epochs, "dagger_rounds": dagger_rounds,
                "seed": seed, "scenario": scenario, "final_nll": result["nll"],
                "final_mean_abs_error": result["mean_abs_error"],
-               "note": "behaviour clone (DAgger) of sim_node.core.autopilot"},
+               "adv_eps": adv_eps, "adv_steps": adv_steps,
+               "note": "behaviour clone (DAgger) of sim_node.core.autopilot"
+                       + (f", adversarially trained at eps {adv_eps}" if adv_eps > 0 else "")},
     )
     _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
     return result
@@ -632,6 +666,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bc-epochs", type=int, default=6, help="bc: epochs per round")
     p.add_argument("--bc-dagger-rounds", type=int, default=4,
                    help="bc: rounds where the policy drives and the autopilot labels")
+    p.add_argument("--bc-adv-eps", type=float, default=0.0,
+                   help="bc: adversarial training at this L-inf budget (0 = plain cloning)")
+    p.add_argument("--bc-adv-steps", type=int, default=2, help="bc: PGD steps of that attack")
     return p
 
 
@@ -653,12 +690,17 @@ def main(argv: list[str] | None = None) -> int:
         if world.active and args.method == "bc":
             raise TrainerError("behaviour cloning runs in one process; start it without torchrun")
         if args.method == "bc":
+            if not 0.0 <= args.bc_adv_eps <= 1.0 or args.bc_adv_steps < 0:
+                raise TrainerError("--bc-adv-eps must be in [0, 1] and --bc-adv-steps >= 0")
+            init = (load_checkpoint(args.init_checkpoint).model
+                    if args.init_checkpoint is not None else None)
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
                 epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
                 scenario=args.scenario,
                 max_ticks=args.max_ticks, num_threads=args.threads,
-                tb_dir=Path(args.out) / "tb",
+                tb_dir=Path(args.out) / "tb", adv_eps=args.bc_adv_eps,
+                adv_steps=args.bc_adv_steps, init_model=init,
             )
             return 0
         model_config = ModelConfig()
