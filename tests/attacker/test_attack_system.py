@@ -40,8 +40,12 @@ def test_attack_perturbs_exactly_the_targets(ros_system, targets):
         ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_raw", subscribers=2)
     time.sleep(0.5)
     # the sim last; its settle time lets the probe match the sim's topics before tick 0
+    # BIM-20 on three frames runs past the 80 ms deadline on 2 cores (benchmarks/bench_lockstep
+    # measures the pace); the sim waits up to 10 s for each tick's controls, so the lockstep
+    # holds as long as no attacked frame is lost
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": TICKS,
-                                                      "seed": 3, "settle_s": 2.0})
+                                                      "seed": 3, "settle_s": 2.0,
+                                                      "control_timeout_s": 10.0})
     ros_system.wait_for_topic("/sim/step_info")
     for k in IDS:
         ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_raw")

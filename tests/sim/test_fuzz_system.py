@@ -233,10 +233,12 @@ def _missing_genuine(bag, auth, checkpoint_id: str
 def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path):
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
     from rccmarl_msgs.msg import StepInfo
+    from sensor_msgs.msg import Image
 
     started = time.monotonic()
     bag = tmp_path / "fuzzed"
     infos = ros_system.collect("/sim/step_info", StepInfo)
+    relayed = [ros_system.collect(f"/vehicle_{k}/camera/image_attacked", Image) for k in IDS]
     fuzzer = Fuzzer(ros_system, infos)
     fuzzer.checkpoint_id = load_checkpoint(default_checkpoint_path()).checkpoint_id
     # The flood multiplies the traffic per topic ~50-fold (the attacker relays junk frames
@@ -244,7 +246,7 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     # even 3000) overflows and drops the oldest samples, genuine ones among them; keep-all
     # (qos_depth 0) never drops (docs/security.md).
     rec = ros_system.start("trainer", "record", name="record",
-                           params={"output": str(bag), "qos_depth": 0})
+                           params={"output": str(bag), "qos_depth": 0, "drain_s": 45.0})
     rec.wait_for_log("recording into", timeout_s=60)
     attacker = ros_system.start("attacker_node", "attacker", params={
         "targets": list(IDS), "eps": 0.05, "iterations": 2, "late_policy": "delay"})
@@ -252,6 +254,10 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
                                namespace=f"/vehicle_{k}", params={"vehicle_id": k},
                                remaps={"camera/image_raw": "camera/image_attacked"})
               for k in IDS]
+    for k in IDS:
+        # the agent, the probe and the recorder (which finds this topic by graph discovery)
+        ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_attacked", subscribers=3,
+                                        timeout_s=90)
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 3,
                                                       "max_ticks": TICKS})
     ros_system.wait_for_topic("/sim/step_info", timeout_s=90)
@@ -267,11 +273,20 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
         assert node.is_running(), f"{node.name} died under the flood:\n{node.log()[-3000:]}"
     assert sum(fuzzer.sent.values()) > 1000, fuzzer.sent
     # the attacker first: on its way out it passes on every frame still pending (a backlog of
-    # done vehicles' frames at the end of the episode), and the recorder must see them
+    # done vehicles' frames at the end of the episode), and the recorder must see them; the
+    # attacker still works through the frames the flood queued up: wait until it has been
+    # quiet for 2 s (at most 90 s)
+    seen, quiet_since, deadline = -1, time.monotonic(), time.monotonic() + 90
+    while time.monotonic() < deadline and time.monotonic() - quiet_since < 2.0:
+        n = sum(len(c.snapshot()) for c in relayed)
+        if n != seen:
+            seen, quiet_since = n, time.monotonic()
+        time.sleep(0.1)
     for node in (attacker, *agents):
         assert ros_system.stop(node) == 0, node.log()[-3000:]
     time.sleep(1.0)
-    ros_system.stop(rec)
+    # the recorder writes its backlog (it is behind the flood) before it closes the bag
+    ros_system.stop(rec, timeout_s=60)
 
     # every vehicle has an outcome; the sim counted rejected controls for every vehicle
     steps = [m for m in infos.snapshot() if m.episode == infos.snapshot()[0].episode]

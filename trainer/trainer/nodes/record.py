@@ -59,6 +59,9 @@ class RecorderConfig:
     topics: tuple[str, ...] = ()  # names or globs (/vehicle_*/state); () = rccmarl + /clock
     duration_s: float = 0.0  # stop after this wall time; 0 = until SIGINT/SIGTERM
     stop_when_idle_s: float = 0.0  # stop when nothing arrived for this long (after the first)
+    #: after a stop signal, go on writing what the readers already hold until nothing came for
+    #: 0.3 s, at most this long (a recorder behind a flood keeps its backlog); 0 = stop at once
+    drain_s: float = 5.0
     discovery_period_s: float = 0.5  # graph polling period for new topics
     qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of every subscription; 0 = keep all
     flush_period_s: float = 0.25  # close and flush the open chunk this often
@@ -84,7 +87,7 @@ class RecorderConfig:
                 raise ConfigError(
                     f"topics entry {pattern!r} is not a valid filter: use absolute topic names "
                     "or globs with * and ? only, e.g. /clock or /vehicle_*/camera/*")
-        for name in ("duration_s", "stop_when_idle_s"):
+        for name in ("duration_s", "stop_when_idle_s", "drain_s"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"{name}={getattr(self, name)} must be >= 0 (0 = off)")
         for name in ("discovery_period_s", "flush_period_s"):
@@ -281,6 +284,23 @@ class Recorder:
         except Exception as exc:  # noqa: BLE001
             self.log.error(f"flush failed: {exc!r}")
 
+    def drain(self, spin_once: Any, quiet_s: float = 0.3) -> int:
+        """Write what already arrived: spin until nothing came for ``quiet_s`` or ``drain_s``
+        has passed; return how many messages that added."""
+        before = last = sum(self.writer.counts.values())
+        now = time.monotonic()
+        end, quiet_since = now + self.cfg.drain_s, now
+        while time.monotonic() < end:
+            spin_once()
+            n = sum(self.writer.counts.values())
+            if n != last:
+                last, quiet_since = n, time.monotonic()
+            elif time.monotonic() - quiet_since >= quiet_s:
+                break
+        if last > before:
+            self.log.info(f"wrote {last - before} messages that had arrived before the stop")
+        return last - before
+
     def should_stop(self) -> str | None:
         """Reason to stop from duration / idleness, or None to go on."""
         now = time.monotonic()
@@ -343,6 +363,8 @@ def _record(node: Any, stop: threading.Event) -> int:
         if why:
             node.reason = why
             break
+    if stop.is_set() and rclpy.ok():
+        node.recorder.drain(lambda: rclpy.spin_once(node, timeout_sec=0.05))
     return 0
 
 
