@@ -12,7 +12,8 @@ import pytest
 from trainer.bags import bagio
 from trainer.bags.bagio import BagWriter
 
-from test_record import Probe, msg_class, probe, reliable_qos, start_node  # noqa: F401
+from rccmarl_common.processes import ProcessGroup
+from test_record import Probe, group, msg_class, probe, reliable_qos, start_node  # noqa: F401
 
 pytestmark = pytest.mark.system
 
@@ -43,37 +44,39 @@ def collect(probe: Probe, topic: str, type_name: str) -> list[tuple[float, Any]]
     return got
 
 
-def test_timed_replay_follows_bag_timing_scaled_by_rate(probe: Probe, tmp_path: Path) -> None:
+def test_timed_replay_follows_bag_timing_scaled_by_rate(group: ProcessGroup, probe: Probe,
+                                                        tmp_path: Path) -> None:
     make_state_bag(tmp_path / "bag", 10, 100_000_000)  # 10 messages at 10 Hz
     got = collect(probe, "/vehicle_1/state", bagio.T_STATE)
     clocks = collect(probe, "/clock", bagio.T_CLOCK)
-    proc = start_node("trainer.replay", {"bag": str(tmp_path / "bag"), "rate": 2.0,
-                                         "wait_for_subscribers_s": 15.0}, tmp_path, "replay")
-    assert proc.popen.wait(timeout=30) == 0, proc.output()
+    proc = start_node(group, "trainer.replay", {"bag": str(tmp_path / "bag"), "rate": 2.0,
+                                                "wait_for_subscribers_s": 15.0}, "replay")
+    assert group.wait_exit(proc, 30.0) == 0, proc.log()
     time.sleep(0.2)
-    assert [m.tick for _, m in got] == list(range(10)), proc.output()
+    assert [m.tick for _, m in got] == list(range(10)), proc.log()
     spread = got[-1][0] - got[0][0]
     assert 0.35 < spread < 0.65, spread  # 0.9 s of bag time at rate 2 = 0.45 s
     assert len(clocks) == 10  # /clock from the bag, for use_sim_time nodes
-    assert "replayed 20 messages" in proc.output()
+    assert "replayed 20 messages" in proc.log()
 
 
-def test_as_fast_delivers_all_with_selection_and_remap(probe: Probe, tmp_path: Path) -> None:
+def test_as_fast_delivers_all_with_selection_and_remap(group: ProcessGroup, probe: Probe,
+                                                       tmp_path: Path) -> None:
     make_state_bag(tmp_path / "bag", 300, 100_000_000)  # 30 s of bag time
     got = collect(probe, "/replayed/state", bagio.T_STATE)
     clocks = collect(probe, "/clock", bagio.T_CLOCK)
     start = time.monotonic()
-    proc = start_node("trainer.replay", {
+    proc = start_node(group, "trainer.replay", {
         "bag": str(tmp_path / "bag"), "mode": "as_fast", "topics": ["/vehicle_*/state"],
         "remap": ["/vehicle_1/state=/replayed/state", "'/vehicle_2/x:=/y'"],
         "wait_for_subscribers_s": 15.0,
-    }, tmp_path, "replay")
-    assert proc.popen.wait(timeout=30) == 0, proc.output()
+    }, "replay")
+    assert group.wait_exit(proc, 30.0) == 0, proc.log()
     time.sleep(0.2)
     assert time.monotonic() - start < 15.0
-    assert [m.tick for _, m in got] == list(range(300)), proc.output()
+    assert [m.tick for _, m in got] == list(range(300)), proc.log()
     assert not clocks  # /clock not selected
-    assert "/replayed/state" in proc.output()
+    assert "/replayed/state" in proc.log()
 
 
 @pytest.mark.parametrize("params, expect", [
@@ -83,8 +86,9 @@ def test_as_fast_delivers_all_with_selection_and_remap(probe: Probe, tmp_path: P
     ({"bag": "bag", "remap": ["/a"]}, "must be '/from:=/to'"),
     ({"bag": "bag", "topics": ["/nothing"]}, "none of its topics"),
 ])
-def test_bad_inputs_stop_at_start(tmp_path: Path, params: dict[str, Any], expect: str) -> None:
+def test_bad_inputs_stop_at_start(group: ProcessGroup, tmp_path: Path, params: dict[str, Any],
+                                  expect: str) -> None:
     make_state_bag(tmp_path / "bag", 2, 100_000_000)
-    proc = start_node("trainer.replay", params, tmp_path, "replay")
-    assert proc.popen.wait(timeout=20) == 2
-    assert expect in proc.output(), proc.output()
+    proc = start_node(group, "trainer.replay", params, "replay")
+    assert group.wait_exit(proc, 20.0) == 2
+    assert expect in proc.log(), proc.log()
