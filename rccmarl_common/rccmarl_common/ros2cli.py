@@ -260,8 +260,10 @@ def _endpoint_text(info: Any) -> str:
 def _topic_info(args: argparse.Namespace) -> Result:
     topic = _absolute(args.topic_name)
     with _graph() as g:
+        # the whole spin time, as ros2cli without a daemon: the topic is known from its first
+        # endpoint, and the other nodes' endpoints arrive later
         g.settle(lambda: topic in g.topics(), timeout_s=2 * args.spin_time,
-                 min_s=args.spin_time / 2)
+                 min_s=args.spin_time)
         types = g.topics().get(topic)
         if types is None:
             return f"Unknown topic '{topic}'"
@@ -428,7 +430,8 @@ def _bag_record(args: argparse.Namespace) -> Result:
 
 
 def _bag_play(args: argparse.Namespace) -> Result:
-    params: dict[str, Any] = {"bag": args.bag_path, "rate": float(args.rate)}
+    params: dict[str, Any] = {"bag": args.bag_path, "rate": float(args.rate),
+                              "delay_s": float(args.delay)}
     if args.topics:
         params["topics"] = [_absolute(t) for t in args.topics]
     if args.remap:
@@ -607,6 +610,9 @@ def add_verbs(verbs: Any) -> None:
     p.add_argument("bag_path", help="Bag to open")
     p.add_argument("-r", "--rate", type=float, default=1.0,
                    help="rate at which to play back messages. Valid range > 0.0.")
+    p.add_argument("-d", "--delay", type=float, default=0.0,
+                   help="Sleep duration before play, in seconds (after the player has matched "
+                   "a subscriber on every topic). Negative durations invalid.")
     p.add_argument("--topics", nargs="+", help="topics to replay (globs allowed); default: all")
     p.add_argument("-m", "--remap", nargs="+", help="list of topics to be remapped: in the "
                    "form \"old_topic1:=new_topic1 old_topic2:=new_topic2 etc.\"")

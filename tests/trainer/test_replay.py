@@ -83,6 +83,7 @@ def test_as_fast_delivers_all_with_selection_and_remap(group: ProcessGroup, prob
     ({"bag": "nope"}, "does not exist"),
     ({"bag": "bag", "mode": "bogus"}, "must be 'timed' or 'as_fast'"),
     ({"bag": "bag", "rate": 0.0}, "rate=0.0 must be > 0"),
+    ({"bag": "bag", "delay_s": -1.0}, "delay_s=-1.0 must be in [0, 3600] seconds"),
     ({"bag": "bag", "remap": ["/a"]}, "must be '/from:=/to'"),
     ({"bag": "bag", "topics": ["/nothing"]}, "none of its topics"),
 ])

@@ -111,14 +111,16 @@ def test_topic_info(live):
     assert out.returncode == 0, out.stderr
     subs = live.probe.node.count_subscribers("/vehicle_1/control")
     assert subs >= 1, "the sim subscribes to every vehicle's control"
+    want = ["Type: rccmarl_msgs/msg/VehicleControl", "Publisher count: 1",
+            f"Subscription count: {subs}"]
     for _ in range(3):
-        # A fresh CLI process discovers the graph on its own: on a loaded machine a reader
-        # may still be unknown to it after the spin time; ask again rather than flake.
-        if out.stdout.splitlines()[-1:] == [f"Subscription count: {subs}"]:
+        # A fresh CLI process discovers the graph on its own: on a loaded machine a node's
+        # endpoints may still be unknown to it after the spin time (the agent's writer was
+        # missed once); ask again rather than flake.
+        if out.stdout.splitlines() == want:
             break
         out = ros2(live, "topic", "info", "/vehicle_1/control", *WHOLE_GRAPH)
-    assert out.stdout.splitlines() == ["Type: rccmarl_msgs/msg/VehicleControl",
-                                       "Publisher count: 1", f"Subscription count: {subs}"]
+    assert out.stdout.splitlines() == want
     assert verbose.stdout.startswith("Type: rccmarl_msgs/msg/StepInfo\nPublisher count: 1\n\n"
                                      "Node name: sim\nNode namespace: /\nTopic type: "
                                      "rccmarl_msgs/msg/StepInfo\nEndpoint type: PUBLISHER\n"
@@ -149,11 +151,15 @@ def test_topic_hz(live):
         assert proc.stdout is not None
         deadline = time.monotonic() + 30
         rate_line = window_line = ""
+        # the first reports average a handful of arrivals, and a late first one (discovery)
+        # makes them read high (7.07 for 5 Hz was seen): judge the first window of >= 10
         while time.monotonic() < deadline:
             line = proc.stdout.readline()
             if line.startswith("average rate:"):
                 rate_line, window_line = line, proc.stdout.readline()
-                break
+                window = re.search(r"window: (\d+)$", window_line)
+                if window is None or int(window.group(1)) >= 10:
+                    break
         assert rate_line, "no rate printed within 30 s"
         rate = float(rate_line.split(":")[1])
         assert 3.0 < rate < 7.0, rate_line  # the sim ticks at rate_hz 5 (on a busy machine)
@@ -262,9 +268,12 @@ def test_bag_record_info_and_play(live):
     assert f"Messages:          {count}\n" in info.stdout
 
     replayed = live.collect("/replayed/step_info", StepInfo)
-    play = ros2(live, "bag", "play", str(bag), "--rate", "4", "--remap",
+    # --delay: the player's own match comes before our reader knows it; in CI a 0.3 s settle
+    # was not enough (the first 16 of 35 were lost, three attempts in a row)
+    play = ros2(live, "bag", "play", str(bag), "--rate", "4", "--delay", "2", "--remap",
                 "/sim/step_info:=/replayed/step_info")
     assert play.returncode == 0, play.stdout + play.stderr
+    assert "starting without subscribers" not in play.stdout + play.stderr
     got = replayed.wait_for(count, timeout_s=20)
     assert len(got) == count and all(m.scenario == "S1" for m in got)
     assert one_line_error(ros2(live, "bag", "info", str(live.workdir / "nope"))).endswith(

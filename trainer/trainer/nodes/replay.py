@@ -24,7 +24,9 @@ Before the first message it waits up to ``wait_for_subscribers_s`` until every s
 has a matched subscriber (DDS discovery takes a moment; messages published before a match are
 lost for volatile readers), then ``match_settle_s`` more: the writer's side of a match can come
 before the reader's, and what a reader gets before it knows the writer is dropped (seen under
-load: a subscriber matched on the player's side missed the first 4 of 11 messages).
+load: a subscriber matched on the player's side missed the first 4 of 11 messages), then
+``delay_s`` (``ros2 bag play --delay``, default 0) before the first message: a wider margin for
+a reader on a loaded machine (in CI, the settle alone lost the first 16 of 35 messages).
 ``/clock`` in the bag is republished like any topic (so nodes with
 ``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
 (names or globs); ``remap:=[/from=/to, ...]`` renames topics on the way out (``:=`` works too
@@ -64,6 +66,7 @@ class ReplayConfig:
     clock: bool = True  # republish the bag's /clock
     wait_for_subscribers_s: float = 2.0  # wait for a matched subscriber per topic before start
     match_settle_s: float = 0.3  # after every topic matched, for the readers' side of the match
+    delay_s: float = 0.0  # then this long before the first message (ros2 bag play --delay)
     ack_timeout_s: float = 5.0  # longest wait at the end for subscribers to acknowledge all
     qos_depth: int = wire.RECORDER_DEPTH  # keep-last depth of the publishers
 
@@ -87,6 +90,8 @@ class ReplayConfig:
             raise ConfigError("wait_for_subscribers_s must be >= 0 and ack_timeout_s > 0")
         if not (0 <= self.match_settle_s <= 10):
             raise ConfigError(f"match_settle_s={self.match_settle_s} must be in [0, 10]")
+        if not (0 <= self.delay_s <= 3600):
+            raise ConfigError(f"delay_s={self.delay_s} must be in [0, 3600] seconds")
         if not 1 <= self.qos_depth <= 10000:
             raise ConfigError(f"qos_depth={self.qos_depth} must be in [1, 10000]")
 
@@ -232,6 +237,8 @@ def _play(node: Any, stop: threading.Event) -> int:
     spinner.start()
     try:
         player.wait_for_subscribers(stop)
+        if player.cfg.delay_s > 0:
+            stop.wait(player.cfg.delay_s)
         start = time.monotonic()
         try:
             player.run(stop)
