@@ -105,6 +105,9 @@ if [ "$system_ros" = 0 ]; then
   export CMAKE_PREFIX_PATH="$VENV${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
 fi
 cd "$WS"
+# A module removed or moved in the source stays in a reused build/ and install/, where it
+# would still import: drop those copies first.
+python "$REPO/ros_ws/prune_stale.py" "$REPO" "$WS"
 say "colcon build -> $WS/install"
 # BUILD_TESTING on (also over a cached OFF) so that `colcon test` finds rccmarl_msgs' tests.
 colcon build --base-paths "$REPO" --event-handlers console_cohesion- summary+ \

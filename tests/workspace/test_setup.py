@@ -66,3 +66,33 @@ def test_clean_clone_builds_and_runs(tmp_path):
     prefix, goal = check.stdout.split()
     assert prefix == str(clone / "ros_ws" / "install" / "sim_node")
     assert goal == "1"
+
+
+def test_prune_drops_copies_of_modules_the_source_no_longer_has(tmp_path):
+    import importlib.util
+
+    script = REPO / "ros_ws" / "prune_stale.py"
+    spec = importlib.util.spec_from_file_location("prune_stale", script)
+    assert spec is not None and spec.loader is not None
+    prune_stale = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(prune_stale)
+    repo, ws = tmp_path / "repo", tmp_path / "ws"
+    (repo / "pkg" / "pkg" / "sub").mkdir(parents=True)
+    (repo / "pkg" / "setup.py").write_text("")
+    for rel in ("__init__.py", "sub/kept.py"):
+        (repo / "pkg" / "pkg" / rel).write_text("")
+    site = ws / "install" / "pkg" / "lib" / "python3.11" / "site-packages" / "pkg"
+    build = ws / "build" / "pkg" / "build" / "lib" / "pkg"
+    for root in (site, build):
+        (root / "sub").mkdir(parents=True)
+        for rel in ("__init__.py", "sub/kept.py", "moved.py", "sub/gone.py"):
+            (root / rel).write_text("")
+        (root / "data.json").write_text("{}")  # not a module: left alone
+    removed = prune_stale.prune(repo, ws)
+    assert sorted(p.relative_to(ws).as_posix() for p in removed) == sorted(
+        f"{r.relative_to(ws).as_posix()}/{m}" for r in (site, build)
+        for m in ("moved.py", "sub/gone.py"))
+    for root in (site, build):
+        assert sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file()) \
+            == ["__init__.py", "data.json", "sub/kept.py"]
+    assert prune_stale.prune(repo, ws) == []  # a second build finds nothing to drop
