@@ -23,9 +23,9 @@ import torch
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from agent_node.model import images_to_tensor
 from attacker_node.bim import VARIANTS, AttackConfig, bim_attack, quantize_to_uint8
-from trainer.rollout.collector import Collector
 from trainer.learning.config import TrainConfig
 from trainer.learning.ppo import forward_frames
+from trainer.rollout.collector import Collector
 
 
 def main() -> None:

@@ -48,9 +48,8 @@ def bench_recorder(rate_hz: float, seconds: float, workdir: Path) -> dict[str, f
     from rosgraph_msgs.msg import Clock
     from sensor_msgs.msg import Image
 
-    from rccmarl_msgs.msg import EncodedFeatures, StepInfo, VehicleControl, VehicleState
-
     from rccmarl_common.processes import ProcessGroup
+    from rccmarl_msgs.msg import EncodedFeatures, StepInfo, VehicleControl, VehicleState
 
     out = workdir / f"rec_{int(rate_hz)}"
     env = {"PYTHONPATH": os.pathsep.join(

@@ -107,9 +107,8 @@ def _node_latency(targets: tuple[int, ...], ticks: int, variant: str, loss: str)
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
 
-    from rccmarl_msgs.msg import AttackReport, VehicleState
-
     from rccmarl_common.processes import ProcessGroup
+    from rccmarl_msgs.msg import AttackReport, VehicleState
 
     # the project's process runner, on a private domain claimed with its lock
     nodes = ProcessGroup(tempfile.mkdtemp(prefix="bench_bim_node_"))

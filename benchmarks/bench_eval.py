@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 
 from agent_node.checkpoint import default_checkpoint_path
-from trainer.reporting.evaluate import EvalConfig, evaluate_checkpoints
 from trainer.live.live_eval import LiveEvalConfig, run_live_eval
+from trainer.reporting.evaluate import EvalConfig, evaluate_checkpoints
 
 CONDITIONS = ("none", "all")
 

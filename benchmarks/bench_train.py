@@ -36,9 +36,9 @@ from torch import nn
 
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from agent_node.model import ModelConfig
-from trainer.rollout.collector import Collector
 from trainer.learning.config import TrainConfig
 from trainer.learning.ppo import Multipliers, build_batch, ppo_update
+from trainer.rollout.collector import Collector
 
 
 def iteration_throughput(args: argparse.Namespace) -> None:

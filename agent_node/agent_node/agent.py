@@ -24,7 +24,6 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
-from agent_node.errors import AgentError
 from agent_node.convert import (
     ConversionError,
     features_from_msg,
@@ -32,14 +31,15 @@ from agent_node.convert import (
     numeric_from_state,
     stamp_key,
 )
+from agent_node.errors import AgentError
 from agent_node.runner import AgentConfig, CameraWatch, PolicyRunner, TickExchange
-from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
-from rccmarl_msgs.srv import ReloadCheckpoint
 from rccmarl_common import contract as wire
-from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_common.writers import WriterWatch, new_strangers
+from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
+from rccmarl_msgs.srv import ReloadCheckpoint
 
 QOS = wire.rclpy_qos()
 READER_QOS = wire.rclpy_qos(wire.READER_QOS)

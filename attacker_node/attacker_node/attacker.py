@@ -32,15 +32,26 @@ from rclpy.node import Node
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
-from agent_node.convert import ConversionError, fill_image_msg, image_from_msg, \
-    numeric_from_state, stamp_key
+from agent_node.convert import (
+    ConversionError,
+    fill_image_msg,
+    image_from_msg,
+    numeric_from_state,
+    stamp_key,
+)
 from attacker_node.errors import AttackError
-from attacker_node.runner import AttackBook, AttackEngine, AttackerConfig, AttackJob, Emit, \
-    StateInfo
-from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
+from attacker_node.runner import (
+    AttackBook,
+    AttackEngine,
+    AttackerConfig,
+    AttackJob,
+    Emit,
+    StateInfo,
+)
 from rccmarl_common import contract as wire
 from rccmarl_common.node_util import ParameterError, declare_config, entry_point
 from rccmarl_common.throttle import KindThrottle
+from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
 
 #: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
 QOS = wire.rclpy_qos()

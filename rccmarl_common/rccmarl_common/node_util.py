@@ -93,9 +93,12 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = (),
     the bug it is.
     """
     from rcl_interfaces.msg import ParameterDescriptor
-    from rclpy.exceptions import (InvalidParameterException, InvalidParameterTypeException,
-                                  InvalidParameterValueException,
-                                  ParameterUninitializedException)
+    from rclpy.exceptions import (
+        InvalidParameterException,
+        InvalidParameterTypeException,
+        InvalidParameterValueException,
+        ParameterUninitializedException,
+    )
     from rclpy.parameter import Parameter
 
     # what rclpy raises for a value given with `-p` that does not fit the declaration

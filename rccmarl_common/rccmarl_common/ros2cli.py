@@ -30,11 +30,20 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from rccmarl_common.cli_core import (CliError, RateWindow, bag_info_from_metadata,
-                                  describe_parameter,
-                                  fill_message, get_field, parse_parameter_value,
-                                  parse_yaml_mapping, qos_for_publishers, split_type_name,
-                                  to_plain, to_yaml)
+from rccmarl_common.cli_core import (
+    CliError,
+    RateWindow,
+    bag_info_from_metadata,
+    describe_parameter,
+    fill_message,
+    get_field,
+    parse_parameter_value,
+    parse_yaml_mapping,
+    qos_for_publishers,
+    split_type_name,
+    to_plain,
+    to_yaml,
+)
 from rccmarl_common.node_util import format_param
 
 __all__ = ["RunRequest", "add_verbs", "Graph"]

@@ -10,12 +10,11 @@ stopped by the message tags (:mod:`rccmarl_common.auth`). Pure: fed plain tuples
 
 from __future__ import annotations
 
-from typing import Any
-
 import fnmatch
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 __all__ = ["DEFAULT_TRUSTED", "Writer", "WriterWatch", "is_trusted", "new_strangers",
            "writers_from_infos"]

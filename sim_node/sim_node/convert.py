@@ -7,12 +7,13 @@ import math
 from typing import Any
 
 import numpy as np
-
-from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
-from rccmarl_common.contract import FRAME_ID, encode_image
 from sensor_msgs.msg import Image
+
+from rccmarl_common.contract import FRAME_ID, encode_image
+from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from sim_node.core.env import AgentObservation, StepInfoData, TrafficData, VehicleCommand
 from sim_node.core.errors import SimError
+
 
 def stamp_of(time_s: float) -> tuple[int, int]:
     """Simulation time in seconds -> (sec, nanosec), rounded to the nanosecond."""

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 
 from rclpy.node import Node
 
-from rccmarl_msgs.msg import VehicleControl, VehicleState
 from rccmarl_common import contract as wire
-from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import ParameterError, declare_config, entry_point
+from rccmarl_msgs.msg import VehicleControl, VehicleState
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
 

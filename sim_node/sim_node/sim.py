@@ -28,14 +28,20 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import Image
 
-from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
-from rccmarl_msgs.srv import ResetEpisode
 from rccmarl_common import contract as wire
-from rccmarl_common.auth import AuthError, Authenticator
+from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
 from rccmarl_common.writers import WriterWatch, new_strangers
-from sim_node.convert import (command_from_msg, image_msg, stamp_of, state_msg, step_info_msg,
-                              traffic_msg)
+from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
+from rccmarl_msgs.srv import ResetEpisode
+from sim_node.convert import (
+    command_from_msg,
+    image_msg,
+    stamp_of,
+    state_msg,
+    step_info_msg,
+    traffic_msg,
+)
 from sim_node.core.config import SCENARIOS, SimConfig
 from sim_node.core.env import IntersectionEnv, Status
 from sim_node.core.errors import SimError

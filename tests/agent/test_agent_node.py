@@ -132,8 +132,9 @@ def _state(sec=5, auth=None, **kw):
 
 
 def test_bad_input_is_rejected_and_the_agent_keeps_running(ros_system):
-    from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
     from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 
     agent = start_agents(ros_system, ids=(1,), neighbour_timeout_s=0.05)[1]
     ctl = ros_system.collect("/vehicle_1/control", VehicleControl)
@@ -197,9 +198,10 @@ def test_bad_parameters_stop_the_agent(ros_system, tmp_path):
 
 
 def test_setting_the_checkpoint_parameter_reloads(ros_system, tmp_path):
-    from agent_node.checkpoint import make_default_checkpoint
     from rclpy.parameter import Parameter
     from rclpy.parameter_client import AsyncParameterClient
+
+    from agent_node.checkpoint import make_default_checkpoint
 
     other = tmp_path / "other.pt"
     other_id = make_default_checkpoint(other, seed=9)

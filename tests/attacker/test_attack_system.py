@@ -15,8 +15,9 @@ TICKS = 30
 
 @pytest.mark.parametrize("targets", [(2,), (1, 2, 3)], ids=["agent2", "all"])
 def test_attack_perturbs_exactly_the_targets(ros_system, targets):
-    from rccmarl_msgs.msg import AttackReport, StepInfo, VehicleControl
     from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import AttackReport, StepInfo, VehicleControl
 
     raw = {k: ros_system.collect(f"/vehicle_{k}/camera/image_raw", Image) for k in IDS}
     att = {k: ros_system.collect(f"/vehicle_{k}/camera/image_attacked", Image) for k in IDS}

@@ -51,8 +51,9 @@ def start_attacker(ros_system, **params):
 
 
 def publishers(ros_system):
-    from rccmarl_msgs.msg import VehicleState
     from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import VehicleState
     imgs = {k: ros_system.publisher(f"/vehicle_{k}/camera/image_raw", Image, wait_for=1)
             for k in IDS}
     states = {k: ros_system.publisher(f"/vehicle_{k}/state", VehicleState, wait_for=1)
@@ -61,8 +62,9 @@ def publishers(ros_system):
 
 
 def collect(ros_system, topic: str):
-    from rccmarl_msgs.msg import AttackReport
     from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import AttackReport
     out = {k: ros_system.collect(f"/vehicle_{k}/camera/{topic}", Image) for k in IDS}
     return out, ros_system.collect("/attacker/report", AttackReport)
 

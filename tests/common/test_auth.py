@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import pytest
 
-from rccmarl_common.auth import AuthError, Authenticator, create_key_file, load_key, payload
+from rccmarl_common.auth import Authenticator, AuthError, create_key_file, load_key, payload
 from rccmarl_common.writers import Writer, WriterWatch, is_trusted, writers_from_infos
 
 

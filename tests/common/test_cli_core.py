@@ -8,10 +8,20 @@ import numpy as np
 import pytest
 import yaml
 
-from rccmarl_common.cli_core import (CliError, RateWindow, bag_info_from_metadata,
-                                  describe_parameter, fill_message, get_field,
-                                  parse_parameter_value, parse_yaml_mapping, qos_for_publishers,
-                                  split_type_name, to_plain, to_yaml)
+from rccmarl_common.cli_core import (
+    CliError,
+    RateWindow,
+    bag_info_from_metadata,
+    describe_parameter,
+    fill_message,
+    get_field,
+    parse_parameter_value,
+    parse_yaml_mapping,
+    qos_for_publishers,
+    split_type_name,
+    to_plain,
+    to_yaml,
+)
 
 
 def _make(name):

@@ -54,9 +54,10 @@ class Fuzzer:
     """Publishes junk on every input topic from the probe until stopped."""
 
     def __init__(self, ros_system, infos) -> None:
-        from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
-        from rccmarl_common.auth import Authenticator
         from sensor_msgs.msg import Image
+
+        from rccmarl_common.auth import Authenticator
+        from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 
         self.infos = infos
         self.auth = ros_system.auth()
@@ -231,9 +232,10 @@ def _missing_genuine(bag, auth, checkpoint_id: str
 
 
 def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path):
+    from sensor_msgs.msg import Image
+
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
     from rccmarl_msgs.msg import StepInfo
-    from sensor_msgs.msg import Image
 
     started = time.monotonic()
     bag = tmp_path / "fuzzed"

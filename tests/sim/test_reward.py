@@ -9,8 +9,13 @@ import pytest
 
 from sim_node.core.config import SimConfig
 from sim_node.core.env import IntersectionEnv, Status, VehicleCommand
-from sim_node.core.reward import (angle_factor, deviation_factor, step_reward, terminal_reward,
-                                  velocity_factor)
+from sim_node.core.reward import (
+    angle_factor,
+    deviation_factor,
+    step_reward,
+    terminal_reward,
+    velocity_factor,
+)
 
 CFG = SimConfig()  # v_min 4, v_max 8, deviation_max 2.5 m, angle_max pi/3
 BRAKE = VehicleCommand(steer=0.0, throttle=0.0)

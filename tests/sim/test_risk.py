@@ -7,8 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from sim_node.core.risk import (agent_total_risk, credit, pairwise_risk, risk_matrix,
-                                system_risk, total_risk)
+from sim_node.core.risk import (
+    agent_total_risk,
+    credit,
+    pairwise_risk,
+    risk_matrix,
+    system_risk,
+    total_risk,
+)
 
 H = 5.0  # horizon, s
 D = 4.0  # diameters of 4 m -> R = 4 m: numbers below are easy to check by hand

@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # test_ppo's fixtures
 from test_ppo import TINY_MODEL, fake_episode, tiny_config  # noqa: E402
 
 from agent_node.model import UniversalPolicy  # noqa: E402
-from trainer.learning import ppo# noqa: E402
+from trainer.learning import ppo  # noqa: E402
 from trainer.learning.distributed import init_from_env  # noqa: E402
 
 

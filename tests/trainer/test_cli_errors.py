@@ -11,7 +11,6 @@ import pytest
 
 from trainer.cli import prepare_output, unique_labels
 
-
 ROOT = Path(__file__).resolve().parents[2]
 # the sources as edited come first (as pytest.ini's pythonpath does for this process)
 SOURCES = os.pathsep.join(str(ROOT / p) for p in ("trainer", "agent_node", "attacker_node",

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from test_ppo import TINY_MODEL, tiny_config
 
 from agent_node.model import UniversalPolicy
-from trainer.rollout.collector import Collector
 from trainer.learning.train import _seeded_model
-
-from test_ppo import TINY_MODEL, tiny_config
+from trainer.rollout.collector import Collector
 
 pytest.importorskip("pybullet")
 
@@ -66,8 +65,8 @@ def test_same_seed_same_experience_and_memory_cap() -> None:
 
 def test_collected_bag_trains_offline(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pytest.importorskip("rosbags")
-    from trainer.rollout.collector import write_bag
     from trainer.learning.train import Trainer
+    from trainer.rollout.collector import write_bag
 
     episodes, _ = _collect("rccmarl", generate_adv=True)
     write_bag(tmp_path / "bag", episodes)
@@ -122,8 +121,8 @@ def test_risk_is_recorded_for_the_post_action_state() -> None:
 
 def test_bag_round_trip_keeps_post_action_risk(tmp_path) -> None:  # type: ignore[no-untyped-def]
     pytest.importorskip("rosbags")
-    from trainer.rollout.collector import write_bag
     from trainer.bags.dataset import load_episodes
+    from trainer.rollout.collector import write_bag
 
     ep, _ = _shipped_policy_episode()
     write_bag(tmp_path / "bag", [ep])

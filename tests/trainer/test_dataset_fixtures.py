@@ -17,11 +17,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from test_bagio import assert_same, make_episode
 
 from trainer.bags.dataset import load_episodes
 from trainer.bags.schema import INITIAL_RISK_KEYS, EpisodeData, initial_risk_extra
-
-from test_bagio import assert_same, make_episode
 
 FIXTURES = Path(__file__).resolve().parents[1] / "fixtures" / "bags"
 

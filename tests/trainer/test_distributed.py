@@ -21,12 +21,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_ppo import TINY_MODEL, fake_episode, tiny_config
 
 from agent_node.checkpoint import load_checkpoint
 from agent_node.model import UniversalPolicy
 from trainer.learning import ppo
-
-from test_ppo import TINY_MODEL, fake_episode, tiny_config
 
 pytestmark = pytest.mark.slow
 HERE = Path(__file__).resolve().parent

@@ -10,12 +10,11 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_ppo import TINY_MODEL
 
 from agent_node.checkpoint import save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.reporting.evaluate import CONDITIONS, main
-
-from test_ppo import TINY_MODEL
 
 pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
@@ -121,6 +120,7 @@ def test_bad_input_is_a_clear_error(bad: str, ckpts: list[str], tmp_path: Path,
 
 def test_metrics_from_bags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     from test_ppo import tiny_config
+
     from trainer.rollout.collector import Collector, write_bag
 
     torch.manual_seed(0)

@@ -31,9 +31,9 @@ def record_live_episode(ros_system, bag, seed=4):
 
 
 def test_live_and_collector_bags_give_the_same_schema(ros_system, tmp_path):
-    from trainer.rollout.collector import main as collect_main
     from trainer.bags.dataset import load_episodes
     from trainer.bags.schema import EpisodeData
+    from trainer.rollout.collector import main as collect_main
 
     live_bag = tmp_path / "live"
     record_live_episode(ros_system, live_bag)
@@ -156,8 +156,8 @@ def test_trainer_learns_from_a_live_bag(ros_system, tmp_path):
 
 def test_collector_live_mode_records_training_data(tmp_path):
     """`collector --live --adversarial` runs the nodes and records clean + shadow frames."""
-    from trainer.rollout.collector import main as collect_main
     from trainer.bags.dataset import load_episodes
+    from trainer.rollout.collector import main as collect_main
 
     bag = tmp_path / "live"
     assert collect_main(["--live", "--adversarial", "--attack-iterations", "2", "--episodes",

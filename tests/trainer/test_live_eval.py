@@ -18,11 +18,10 @@ from typing import Any
 
 import pytest
 import torch
+from test_ppo import TINY_MODEL
 
 from agent_node.checkpoint import save_checkpoint
 from agent_node.model import UniversalPolicy
-
-from test_ppo import TINY_MODEL
 
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 

@@ -9,12 +9,11 @@ import torch
 from agent_node.model import ModelConfig, UniversalPolicy
 from attacker_node.bim import intent_loss
 from rccmarl_common.contract import Status
-from trainer.learning import losses
-from trainer.learning import ppo
-from trainer.learning.config import METHODS, TrainConfig
-from trainer.errors import ConfigError
-from trainer.learning.methods import get_method, pgd_images
 from trainer.bags.schema import EpisodeData
+from trainer.errors import ConfigError
+from trainer.learning import losses, ppo
+from trainer.learning.config import METHODS, TrainConfig
+from trainer.learning.methods import get_method, pgd_images
 
 TINY_MODEL = ModelConfig(
     feature_dim=16, conv_channels=(4, 4, 4, 4), cnn_hidden=16, neighbour_hidden=16,

@@ -6,11 +6,10 @@ import time
 from pathlib import Path
 
 import pytest
+from test_bagio import assert_same, make_episode
 
 from trainer.bags.bagio import write_episodes
 from trainer.bags.dataset import load_episodes
-
-from test_bagio import assert_same, make_episode
 
 
 @pytest.mark.system

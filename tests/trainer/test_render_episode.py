@@ -11,8 +11,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from test_bagio import make_episode  # tests/trainer is on sys.path
+
 from trainer.bags import bagio
 from trainer.bags.bagio import BagWriter, open_bag, write_episodes
 from trainer.reporting.render_episode import load_bag_episodes, main
@@ -112,8 +112,8 @@ def test_live_attacked_frames_are_shown_beside_the_clean_ones(tmp_path: Path) ->
 
 def test_s2_collector_bag_shows_the_traffic(tmp_path: Path) -> None:
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
-    from trainer.rollout.collector import Collector, write_bag
     from trainer.learning.config import TrainConfig
+    from trainer.rollout.collector import Collector, write_bag
 
     loaded = load_checkpoint(default_checkpoint_path())
     cfg = TrainConfig(method="mappo", seed=2, scenario="S2", max_ticks=4, num_threads=1,
@@ -198,10 +198,10 @@ def test_evaluate_writes_videos_of_the_first_episodes(tmp_path: Path) -> None:
     import json
 
     import torch
+    from test_ppo import TINY_MODEL
 
     from agent_node.checkpoint import save_checkpoint
     from agent_node.model import UniversalPolicy
-    from test_ppo import TINY_MODEL
     from trainer.reporting.evaluate import main as evaluate_main
 
     torch.manual_seed(3)

@@ -8,12 +8,11 @@ from typing import Any
 
 import numpy as np
 import pytest
-
-from trainer.bags import bagio
-from trainer.bags.bagio import BagWriter
+from test_record import Probe, group, msg_class, probe, reliable_qos, start_node  # noqa: F401
 
 from rccmarl_common.processes import ProcessGroup
-from test_record import Probe, group, msg_class, probe, reliable_qos, start_node  # noqa: F401
+from trainer.bags import bagio
+from trainer.bags.bagio import BagWriter
 
 pytestmark = pytest.mark.system
 

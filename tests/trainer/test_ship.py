@@ -6,12 +6,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from test_ppo import fake_episode, tiny_config
 
 from agent_node.checkpoint import load_checkpoint
 from trainer.learning.ship import main
 from trainer.learning.train import Trainer
-
-from test_ppo import fake_episode, tiny_config
 
 
 def _run(tmp: Path, iterations: int, stop_after: int | None = None) -> Path:

@@ -7,13 +7,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from test_ppo import fake_episode, tiny_config
 
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.errors import TrainerError
 from trainer.learning.train import Trainer, main
-
-from test_ppo import fake_episode, tiny_config
 
 
 def _weights(model: torch.nn.Module) -> list[torch.Tensor]:
@@ -122,9 +121,9 @@ def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_behaviour_clone_tiny(tmp_path: Path) -> None:
     pytest.importorskip("pybullet")
-    from trainer.learning.train import behaviour_clone
-
     from test_ppo import TINY_MODEL
+
+    from trainer.learning.train import behaviour_clone
 
     result = behaviour_clone(tmp_path / "bc.pt", samples=9, epochs=1, dagger_rounds=1,
                              max_ticks=3, model_config=TINY_MODEL, num_threads=1,
@@ -155,9 +154,9 @@ def test_behaviour_clone_round_without_an_ended_agent(
         tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     """A round that stops before any agent ends logs that, not a goal rate of nan."""
     pytest.importorskip("pybullet")
-    from trainer.learning.train import behaviour_clone
-
     from test_ppo import TINY_MODEL
+
+    from trainer.learning.train import behaviour_clone
 
     caplog.set_level("INFO", logger="trainer.learning.train")
     result = behaviour_clone(tmp_path / "bc.pt", samples=3, epochs=1, dagger_rounds=0,
@@ -223,9 +222,9 @@ def _attacked_nll(model, data, eps: float) -> float:
 def test_adversarial_cloning_fits_the_attacked_images() -> None:
     """_clone_fit with adv_eps: the labels' NLL under a PGD attack ends lower than after the
     same epochs of plain cloning from the same start (both see the same data and shuffle)."""
-    from trainer.learning.train import _clone_fit, _CloneData, _seeded_model
-
     from test_ppo import TINY_MODEL
+
+    from trainer.learning.train import _clone_fit, _CloneData, _seeded_model
 
     rng = np.random.default_rng(0)
     data = _CloneData()

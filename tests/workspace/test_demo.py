@@ -14,7 +14,6 @@ import subprocess
 from pathlib import Path
 
 import pytest
-
 from test_readme_commands import check_ros2_run
 
 REPO = Path(__file__).resolve().parents[2]

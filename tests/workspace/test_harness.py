@@ -6,7 +6,6 @@ import os
 import textwrap
 import time
 
-
 pytest_plugins = ["pytester"]
 
 INNER_CONFTEST = "from harness import pytest_runtest_makereport, ros_system  # noqa\n"

@@ -6,7 +6,6 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from msg_samples import samples
 
 pytestmark = pytest.mark.system

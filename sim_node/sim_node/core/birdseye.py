@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from sim_node.core.api import AgentObservation, Status, TrafficData
+
 # Body colours are the ones the cameras show.
 from sim_node.core.env import AGENT_COLORS, TRAFFIC_COLORS
 from sim_node.core.errors import SimError

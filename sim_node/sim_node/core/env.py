@@ -17,8 +17,14 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from sim_node.core import risk as risk_mod
-from sim_node.core.api import (AgentObservation, Status, StepInfoData, StepResult,
-                               TrafficData, VehicleCommand)
+from sim_node.core.api import (
+    AgentObservation,
+    Status,
+    StepInfoData,
+    StepResult,
+    TrafficData,
+    VehicleCommand,
+)
 from sim_node.core.autopilot import Autopilot, DriverView
 from sim_node.core.config import GEOMETRY_COUNT, SCENARIOS, SimConfig
 from sim_node.core.errors import SimError

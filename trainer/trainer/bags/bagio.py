@@ -35,8 +35,14 @@ from mcap.records import Footer as McapFooter
 from mcap.records import Message as McapMessage
 from mcap.records import Schema as McapSchema
 from mcap.stream_reader import StreamReader
-from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability
-from rosbags.interfaces import QosTime
+from rosbags.interfaces import (
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.rosbag2.errors import ReaderError, WriterError
 from rosbags.rosbag2.storage_mcap import McapWriter
@@ -44,15 +50,34 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from rccmarl_common import contract as wire
-from rccmarl_common.contract import (GLOBAL_TOPIC_TYPES, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE,
-                                  LEAF_CONTROL, LEAF_FEATURES, LEAF_IMAGE, LEAF_STATE,
-                                  T_ATTACK_REPORT, T_CLOCK, T_CONTROL, T_FEATURES, T_IMAGE,
-                                  T_STATE, T_STEP_INFO, T_TRAFFIC, TOPIC_ATTACK_REPORT,
-                                  TOPIC_CLOCK, TOPIC_STEP_INFO, TOPIC_TRAFFIC,
-                                  VEHICLE_LEAF_TYPES, expected_type, is_rccmarl_topic,
-                                  parse_vehicle_topic, vehicle_topic)
-from trainer.errors import TrainerError
+from rccmarl_common.contract import (
+    GLOBAL_TOPIC_TYPES,
+    LEAF_ADV_IMAGE,
+    LEAF_ATTACKED_IMAGE,
+    LEAF_CONTROL,
+    LEAF_FEATURES,
+    LEAF_IMAGE,
+    LEAF_STATE,
+    T_ATTACK_REPORT,
+    T_CLOCK,
+    T_CONTROL,
+    T_FEATURES,
+    T_IMAGE,
+    T_STATE,
+    T_STEP_INFO,
+    T_TRAFFIC,
+    TOPIC_ATTACK_REPORT,
+    TOPIC_CLOCK,
+    TOPIC_STEP_INFO,
+    TOPIC_TRAFFIC,
+    VEHICLE_LEAF_TYPES,
+    expected_type,
+    is_rccmarl_topic,
+    parse_vehicle_topic,
+    vehicle_topic,
+)
 from trainer.bags.schema import IMAGE_SHAPE, EpisodeData, pre_action_risk
+from trainer.errors import TrainerError
 
 __all__ = [
     # the wire contract's names, re-exported for the bag readers

@@ -14,7 +14,6 @@ from typing import Any
 
 from agent_node.model import ModelConfig
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
-
 from trainer.errors import ConfigError
 
 __all__ = ["METHODS", "TrainConfig"]

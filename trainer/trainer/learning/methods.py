@@ -32,9 +32,8 @@ from dataclasses import dataclass
 import torch
 
 from agent_node.model import PolicyOutput
-
-from trainer.learning.config import METHODS
 from trainer.errors import ConfigError
+from trainer.learning.config import METHODS
 from trainer.learning.losses import beta_kl
 
 __all__ = ["MethodSpec", "ernie_regulariser", "get_method", "pgd_images", "policy_kl"]

@@ -30,12 +30,12 @@ from torch import nn
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from attacker_node.bim import LOSSES as ATTACK_LOSSES
 from rccmarl_common.contract import Status
+from trainer.bags.schema import EpisodeData
+from trainer.errors import DataError
 from trainer.learning import losses
 from trainer.learning.config import TrainConfig
 from trainer.learning.distributed import SINGLE, Dist
-from trainer.errors import DataError
 from trainer.learning.methods import ernie_regulariser, get_method, pgd_images
-from trainer.bags.schema import EpisodeData
 
 __all__ = [
     "Batch",

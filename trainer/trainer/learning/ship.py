@@ -21,10 +21,9 @@ from pathlib import Path
 
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
-
 from trainer.cli import guarded
-from trainer.learning.curves import plot_curves
 from trainer.errors import TrainerError
+from trainer.learning.curves import plot_curves
 
 __all__ = ["main", "ship_run"]
 

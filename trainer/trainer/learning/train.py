@@ -36,8 +36,10 @@ from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, PolicyOutput, UniversalPolicy, images_to_tensor
 from rccmarl_common.contract import Status, command_to_raw, raw_to_command
-from trainer.learning import losses
+from trainer.bags.schema import EpisodeData
 from trainer.cli import guarded, prepare_output
+from trainer.errors import ConfigError, TrainerError
+from trainer.learning import losses
 from trainer.learning.config import (
     CREDIT_SIGNS,
     METHODS,
@@ -46,7 +48,6 @@ from trainer.learning.config import (
     TrainConfig,
 )
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
-from trainer.errors import ConfigError, TrainerError
 from trainer.learning.methods import get_method, pgd_images
 from trainer.learning.ppo import (
     Multipliers,
@@ -57,7 +58,6 @@ from trainer.learning.ppo import (
     ppo_update,
 )
 from trainer.rollout.step import commands, observe, policy_step
-from trainer.bags.schema import EpisodeData
 
 __all__ = ["Trainer", "behaviour_clone", "main"]
 

@@ -42,11 +42,9 @@ import numpy as np
 
 from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common import contract as wire
-
+from rccmarl_common.processes import ProcessError
 from trainer.bags.bagio import BagError, deserialize, open_bag, stamp_to_ns
 from trainer.cli import add_attack_arguments, existing_file, guarded, prepare_output
-from rccmarl_common.processes import ProcessError
-
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (
     AGENT_IDS,

@@ -130,7 +130,6 @@ def run(cfg: dict[str, Any], bag: str) -> int:
     """Start the nodes, wait for the episode, stop them, print the summary."""
     from rccmarl_common import contract as wire
     from rccmarl_common.processes import ProcessGroup, claim_domain, publisher
-
     from trainer.live.live_eval import agent_ready, recorder_ready
 
     if shutil.which("ros2") is None:

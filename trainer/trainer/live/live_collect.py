@@ -23,7 +23,6 @@ from typing import Any
 
 from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common import contract as wire
-
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (
     AGENT_IDS,

@@ -47,7 +47,6 @@ from rccmarl_common.processes import (
     publisher,
     subscription,
 )
-
 from trainer.cli import existing_file, guarded, prepare_output, unique_labels
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import (

@@ -47,13 +47,18 @@ import torch
 
 from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common.contract import Status
-
-from trainer.cli import (add_attack_arguments, existing_file, guarded, positive_int,
-                         prepare_output, unique_labels)
-from trainer.learning.distributed import SINGLE, Dist, init_from_env
-from trainer.errors import TrainerError
-from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
 from trainer.bags.schema import pre_action_risk
+from trainer.cli import (
+    add_attack_arguments,
+    existing_file,
+    guarded,
+    positive_int,
+    prepare_output,
+    unique_labels,
+)
+from trainer.errors import TrainerError
+from trainer.learning.distributed import SINGLE, Dist, init_from_env
+from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
 
 __all__ = [
     "CONDITIONS",

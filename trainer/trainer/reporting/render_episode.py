@@ -18,8 +18,8 @@ import sys
 from pathlib import Path
 
 from trainer.bags.dataset import load_episodes
-from trainer.errors import TrainerError
 from trainer.bags.schema import EpisodeData
+from trainer.errors import TrainerError
 from trainer.reporting.video import VideoConfig, VideoSummary, write_sheet, write_video
 
 __all__ = ["load_bag_episodes", "render_bag", "main"]

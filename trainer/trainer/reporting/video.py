@@ -31,13 +31,20 @@ import numpy as np
 
 from rccmarl_common.contract import raw_to_command
 from sim_node.core.api import Status
-from sim_node.core.birdseye import (AGENT_COLORS, STATUS_COLORS, STATUS_LABELS, BirdseyeConfig,
-                                    BirdseyeRenderer, VehicleMark, draw_text)
+from sim_node.core.birdseye import (
+    AGENT_COLORS,
+    STATUS_COLORS,
+    STATUS_LABELS,
+    BirdseyeConfig,
+    BirdseyeRenderer,
+    VehicleMark,
+    draw_text,
+)
 from sim_node.core.config import GEOMETRY_COUNT, SimConfig
 from sim_node.core.env import AGENT_ROUTES, TRAFFIC_COLORS, agent_goal_s
 from sim_node.core.layout import GEOMETRIES, build_layout
-from trainer.errors import TrainerError
 from trainer.bags.schema import EpisodeData
+from trainer.errors import TrainerError
 
 __all__ = ["VideoConfig", "EpisodeFrames", "EpisodeRecorder", "VideoSummary", "write_video",
            "write_sheet"]

@@ -36,10 +36,10 @@ import torch
 
 from agent_node.model import UniversalPolicy, raw_to_command
 from rccmarl_common.contract import Status
+from trainer.bags.schema import EpisodeData, initial_risk_extra
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.learning.config import TrainConfig
 from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step, vehicle_order
-from trainer.bags.schema import EpisodeData, initial_risk_extra
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
 
