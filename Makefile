@@ -13,8 +13,9 @@ install:
 demo: install
 	source ros_ws/env.sh && DEMO_BAGS='$(DEMO_BAGS)' bash scripts/demo.sh
 
+# --durations: the slowest tests are listed, to keep the suite inside its 20 minutes
 test: install
-	source ros_ws/env.sh && python -m pytest $(PYTEST_ARGS)
+	source ros_ws/env.sh && python -m pytest --durations=25 $(PYTEST_ARGS)
 
 # everything except the slow end-to-end and training runs, for quick iterations
 test-fast: install

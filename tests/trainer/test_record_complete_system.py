@@ -30,13 +30,20 @@ def run_recorded_episode(ros_system, bag, load: int) -> str:
                for i in range(load)]
     rec = ros_system.start("trainer", "record", name="record", params={"output": str(bag)})
     rec.wait_for_log("recording into", timeout_s=60)
+    from rccmarl_msgs.msg import EncodedFeatures
+
+    # the agents answer the sim's last tick after the sim has exited: under load agent 3's last
+    # features came more than 1 s later (30 of 31 recorded), so wait for them, not for a time
+    features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in IDS}
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 5,
                                                       "max_ticks": TICKS})
     agents = [ros_system.start("agent_node", "agent", name=f"agent{k}",
                                namespace=f"/vehicle_{k}", params={"vehicle_id": k})
               for k in IDS]
     assert sim.wait_exit(240) == 0
-    time.sleep(1.0)
+    for k in IDS:
+        features[k].wait_for(where=lambda m: m.tick == TICKS, timeout_s=60)
+    time.sleep(0.5)
     ros_system.stop(rec)
     for node in [*agents, *burners]:
         ros_system.stop(node)
