@@ -49,7 +49,7 @@ from attacker_node.runner import (
     StateInfo,
 )
 from rccmarl_common import contract as wire
-from rccmarl_common.node_util import ParameterError, declare_config, entry_point
+from rccmarl_common.node_util import ParameterError, declare_config, drain, entry_point
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
 
@@ -275,6 +275,17 @@ class AttackerNode(Node):
                 f"passed late {c['passed_late']}, malformed {c['passed_malformed']}, "
                 f"done {c['passed_done']}, untargeted {c['passed_untargeted']}")
 
+    def drain(self) -> int:
+        """After a stop request: relay and attack what already arrived (``drain_s``)."""
+        import rclpy
+
+        handled = drain(lambda: rclpy.spin_once(self, timeout_sec=0.05),
+                        lambda: self.book.counters["frames"] + self.reports, self.config.drain_s)
+        if handled:
+            self.get_logger().info(f"handled {handled} frames and results that had arrived "
+                                   "before the stop")
+        return handled
+
     def close(self) -> None:
         """Stop the worker, pass on what is still pending, log the counters."""
         if self.worker is not None:
@@ -294,8 +305,19 @@ class AttackerNode(Node):
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 
+def _spin(node: AttackerNode, stop: threading.Event) -> int:
+    """Spin until a signal (soft stop: never inside a callback), then drain the readers."""
+    import rclpy
+
+    while rclpy.ok() and not stop.is_set():
+        rclpy.spin_once(node, timeout_sec=0.1)
+    if rclpy.ok():
+        node.drain()
+    return 0
+
+
 #: Entry point of ``ros2 run attacker_node attacker``.
-main = entry_point(AttackerNode)
+main = entry_point(AttackerNode, spin=_spin, soft_stop=True)
 
 
 if __name__ == "__main__":

@@ -117,6 +117,9 @@ class AttackerConfig:
             vehicle's output topic has a subscriber (the remapped agent), at most this long.
             The sim starts ticking when the camera topics have subscribers, so no frame is
             relayed before the agents can receive it. Not applied in shadow mode.
+        drain_s: after SIGINT / SIGTERM, go on relaying and attacking what the readers already
+            hold until nothing new came or finished for 0.3 s, at most this long (0: stop at
+            once; what is still undecided then is passed on clean).
     """
 
     targets: tuple[int, ...] = ()
@@ -135,6 +138,7 @@ class AttackerConfig:
     seed: int = 0
     torch_threads: int = 1
     output_wait_s: float = 30.0
+    drain_s: float = 5.0
 
     def __post_init__(self) -> None:
         self.validate()
@@ -173,6 +177,8 @@ class AttackerConfig:
                 f"late_policy {self.late_policy!r} is unknown; use one of {list(LATE_POLICIES)}")
         if not (math.isfinite(self.gather_s) and 0 <= self.gather_s):
             raise AttackError(f"gather_s must be a finite number >= 0, got {self.gather_s}")
+        if not (math.isfinite(self.drain_s) and 0 <= self.drain_s <= 600):
+            raise AttackError(f"drain_s must be a number in [0, 600] seconds, got {self.drain_s}")
         if self.torch_threads < 1:
             raise AttackError(f"torch_threads must be >= 1, got {self.torch_threads}")
         if not (math.isfinite(self.output_wait_s) and self.output_wait_s >= 0):

@@ -259,6 +259,31 @@ def _fatal(text: str) -> None:
     print(f"[FATAL] {text}", file=sys.stderr, flush=True)
 
 
+def drain(spin_once: Callable[[], None], progress: Callable[[], int], limit_s: float,
+          quiet_s: float = 0.3, clock: Callable[[], float] | None = None) -> int:
+    """After a stop request: go on handling what the node's readers already hold.
+
+    Calls ``spin_once()`` until ``progress()`` (a count of handled messages) stayed the same
+    for ``quiet_s``, or ``limit_s`` has passed since the start (0: not at all); returns how
+    much ``progress()`` grew. A recorder behind a flood writes its backlog this way, and the
+    attacker relays the frames queued before the signal instead of losing them.
+    """
+    import time
+
+    now_fn = clock or time.monotonic
+    before = last = progress()
+    start = now_fn()
+    quiet_since = start
+    while now_fn() - start < limit_s:
+        spin_once()
+        n, now = progress(), now_fn()
+        if n != last:
+            last, quiet_since = n, now
+        elif now - quiet_since >= quiet_s:
+            break
+    return last - before
+
+
 def entry_point(make_node: Callable[[], Any], **run_kwargs: Any
                 ) -> Callable[[list[str] | None], int]:
     """The ``main(args)`` of a node executable: :func:`run` of ``make_node`` with

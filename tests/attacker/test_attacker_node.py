@@ -158,6 +158,25 @@ def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
     assert "malformed 1" in node.log()
 
 
+def test_frames_queued_before_a_stop_are_still_attacked_and_relayed(ros_system):
+    """SIGINT right after a burst: the attacker works off its readers (drain_s) before it
+    closes, so every frame sent before the stop reaches the agents' topic."""
+    node = start_attacker(ros_system, targets=[2], **FAST)
+    out, reports = collect(ros_system, "image_attacked")
+    for k in IDS:
+        ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_attacked")
+    imgs, states = publishers(ros_system)
+    prime(imgs, states, [out[k] for k in IDS] + [reports])
+    burst = range(FIRST_SEC, FIRST_SEC + 20)
+    for sec in burst:
+        publish_tick(imgs, states, sec)
+    assert ros_system.stop(node) == 0
+    mine = lambda m: m.header.stamp.sec >= FIRST_SEC  # noqa: E731
+    for k in IDS:
+        got = out[k].wait_for(len(burst), timeout_s=20, where=mine)
+        assert sorted(m.header.stamp.sec for m in got) == list(burst), k
+
+
 def test_shadow_mode_publishes_adversarial_only(ros_system):
     node = start_attacker(ros_system, targets=[2], shadow=True, **FAST)
     adv, reports = collect(ros_system, "image_adversarial")

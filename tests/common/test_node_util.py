@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from rccmarl_common.node_util import drain
+
 REPO = Path(__file__).resolve().parents[2]
 
 PROGRAM = textwrap.dedent("""
@@ -92,3 +94,36 @@ def _run(tmp_path: Path, argv: list[str]) -> subprocess.CompletedProcess[str]:
     script.write_text(PROGRAM)
     return subprocess.run([sys.executable, str(script), *argv], cwd=REPO, capture_output=True,
                           text=True, timeout=60)
+
+
+class _FakeNode:
+    """A node whose readers hold ``backlog`` messages; each spin handles one, 1/8 s apiece
+    (binary fractions: exact sums)."""
+
+    def __init__(self, backlog: int) -> None:
+        self.backlog, self.handled, self.now, self.spins = backlog, 0, 0.0, 0
+
+    def spin_once(self) -> None:
+        self.spins += 1
+        self.now += 0.125
+        if self.backlog:
+            self.backlog -= 1
+            self.handled += 1
+
+
+def test_drain_handles_the_backlog_then_stops_once_quiet():
+    node = _FakeNode(backlog=7)
+    added = drain(node.spin_once, lambda: node.handled, limit_s=60.0, quiet_s=0.375,
+                  clock=lambda: node.now)
+    assert added == 7 and node.backlog == 0
+    assert node.spins == 7 + 3  # then three empty spins: quiet for 0.375 s
+
+
+def test_drain_stops_at_its_limit_and_zero_means_not_at_all():
+    node = _FakeNode(backlog=1000)  # a source that never goes quiet
+    assert drain(node.spin_once, lambda: node.handled, limit_s=2.0,
+                 clock=lambda: node.now) == 16
+    node = _FakeNode(backlog=5)
+    assert drain(node.spin_once, lambda: node.handled, limit_s=0.0,
+                 clock=lambda: node.now) == 0
+    assert node.spins == 0

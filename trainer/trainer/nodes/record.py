@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from rccmarl_common import contract as wire
-from rccmarl_common.node_util import declare_config, message_class, run
+from rccmarl_common.node_util import declare_config, drain, message_class, run
 from trainer.bags.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
 
@@ -287,19 +287,11 @@ class Recorder:
     def drain(self, spin_once: Any, quiet_s: float = 0.3) -> int:
         """Write what already arrived: spin until nothing came for ``quiet_s`` or ``drain_s``
         has passed; return how many messages that added."""
-        before = last = sum(self.writer.counts.values())
-        now = time.monotonic()
-        end, quiet_since = now + self.cfg.drain_s, now
-        while time.monotonic() < end:
-            spin_once()
-            n = sum(self.writer.counts.values())
-            if n != last:
-                last, quiet_since = n, time.monotonic()
-            elif time.monotonic() - quiet_since >= quiet_s:
-                break
-        if last > before:
-            self.log.info(f"wrote {last - before} messages that had arrived before the stop")
-        return last - before
+        added = drain(spin_once, lambda: sum(self.writer.counts.values()), self.cfg.drain_s,
+                      quiet_s)
+        if added:
+            self.log.info(f"wrote {added} messages that had arrived before the stop")
+        return added
 
     def should_stop(self) -> str | None:
         """Reason to stop from duration / idleness, or None to go on."""
