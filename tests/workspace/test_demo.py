@@ -28,20 +28,46 @@ def dry_run(env: dict[str, str], cwd: Path = REPO) -> list[str]:
 
 def test_demo_bag_goes_into_demo_bags(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     lines = dry_run({"DEMO_BAGS": str(tmp_path / "x"), "CHECKPOINT": "runs/bc/ckpt_last.pt"})
-    bag = lines[-1].removeprefix("bag: ")
-    assert re.fullmatch(re.escape(str(tmp_path / "x")) + r"/demo_S1_\d{8}_\d{6}", bag)
+    bags = [line.split(": ", 1)[1] for line in lines if line.startswith("bag (")]
+    assert [line.split(")")[0] for line in lines if line.startswith("bag (")] == [
+        "bag (clean", "bag (attack on all"]
+    base = re.escape(str(tmp_path / "x")) + r"/demo_S1_\d{8}_\d{6}"
+    assert re.fullmatch(base + "_clean", bags[0]) and re.fullmatch(base + "_attack_all", bags[1])
     commands = [shlex.split(line) for line in lines if line.startswith("ros2 run")]
-    assert len(commands) == 5 and f"output:={bag}" in commands[0]
     for tokens in commands:
         check_ros2_run(tokens, monkeypatch)
-    assert all("checkpoint:=runs/bc/ckpt_last.pt" in t for t in commands[2:])
+    clean, attacked = commands[:5], commands[5:]
+    assert [c[2:4] for c in clean] == [["trainer", "record"], ["sim_node", "sim"]] + [
+        ["agent_node", "agent"]] * 3
+    assert [c[2:4] for c in attacked] == [["trainer", "record"], ["attacker_node", "attacker"],
+                                          ["sim_node", "sim"]] + [["agent_node", "agent"]] * 3
+    assert f"output:={bags[0]}" in clean[0] and f"output:={bags[1]}" in attacked[0]
+    assert "targets:=[1,2,3]" in attacked[1]
+    # the agents of the attacked episode read the attacker's output, the clean ones the sim's
+    remap = "camera/image_raw:=camera/image_attacked"
+    assert all(remap in c for c in attacked[3:]) and not any(remap in c for c in clean)
+    assert all("checkpoint:=runs/bc/ckpt_last.pt" in t for t in clean[2:] + attacked[1:2]
+               + attacked[3:])
     assert not (tmp_path / "x").exists()  # a dry run makes nothing
 
 
+def test_demo_attack_0_runs_the_clean_episode_only() -> None:
+    lines = dry_run({"ATTACK": "0"})
+    assert [line for line in lines if line.startswith("# episode")] == ["# episode: clean"]
+    assert not any("attacker_node" in line for line in lines)
+    out = subprocess.run(["bash", str(REPO / "scripts/demo.sh"), "--dry-run"], cwd=REPO,
+                         env={**os.environ, "ATTACK": "yes"}, capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 1 and out.stderr.strip() == (
+        "demo: ATTACK='yes' must be 1 (also the attacked episode) or 0")
+
+
 def test_demo_default_and_relative_bags(tmp_path: Path) -> None:
-    assert dry_run({"DEMO_BAGS": ""})[-1].startswith(f"bag: {REPO}/bags/demo_S1_")
+    assert dry_run({"DEMO_BAGS": ""})[-1].startswith(
+        f"bag (attack on all): {REPO}/bags/demo_S1_")
     # relative to the caller's directory (make runs in the checkout: bags/ = the default)
-    assert dry_run({"DEMO_BAGS": "out"}, cwd=tmp_path)[-1].startswith("bag: out/demo_S1_")
+    assert dry_run({"DEMO_BAGS": "out"}, cwd=tmp_path)[-1].startswith(
+        "bag (attack on all): out/demo_S1_")
 
 
 def test_make_demo_passes_demo_bags() -> None:

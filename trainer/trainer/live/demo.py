@@ -1,17 +1,24 @@
-"""The main job (``make demo``, ``bash scripts/demo.sh``): one full multi-node episode with the
-default policy, recorded.
+"""The main job (``make demo``, ``bash scripts/demo.sh``): two full multi-node episodes with the
+default policy, each recorded: one clean, one with the attacker node on all three cameras.
 
-It does exactly what a user does by hand in five terminals (see README.md)::
+The clean episode is exactly what a user does by hand in five terminals (see README.md)::
 
-    ros2 run trainer record --ros-args -p output:=bags/<name>
+    ros2 run trainer record --ros-args -p output:=bags/<name>_clean
     ros2 run sim_node sim --ros-args -p scenario:=S1 -p mode:=lockstep
     ros2 run agent_node agent --ros-args -r __ns:=/vehicle_k -p vehicle_id:=k   (k = 1, 2, 3)
 
-then prints each agent's outcome, return and risk, how each node stopped, and the bag's path.
-Options through the environment: SCENARIO (S1), SEED (0), MAX_TICKS (300), CHECKPOINT (the
-shipped default policy), DEMO_BAGS (the folder the bag goes into, relative to the current
-directory; default: the checkout's bags/). ``--dry-run`` prints the commands it would start
-and exits.
+and the attacked one adds the man in the middle and remaps the agents' cameras onto it::
+
+    ros2 run attacker_node attacker --ros-args -p "targets:=[1, 2, 3]"
+    ros2 run agent_node agent --ros-args -r __ns:=/vehicle_k -p vehicle_id:=k \
+        -r camera/image_raw:=camera/image_attacked
+
+(projected BIM-20 at eps 0.1, the attacker's defaults: the paper's "attack on all"). For each
+episode it prints each agent's outcome, return and risk, how each node stopped, and the bag's
+path. Options through the environment: SCENARIO (S1), SEED (0), MAX_TICKS (300), CHECKPOINT
+(the shipped default policy; the attacker attacks the same one), ATTACK (1; 0 runs the clean
+episode only), DEMO_BAGS (the folder the bags go into, relative to the current directory;
+default: the checkout's bags/). ``--dry-run`` prints the commands it would start and exits.
 
 The nodes run in a :class:`rccmarl_common.processes.ProcessGroup` on the shell's
 ``ROS_DOMAIN_ID`` (``DEMO_DOMAIN_ID`` if set; a private domain if neither is), so ``ros2 topic
@@ -56,6 +63,10 @@ def settings() -> dict[str, Any]:
             values[key.lower()] = int(text)
         except ValueError:
             raise DemoError(f"{key}={text!r} is not an integer") from None
+    attack = _env("ATTACK", "1")
+    if attack not in ("0", "1"):
+        raise DemoError(f"ATTACK={attack!r} must be 1 (also the attacked episode) or 0")
+    values["attack"] = attack == "1"
     repo = os.environ.get("RCCMARL_REPO")
     default_bags = str(Path(repo) / "bags") if repo else "bags"
     values["bags"] = _env("DEMO_BAGS", default_bags)
@@ -75,24 +86,40 @@ def shared_domain() -> int | None:
     return None
 
 
-def commands(cfg: dict[str, Any], bag: str) -> dict[str, list[str]]:
-    """The command line of every node, by name (record, sim, agent1..3)."""
+#: the demo's episodes: (name, attacked)
+EPISODES = (("clean", False), ("attack on all", True))
+
+
+def episodes(cfg: dict[str, Any], base: str) -> list[tuple[str, bool, str]]:
+    """The episodes to run: (name, attacked, bag path)."""
+    return [(name, attacked, f"{base}_{'attack_all' if attacked else 'clean'}")
+            for name, attacked in EPISODES if cfg["attack"] or not attacked]
+
+
+def commands(cfg: dict[str, Any], bag: str, attacked: bool = False) -> dict[str, list[str]]:
+    """The command line of every node of one episode, by name (record, [attacker,] sim,
+    agent1..3), in the order they are started."""
+    from rccmarl_common import contract as wire
     from rccmarl_common.node_util import ros2_run_command
 
-    cmds = {
-        "record": ros2_run_command("trainer", "record",
-                                   params={"output": bag, "discovery_period_s": 0.1}),
-        "sim": ros2_run_command("sim_node", "sim", params={
-            "scenario": cfg["scenario"], "seed": cfg["seed"], "mode": "lockstep",
-            "max_ticks": cfg["max_ticks"], "episodes": 1, "settle_s": 1.0,
-            "step_info_subscribers": 1}),
-    }
-    for k in AGENT_IDS:
-        params: dict[str, Any] = {"vehicle_id": k}
+    cmds = {"record": ros2_run_command("trainer", "record",
+                                       params={"output": bag, "discovery_period_s": 0.1})}
+    if attacked:
+        params: dict[str, Any] = {"targets": list(AGENT_IDS)}
         if cfg["checkpoint"]:
             params["checkpoint"] = cfg["checkpoint"]
+        cmds["attacker"] = ros2_run_command("attacker_node", "attacker", params=params)
+    cmds["sim"] = ros2_run_command("sim_node", "sim", params={
+        "scenario": cfg["scenario"], "seed": cfg["seed"], "mode": "lockstep",
+        "max_ticks": cfg["max_ticks"], "episodes": 1, "settle_s": 1.0,
+        "step_info_subscribers": 1})
+    for k in AGENT_IDS:
+        params = {"vehicle_id": k}
+        if cfg["checkpoint"]:
+            params["checkpoint"] = cfg["checkpoint"]
+        remaps = {wire.LEAF_IMAGE: wire.LEAF_ATTACKED_IMAGE} if attacked else None
         cmds[f"agent{k}"] = ros2_run_command("agent_node", "agent", params=params,
-                                             namespace=f"/vehicle_{k}")
+                                             remaps=remaps, namespace=f"/vehicle_{k}")
     return cmds
 
 
@@ -101,10 +128,10 @@ def _strip_prefix(line: str) -> str:
     return re.sub(r"^.*?\]: ", "", line, count=1)
 
 
-def summary(logs: dict[str, str]) -> str:
-    """The episode summary, the agents' last words and the recorder's report."""
+def summary(logs: dict[str, str], name: str = "") -> str:
+    """The episode summary, the agents' last words, the attacker's and the recorder's report."""
     sim = logs["sim"].splitlines()
-    out = ["", "== episode summary (sim_node)"]
+    out = ["", f"== episode summary{f' ({name})' if name else ''} (sim_node)"]
     start = next((i for i, ln in enumerate(sim) if "finished after" in ln), None)
     if start is not None:
         end = next((i for i in range(start, len(sim)) if "vehicle 3: outcome" in sim[i]),
@@ -115,6 +142,10 @@ def summary(logs: dict[str, str]) -> str:
     for k in AGENT_IDS:
         out += [f"  vehicle {k}: " + _strip_prefix(ln)
                 for ln in logs[f"agent{k}"].splitlines() if "stopping:" in ln]
+    if "attacker" in logs:
+        out += ["", "== attacker"]
+        out += ["  " + _strip_prefix(ln) for ln in logs["attacker"].splitlines()
+                if "stopping:" in ln]
     out += ["", "== recorder"]
     rec = logs["record"].splitlines()
     first = next((i for i, ln in enumerate(rec) if ln.startswith("recorded ")), len(rec))
@@ -126,44 +157,66 @@ def _terminate(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def run(cfg: dict[str, Any], bag: str) -> int:
-    """Start the nodes, wait for the episode, stop them, print the summary."""
-    from rccmarl_common import contract as wire
-    from rccmarl_common.processes import ProcessGroup, claim_domain, publisher
-    from trainer.live.live_eval import agent_ready, recorder_ready
+def run(cfg: dict[str, Any], base: str) -> int:
+    """Run each episode: start its nodes, wait for the episode, stop them, print its
+    summary."""
+    from rccmarl_common.processes import claim_domain
 
     if shutil.which("ros2") is None:
         raise DemoError("run inside 'source ros_ws/env.sh'")
-    cmds = commands(cfg, bag)
     claim = claim_domain(shared_domain())
     logs_dir = Path(tempfile.mkdtemp(prefix="rccmarl_demo.", dir=os.environ.get("TMPDIR")))
     signal.signal(signal.SIGTERM, _terminate)  # stop the nodes as on Ctrl-C
-    with claim, ProcessGroup(logs_dir, claim, key_file=False) as group:
+    with claim:
         print(f"== rccmarl demo: {cfg['scenario']}, seed {cfg['seed']}, ROS_DOMAIN_ID="
               f"{claim.domain_id}, logs in {logs_dir}", flush=True)
         Path(cfg["bags"]).mkdir(parents=True, exist_ok=True)
+        bags = []
+        for name, attacked, bag in episodes(cfg, base):
+            print(f"\n== episode: {name}", flush=True)
+            logs = _episode(cfg, bag, attacked, claim, logs_dir / name.replace(" ", "_"))
+            if logs is None:
+                return 1
+            print(summary(logs, name))
+            bags.append(f"bag ({name}): {bag}")
+    print("\n" + "\n".join(bags))
+    return 0
+
+
+def _episode(cfg: dict[str, Any], bag: str, attacked: bool, claim: Any,
+             logs_dir: Path) -> dict[str, str] | None:
+    """One recorded episode; the logs of its nodes by name (None: the sim failed)."""
+    from rccmarl_common import contract as wire
+    from rccmarl_common.processes import ProcessGroup, publisher
+    from trainer.live.live_eval import agent_ready, attacker_ready, recorder_ready
+
+    cmds = commands(cfg, bag, attacked)
+    with ProcessGroup(logs_dir, claim, key_file=False) as group:
         rec = group.start_command(cmds["record"], name="record")
         group.wait_ready(recorder_ready([wire.vehicle_topic(3, wire.LEAF_IMAGE)]), 30.0,
                          watch=[rec])
+        first = [rec]
+        if attacked:  # in the path (checkpoint loaded, attack warmed up) before the sim ticks
+            att = group.start_command(cmds["attacker"], name="attacker")
+            group.wait_ready(attacker_ready(AGENT_IDS), 120.0, watch=[rec, att])
+            first.append(att)
         sim = group.start_command(cmds["sim"], name="sim")
         group.wait_ready([publisher(wire.vehicle_topic(3, wire.LEAF_IMAGE), node="/sim")],
-                         60.0, watch=[rec, sim])
+                         60.0, watch=[*first, sim])
         agents = [group.start_command(cmds[f"agent{k}"], name=f"agent{k}") for k in AGENT_IDS]
-        group.wait_ready([agent_ready(k) for k in AGENT_IDS], 120.0, watch=[rec, sim, *agents])
-        status = group.wait_exit(sim, 3600.0, watch=[rec, *agents])
+        group.wait_ready([agent_ready(k) for k in AGENT_IDS], 120.0,
+                         watch=[*first, sim, *agents])
+        status = group.wait_exit(sim, 3600.0, watch=[*first, *agents])
         if status != 0:
             print(f"demo: the simulator failed (exit {status}):\n{sim.tail(30)}",
                   file=sys.stderr)
-            return 1
+            return None
         time.sleep(0.5)  # let the recorder take the last tick's messages
         group.stop_all()
         print("\n== nodes")
         for p in group.processes:
             print(f"  {p.name}: {p.exit_text()}")
-        logs = {p.name: p.log() for p in group.processes}
-    print(summary(logs))
-    print(f"\nbag: {bag}")
-    return 0
+        return {p.name: p.log() for p in group.processes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,16 +228,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         cfg = settings()
-        bag = f"{cfg['bags'].rstrip('/') or '/'}/demo_{cfg['scenario']}_" \
-              f"{time.strftime('%Y%m%d_%H%M%S')}"
+        base = f"{cfg['bags'].rstrip('/') or '/'}/demo_{cfg['scenario']}_" \
+               f"{time.strftime('%Y%m%d_%H%M%S')}"
         if args:  # --dry-run: the commands, nothing started or made
             domain = shared_domain()
             print(f"ROS_DOMAIN_ID={domain if domain is not None else '(a private one)'}")
-            for cmd in commands(cfg, bag).values():
-                print(" ".join(shlex.quote(t) for t in cmd))
-            print(f"bag: {bag}")
+            for name, attacked, bag in episodes(cfg, base):
+                print(f"# episode: {name}")
+                for cmd in commands(cfg, bag, attacked).values():
+                    print(" ".join(shlex.quote(t) for t in cmd))
+                print(f"bag ({name}): {bag}")
             return 0
-        return run(cfg, bag)
+        return run(cfg, base)
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted; the nodes were stopped", file=sys.stderr)
         return 130
