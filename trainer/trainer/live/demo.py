@@ -131,7 +131,7 @@ def _strip_prefix(line: str) -> str:
 def summary(logs: dict[str, str], name: str = "") -> str:
     """The episode summary, the agents' last words, the attacker's and the recorder's report."""
     sim = logs["sim"].splitlines()
-    out = ["", f"== episode summary{f' ({name})' if name else ''} (sim_node)"]
+    out = ["", f"== episode summary{f': {name}' if name else ''} (sim_node)"]
     start = next((i for i, ln in enumerate(sim) if "finished after" in ln), None)
     if start is not None:
         end = next((i for i in range(start, len(sim)) if "vehicle 3: outcome" in sim[i]),
