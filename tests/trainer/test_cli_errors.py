@@ -67,6 +67,8 @@ def test_train_refuses_an_existing_run_unless_resumed_or_overwritten(tmp_path):
     (run_dir / "ckpt_last.pt").write_bytes(b"x")
     one_line_error(run("trainer.train", "--method", "mappo", "--out", str(run_dir)),
                    "--resume CHECKPOINT to go on with it, or pass --overwrite")
+    one_line_error(run("trainer.train", "--method", "rccmarl", "--lagrange-lr", "-1",
+                       "--out", str(tmp_path / "new")), "lagrange_lr must be >= 0, got -1.0")
 
 
 def test_live_eval_and_action_deviation_refuse_missing_inputs(tmp_path):

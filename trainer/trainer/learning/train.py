@@ -660,6 +660,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "attack_eps over this many actor iterations (0 = full from the start)")
     p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
                    help="rccmarl: cap of the Lagrange multipliers alpha and beta")
+    p.add_argument("--lagrange-lr", type=float, default=TrainConfig.lagrange_lr,
+                   help="rccmarl: step of the multipliers' dual ascent per minibatch (eq. 35; "
+                        "Table 1: 0.01)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
@@ -720,7 +723,7 @@ def main(argv: list[str] | None = None) -> int:
             reg_coef=args.reg_coef, reg_form=args.reg_form,
             train_attack_loss=args.train_attack_loss,
             multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
-            num_threads=args.threads, model=model_config,
+            lagrange_lr=args.lagrange_lr, num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
                           progress=not args.no_progress, world=world)
