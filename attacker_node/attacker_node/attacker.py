@@ -305,19 +305,8 @@ class AttackerNode(Node):
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 
-def _spin(node: AttackerNode, stop: threading.Event) -> int:
-    """Spin until a signal (soft stop: never inside a callback), then drain the readers."""
-    import rclpy
-
-    while rclpy.ok() and not stop.is_set():
-        rclpy.spin_once(node, timeout_sec=0.1)
-    if rclpy.ok():
-        node.drain()
-    return 0
-
-
-#: Entry point of ``ros2 run attacker_node attacker``.
-main = entry_point(AttackerNode, spin=_spin, soft_stop=True)
+#: Entry point of ``ros2 run attacker_node attacker`` (soft stop: run() then calls drain()).
+main = entry_point(AttackerNode, soft_stop=True)
 
 
 if __name__ == "__main__":

@@ -302,7 +302,8 @@ def run(make_node: Callable[[], Any], *,
 
     ``spin(node, stop)`` replaces the default loop and may return an exit status. With
     ``soft_stop`` a signal only sets ``stop`` (the spin function ends at its next check: a
-    recorder never has a write cut in half); otherwise it raises KeyboardInterrupt in the
+    recorder never has a write cut in half), and the default loop then calls the node's
+    ``drain()`` (if any; see :func:`drain`); otherwise it raises KeyboardInterrupt in the
     spinning thread. ``user_errors`` raised while building or spinning become one line and
     status 2 (``RCCMARL_TRACEBACK=1`` shows the traceback), as bad parameters do; any other
     exception is a bug: its traceback, a line saying so, and status 1. The node's ``close()``
@@ -337,6 +338,10 @@ def run(make_node: Callable[[], Any], *,
             # in C until the next callback, so Ctrl-C would wait for traffic)
             while rclpy.ok() and not stop.is_set():
                 rclpy.spin_once(node, timeout_sec=0.1)
+            # a soft-stopped node with a drain() handles what its readers already hold
+            node_drain = getattr(node, "drain", None)
+            if soft_stop and callable(node_drain) and rclpy.ok():
+                node_drain()
     except ParameterError as exc:
         _fatal(f"bad parameter: {one_line(exc)}")
         status = 2

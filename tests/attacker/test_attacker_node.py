@@ -104,15 +104,22 @@ def prime(imgs, states, collectors, timeout_s: float = 30.0) -> None:
             assert sec < FIRST_SEC, "no output after 99 priming ticks"
 
 
-def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
-    from rccmarl_msgs.msg import AttackReport, EncodedFeatures
-
+def relaying_attacker(ros_system):
+    """The attacker on vehicle 2 (short attacks), every output collected, the probe's inputs
+    matched end to end: (node, outputs by vehicle, reports, image and state publishers)."""
     node = start_attacker(ros_system, targets=[2], **FAST)
     out, reports = collect(ros_system, "image_attacked")
     for k in IDS:
         ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_attacked")
     imgs, states = publishers(ros_system)
     prime(imgs, states, [out[k] for k in IDS] + [reports])
+    return node, out, reports, imgs, states
+
+
+def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
+    from rccmarl_msgs.msg import AttackReport, EncodedFeatures
+
+    node, out, reports, imgs, states = relaying_attacker(ros_system)
     sent = {}
     for sec in range(110, 115):
         sent[sec] = publish_tick(imgs, states, sec)
@@ -161,12 +168,7 @@ def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
 def test_frames_queued_before_a_stop_are_still_attacked_and_relayed(ros_system):
     """SIGINT right after a burst: the attacker works off its readers (drain_s) before it
     closes, so every frame sent before the stop reaches the agents' topic."""
-    node = start_attacker(ros_system, targets=[2], **FAST)
-    out, reports = collect(ros_system, "image_attacked")
-    for k in IDS:
-        ros_system.wait_for_topic(f"/vehicle_{k}/camera/image_attacked")
-    imgs, states = publishers(ros_system)
-    prime(imgs, states, [out[k] for k in IDS] + [reports])
+    node, out, reports, imgs, states = relaying_attacker(ros_system)
     burst = range(FIRST_SEC, FIRST_SEC + 20)
     for sec in burst:
         publish_tick(imgs, states, sec)
