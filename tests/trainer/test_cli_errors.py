@@ -69,6 +69,9 @@ def test_train_refuses_an_existing_run_unless_resumed_or_overwritten(tmp_path):
                    "--resume CHECKPOINT to go on with it, or pass --overwrite")
     one_line_error(run("trainer.train", "--method", "rccmarl", "--lagrange-lr", "-1",
                        "--out", str(tmp_path / "new")), "lagrange_lr must be >= 0, got -1.0")
+    one_line_error(run("trainer.train", "--method", "mappo", "--lr-start", "1e-5", "--lr-end",
+                       "1e-4", "--out", str(tmp_path / "new")),
+                   "lr_end (0.0001) must be <= lr_start (1e-05)")
 
 
 def test_live_eval_and_action_deviation_refuse_missing_inputs(tmp_path):

@@ -663,6 +663,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lagrange-lr", type=float, default=TrainConfig.lagrange_lr,
                    help="rccmarl: step of the multipliers' dual ascent per minibatch (eq. 35; "
                         "Table 1: 0.01)")
+    p.add_argument("--lr-start", type=float, default=TrainConfig.lr_start,
+                   help="learning rate of the first iteration (Table 1: 1e-4)")
+    p.add_argument("--lr-end", type=float, default=TrainConfig.lr_end,
+                   help="learning rate of the last iteration, reached linearly (Table 1: "
+                        "1e-6; equal to --lr-start for a constant rate)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
     p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
@@ -723,7 +728,8 @@ def main(argv: list[str] | None = None) -> int:
             reg_coef=args.reg_coef, reg_form=args.reg_form,
             train_attack_loss=args.train_attack_loss,
             multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
-            lagrange_lr=args.lagrange_lr, num_threads=args.threads, model=model_config,
+            lagrange_lr=args.lagrange_lr, lr_start=args.lr_start, lr_end=args.lr_end,
+            num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
                           progress=not args.no_progress, world=world)
