@@ -27,6 +27,7 @@ setup(
             "train = trainer.learning.train:main",
             "collect = trainer.rollout.collector:main",
             "evaluate = trainer.reporting.evaluate:main",
+            "aggregate = trainer.reporting.seeds:main",
             "bag_repair = trainer.bags.repair:main",
             "live_eval = trainer.live.live_eval:main",
             "action_deviation = trainer.live.action_deviation:main",

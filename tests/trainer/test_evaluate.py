@@ -139,3 +139,44 @@ def test_metrics_from_bags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert len(_rows(out / "table_normal.csv")) == 1 + 3
     assert main(["--bags", str(tmp_path / "nope"), "--out", str(tmp_path / "o2")]) == 2
     assert "nope: no such bag" in capsys.readouterr().err
+
+
+def test_resume_reads_recorded_episodes_back(ckpts: list[str], full_run: Path,
+                                             tmp_path: Path) -> None:
+    out = tmp_path / "chunked"
+    base = ["--checkpoints", ckpts[0], "--labels", "MAPPO", *_FAST[2:], "--conditions",
+            "none,all", "--out", str(out)]
+    assert main([*base, "--episodes", "1"]) == 0
+    record = out / "episodes.jsonl"
+    assert len(record.read_text().splitlines()) == 2  # one episode per condition
+    # Without --resume the folder is refused; with it, episode 0 is read back and 1 is run.
+    assert main([*base, "--episodes", "2"]) == 2
+    assert main([*base, "--episodes", "2", "--resume"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["reused_episodes"] == 2
+    assert len(record.read_text().splitlines()) == 4
+    first = json.loads((full_run / "results.json").read_text())["methods"]["MAPPO"]
+    for c in ("none", "all"):  # the same numbers as one uninterrupted run
+        assert res["methods"]["MAPPO"]["conditions"][c] == first["conditions"][c]
+    # Other attack settings are other episodes: nothing is reused.
+    assert main([*base, "--episodes", "1", "--resume", "--eps", "0.05"]) == 0
+    assert json.loads((out / "results.json").read_text())["reused_episodes"] == 0
+
+
+def test_a_partial_last_line_is_dropped_and_a_damaged_one_named(
+        ckpts: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str],
+        caplog: pytest.LogCaptureFixture) -> None:
+    out = tmp_path / "killed"
+    base = ["--checkpoints", ckpts[0], *_FAST[2:], "--episodes", "1", "--conditions", "none",
+            "--out", str(out)]
+    assert main(base) == 0
+    record = out / "episodes.jsonl"
+    whole = record.read_text()
+    record.write_text(whole + whole[: len(whole) // 2])  # a run killed mid-line
+    assert main([*base, "--resume"]) == 0
+    assert record.read_text() == whole  # the partial line was cut, the episode reused
+    assert json.loads((out / "results.json").read_text())["reused_episodes"] == 1
+    assert "dropped a partial last line" in caplog.text
+    record.write_text("not json\n" + whole)
+    assert main([*base, "--resume"]) == 2
+    assert re.search(r"episodes.jsonl is damaged at line 1", capsys.readouterr().err)

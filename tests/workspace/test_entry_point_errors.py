@@ -66,6 +66,8 @@ CASES = [
      "0 must be >= 1"),
     ("evaluate", ["trainer", "evaluate", "--checkpoints", "{tmp}/no.pt", "--out", "{tmp}/e"],
      "no.pt: no such file"),
+    ("aggregate", ["trainer", "aggregate", "--results", "{tmp}/nothing", "--out", "{tmp}/g"],
+     "nothing: no results.json"),
     ("live_eval", ["trainer", "live_eval", "--checkpoint", "{tmp}/no.pt", "--out", "{tmp}/l"],
      "no.pt: no such file"),
     ("action_deviation", ["trainer", "action_deviation", "--bag", "{tmp}/nobag",

@@ -22,6 +22,13 @@ Outputs under ``--out``: ``table_normal.{md,csv}`` (Tables 3/4), ``table_attacks
 ``fig_team_reward.png`` (Fig. 6-7), ``fig_action_deviation_<method>.png`` (Fig. 8),
 ``fig_team_risk.png`` (Fig. 9) and ``results.json`` (config and every raw number).
 
+Every finished episode is also appended to ``<out>/episodes.jsonl`` (one JSON line: the
+checkpoint id, the condition, the attack settings and the episode's metrics; one file per rank
+under torchrun). ``--resume`` goes on in an existing ``--out``: an episode already recorded there
+for the same checkpoint (by id), condition, episode seed and attack settings is read back
+instead of run, so a long evaluation (5 conditions x 50 episodes per checkpoint) can be split
+over several sessions, stopped at any point and continued, and ``--episodes`` can grow.
+
 ``--bags`` computes the same metrics from recorded bags
 (:func:`trainer.bags.dataset.load_episodes`) instead of running episodes: one bag list per method
 (``--bags A.bag --bags B.bag``), all taken as the ``none`` condition unless ``--bag-conditions``
@@ -64,6 +71,7 @@ __all__ = [
     "CONDITIONS",
     "EvalConfig",
     "EpisodeMetrics",
+    "EpisodeRecord",
     "evaluate_checkpoints",
     "metrics_from_episode",
     "results_from_bags",
@@ -159,6 +167,105 @@ def metrics_from_episode(ep: Any) -> EpisodeMetrics:
         ticks=int(alive.shape[0]),
         statuses=[int(s) for s in final],
     )
+
+
+def episode_to_json(e: EpisodeMetrics) -> dict[str, Any]:
+    """JSON-ready dict of one episode (its deviation as nested lists, NaN -> null)."""
+    d = {k: v for k, v in asdict(e).items() if k != "deviation"}
+    if e.deviation is not None:
+        d["deviation"] = [[[None if math.isnan(x) else x for x in a] for a in t]
+                          for t in e.deviation.tolist()]
+    return d
+
+
+def episode_from_json(d: dict[str, Any]) -> EpisodeMetrics:
+    """Inverse of :func:`episode_to_json`."""
+    dev = d.get("deviation")
+    return EpisodeMetrics(
+        seed=int(d["seed"]), success=[bool(x) for x in d["success"]],
+        returns=[float(x) for x in d["returns"]], risks=[float(x) for x in d["risks"]],
+        team_reward=float(d["team_reward"]), team_risk=float(d["team_risk"]),
+        ticks=int(d["ticks"]), statuses=[int(x) for x in d["statuses"]],
+        deviation=(None if dev is None else
+                   np.array([[[np.nan if x is None else x for x in a] for a in t]
+                             for t in dev], np.float64).reshape(-1, len(d["success"]), 2)),
+    )
+
+
+class EpisodeRecord:
+    """The finished episodes of an evaluation folder (``episodes*.jsonl``, append-only).
+
+    An entry is keyed by the checkpoint id, the condition, the episode seed and everything of
+    :class:`EvalConfig` an episode depends on (scenario, attack settings, episode length), so a
+    resumed run reuses only episodes that it would otherwise run identically. A run killed while
+    writing leaves at most a partial last line, which is dropped (and cut from the file) with a
+    warning; any other unreadable line names the file and line as damaged.
+    """
+
+    def __init__(self, folder: str | os.PathLike[str], cfg: EvalConfig, rank: int = 0,
+                 world_size: int = 1) -> None:
+        self.folder = Path(folder)
+        self.settings = self._settings(cfg)
+        self.entries: dict[tuple[str, str, int], EpisodeMetrics] = {}
+        self.reused = 0
+        name = "episodes.jsonl" if world_size == 1 else f"episodes.rank{rank}.jsonl"
+        self.path = self.folder / name
+        for path in sorted(self.folder.glob("episodes*.jsonl")):
+            self._load(path, truncate=path == self.path)
+
+    @staticmethod
+    def _settings(cfg: EvalConfig) -> dict[str, Any]:
+        d = _config_dict(cfg)
+        for k in ("episodes", "seed", "conditions"):
+            d.pop(k)
+        return d
+
+    def _load(self, path: Path, truncate: bool) -> None:
+        raw = path.read_bytes()
+        lines = raw.split(b"\n")
+        good = len(raw)
+        for number, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                entry = json.loads(line)
+                key = (str(entry["checkpoint_id"]), str(entry["condition"]),
+                       int(entry["episode"]["seed"]))
+                metrics = episode_from_json(entry["episode"])
+                settings = entry["settings"]
+            except (ValueError, KeyError, TypeError) as exc:
+                if number == len(lines) and not raw.endswith(b"\n"):
+                    _LOG.warning("%s: dropped a partial last line (a run stopped while "
+                                 "writing it); that episode runs again", path)
+                    good = len(raw) - len(line)
+                    break
+                raise TrainerError(f"episode record {path} is damaged at line {number} "
+                                   f"({type(exc).__name__}: {exc}); remove that line or the "
+                                   "file to run those episodes again") from exc
+            if settings == self.settings:
+                self.entries[key] = metrics
+        if truncate and good < len(raw):
+            with open(path, "r+b") as fh:
+                fh.truncate(good)
+
+    def get(self, checkpoint_id: str, condition: str, seed: int) -> EpisodeMetrics | None:
+        """The recorded episode, or None; counts what is reused."""
+        found = self.entries.get((checkpoint_id, condition, seed))
+        if found is not None:
+            self.reused += 1
+        return found
+
+    def put(self, checkpoint_id: str, label: str, condition: str, e: EpisodeMetrics) -> None:
+        """Append one finished episode (flushed and synced: a kill loses nothing before it)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+        line = json.dumps({"checkpoint_id": checkpoint_id, "label": label,
+                           "condition": condition, "settings": self.settings,
+                           "episode": episode_to_json(e)}, allow_nan=False)
+        with open(self.path, "a") as fh:
+            fh.write(line + "\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+        self.entries[(checkpoint_id, condition, e.seed)] = e
 
 
 class _Runner:
@@ -305,9 +412,13 @@ def _load_models(paths: list[str]) -> list[Any]:
 def evaluate_checkpoints(
     paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
     videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
-    world: Dist = SINGLE,
+    world: Dist = SINGLE, record_dir: str | os.PathLike[str] | None = None,
 ) -> dict[str, Any]:
     """Run every checkpoint under every condition; return the raw results (``results.json``).
+
+    With ``record_dir`` every finished episode is appended to its :class:`EpisodeRecord`, and
+    episodes already recorded there are read back instead of run (``--resume``; no video is
+    made for those).
 
     ``videos`` > 0 writes a video of each of the first ``videos`` episodes per method and
     condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``). With several
@@ -325,6 +436,8 @@ def evaluate_checkpoints(
     if len(set(labels)) != len(labels):
         raise TrainerError(f"labels must be unique, got {labels}")
     loaded = _load_models(paths)
+    record = (EpisodeRecord(record_dir, cfg, world.rank, world.world_size)
+              if record_dir is not None else None)
     seeds = cfg.episode_seeds()
     methods: dict[str, Any] = {}
     timing: dict[str, float] = {}
@@ -342,11 +455,17 @@ def evaluate_checkpoints(
                         if i % world.world_size != world.rank:
                             continue
                         bar.set_postfix_str(f"{label}/{cond}")
-                        video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
-                                 if i < videos and video_dir is not None else None)
-                        eps_list.append(runner.episode(
-                            seed, CONDITIONS[cond], cond == "all", video,
-                            f"{label}: {_CONDITION_TITLES[cond]}"))
+                        done = (record.get(ck.checkpoint_id, cond, seed)
+                                if record is not None else None)
+                        if done is None:
+                            video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
+                                     if i < videos and video_dir is not None else None)
+                            done = runner.episode(
+                                seed, CONDITIONS[cond], cond == "all", video,
+                                f"{label}: {_CONDITION_TITLES[cond]}")
+                            if record is not None:
+                                record.put(ck.checkpoint_id, label, cond, done)
+                        eps_list.append(done)
                         bar.update(1)
                     if world.active:
                         # rank r holds episodes r, r + W, ...: interleave them back in order
@@ -361,8 +480,12 @@ def evaluate_checkpoints(
                               "method": ck.method, "conditions": per_cond}
     finally:
         bar.close()
+    if record is not None and record.reused:
+        _LOG.info("read %d recorded episodes back from %s (rank %d)", record.reused,
+                  record.folder, world.rank)
     return {"config": _config_dict(cfg), "seeds": seeds, "methods": methods,
-            "seconds_per_episode": timing, "source": "in-process"}
+            "seconds_per_episode": timing, "source": "in-process",
+            "reused_episodes": 0 if record is None else record.reused}
 
 
 def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
@@ -398,13 +521,7 @@ def _serialise(results: dict[str, Any]) -> dict[str, Any]:
     for label, m in results["methods"].items():
         conds = {}
         for cond, eps in m["conditions"].items():
-            episodes = []
-            for e in eps:
-                d = {k: v for k, v in asdict(e).items() if k != "deviation"}
-                if e.deviation is not None:
-                    d["deviation"] = [[[None if math.isnan(x) else x for x in a] for a in t]
-                                      for t in e.deviation.tolist()]
-                episodes.append(d)
+            episodes = [episode_to_json(e) for e in eps]
             conds[cond] = {"summary": _agg(eps), "episodes": episodes}
         out["methods"][label] = {**{k: v for k, v in m.items() if k != "conditions"},
                                  "conditions": conds}
@@ -650,12 +767,18 @@ def main(argv: list[str] | None = None) -> int:
                         "condition into <out>/videos")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing --out")
+    parser.add_argument("--resume", action="store_true",
+                        help="go on in an existing --out: episodes recorded in its "
+                        "episodes.jsonl (same checkpoint, condition, seed and attack) are read "
+                        "back instead of run")
     args = parser.parse_args(argv)
+    if args.resume and (args.overwrite or args.bags):
+        parser.error("--resume goes with --checkpoints and without --overwrite")
     if not args.checkpoints and not args.bags:
         parser.error("give --checkpoints or --bags")
     if args.labels is not None and len(set(args.labels)) != len(args.labels):
         parser.error(f"--labels must be unique, got {args.labels}")
-    if os.environ.get("RANK", "0") == "0":  # one rank decides (torchrun)
+    if os.environ.get("RANK", "0") == "0" and not args.resume:  # one rank decides (torchrun)
         prepare_output(args.out, overwrite=args.overwrite)
     if args.videos < 0:
         parser.error(f"--videos must be >= 0, got {args.videos}")
@@ -689,7 +812,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             results = evaluate_checkpoints(
                 args.checkpoints, labels, cfg, progress=not args.no_progress and world.is_main,
-                videos=args.videos, video_dir=Path(args.out) / "videos", world=world)
+                videos=args.videos, video_dir=Path(args.out) / "videos", world=world,
+                record_dir=args.out)
         finally:
             world.close()
         if not world.is_main:
