@@ -72,6 +72,8 @@ def test_train_refuses_an_existing_run_unless_resumed_or_overwritten(tmp_path):
     one_line_error(run("trainer.train", "--method", "mappo", "--lr-start", "1e-5", "--lr-end",
                        "1e-4", "--out", str(tmp_path / "new")),
                    "lr_end (0.0001) must be <= lr_start (1e-05)")
+    one_line_error(run("trainer.train", "--method", "rccmarl", "--alpha-init", "-0.5",
+                       "--out", str(tmp_path / "new")), "alpha_init must be >= 0, got -0.5")
 
 
 def test_live_eval_and_action_deviation_refuse_missing_inputs(tmp_path):

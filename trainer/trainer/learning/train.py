@@ -663,6 +663,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--lagrange-lr", type=float, default=TrainConfig.lagrange_lr,
                    help="rccmarl: step of the multipliers' dual ascent per minibatch (eq. 35; "
                         "Table 1: 0.01)")
+    p.add_argument("--alpha-init", type=float, default=TrainConfig.alpha_init,
+                   help="rccmarl: starting value of the multiplier alpha (Table 1: 0.01)")
     p.add_argument("--lr-start", type=float, default=TrainConfig.lr_start,
                    help="learning rate of the first iteration (Table 1: 1e-4)")
     p.add_argument("--lr-end", type=float, default=TrainConfig.lr_end,
@@ -729,6 +731,7 @@ def main(argv: list[str] | None = None) -> int:
             train_attack_loss=args.train_attack_loss,
             multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
             lagrange_lr=args.lagrange_lr, lr_start=args.lr_start, lr_end=args.lr_end,
+            alpha_init=args.alpha_init,
             num_threads=args.threads, model=model_config,
         )
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
