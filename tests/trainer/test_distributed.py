@@ -136,10 +136,19 @@ def test_distributed_evaluation_gathers_the_one_process_results(tmp_path: Path) 
     assert one.returncode == 0, one.stderr[-2000:]
     a = json.loads((tmp_path / "one" / "results.json").read_text())
     b = json.loads((tmp_path / "two" / "results.json").read_text())
-    for d in (a, b):
+    # One process resumes the two-rank folder: both ranks' records are read back, none is run.
+    again = subprocess.run([sys.executable, *args, "--out", str(tmp_path / "two"), "--resume"],
+                           env=_env(), capture_output=True, text=True, timeout=300, cwd=REPO)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert sorted(p.name for p in (tmp_path / "two").glob("episodes*.jsonl")) == [
+        "episodes.rank0.jsonl", "episodes.rank1.jsonl"]
+    c = json.loads((tmp_path / "two" / "results.json").read_text())
+    assert c["reused_episodes"] == 6 and c["seconds_per_episode"] == {}
+    for d in (a, b, c):
         d.pop("seconds_per_episode")
         d.pop("world_size", None)
-    assert a == b
+        d.pop("reused_episodes")
+    assert a == b == c
 
 
 def _bad_env_run(extra: dict[str, str]) -> subprocess.CompletedProcess[str]:

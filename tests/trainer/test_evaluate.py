@@ -154,6 +154,7 @@ def test_resume_reads_recorded_episodes_back(ckpts: list[str], full_run: Path,
     assert main([*base, "--episodes", "2", "--resume"]) == 0
     res = json.loads((out / "results.json").read_text())
     assert res["reused_episodes"] == 2
+    assert set(res["seconds_per_episode"]) == {"MAPPO/none", "MAPPO/all"}  # episode 1 ran
     assert len(record.read_text().splitlines()) == 4
     first = json.loads((full_run / "results.json").read_text())["methods"]["MAPPO"]
     for c in ("none", "all"):  # the same numbers as one uninterrupted run

@@ -425,7 +425,7 @@ def evaluate_checkpoints(
     ranks (``torchrun``), rank r runs the episodes ``i`` with ``i % world_size == r`` of every
     condition and the metrics are gathered in episode order: an episode depends only on its
     seed, so the results equal a one-process run's (``seconds_per_episode`` is the wall time
-    of the condition over its episode count).
+    of the condition over the number of its episodes that were run, not read back).
     """
     if videos and video_dir is not None:
         Path(video_dir).mkdir(parents=True, exist_ok=True)
@@ -451,6 +451,7 @@ def evaluate_checkpoints(
                 for cond in cfg.conditions:
                     start = time.perf_counter()
                     eps_list = []
+                    ran = 0
                     for i, seed in enumerate(seeds):
                         if i % world.world_size != world.rank:
                             continue
@@ -463,6 +464,7 @@ def evaluate_checkpoints(
                             done = runner.episode(
                                 seed, CONDITIONS[cond], cond == "all", video,
                                 f"{label}: {_CONDITION_TITLES[cond]}")
+                            ran += 1
                             if record is not None:
                                 record.put(ck.checkpoint_id, label, cond, done)
                         eps_list.append(done)
@@ -472,20 +474,24 @@ def evaluate_checkpoints(
                         parts = world.gather(eps_list)
                         eps_list = [parts[i % world.world_size][i // world.world_size]
                                     for i in range(len(seeds))]
+                        ran = sum(n for (n,) in world.gather([ran]))
                     per_cond[cond] = eps_list
-                    timing[f"{label}/{cond}"] = (time.perf_counter() - start) / len(seeds)
+                    if ran:  # wall time over the episodes run (not read back), all ranks
+                        timing[f"{label}/{cond}"] = (time.perf_counter() - start) / ran
             finally:
                 runner.close()
             methods[label] = {"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,
                               "method": ck.method, "conditions": per_cond}
     finally:
         bar.close()
-    if record is not None and record.reused:
-        _LOG.info("read %d recorded episodes back from %s (rank %d)", record.reused,
-                  record.folder, world.rank)
+    reused = 0 if record is None else record.reused
+    if world.active:
+        reused = sum(world.gather(reused))
+    if reused:
+        _LOG.info("read %d recorded episodes back from %s", reused, record_dir)
     return {"config": _config_dict(cfg), "seeds": seeds, "methods": methods,
             "seconds_per_episode": timing, "source": "in-process",
-            "reused_episodes": 0 if record is None else record.reused}
+            "reused_episodes": reused}
 
 
 def _config_dict(cfg: EvalConfig) -> dict[str, Any]:
