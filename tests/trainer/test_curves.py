@@ -27,6 +27,26 @@ def test_plots_runs_and_reads_columns(tmp_path: Path) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 10_000
 
 
+def test_mean_line_only_when_asked(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import matplotlib.axes
+
+    a = _write(tmp_path / "a", ["1,10,0.5,0.3,,,,,1", "2,20,0.6,0.2,0.1,0.01,-1,0.2,0"])
+    b = _write(tmp_path / "b", ["1,12,0.4,0.3,,,,,1", "2,25,0.7,0.1,0.2,0.02,-0.5,0.3,0"])
+    labels: list[str] = []
+    real = matplotlib.axes.Axes.plot
+
+    def spy(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        labels.append(kwargs.get("label", ""))
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.axes.Axes, "plot", spy)
+    assert main(["--runs", str(a), str(b), "--out", str(tmp_path / "m.png")]) == 0
+    assert labels.count("mean") == 7  # return, success, risk, alpha, beta, C_pi, C2
+    labels.clear()
+    assert main(["--runs", str(a), str(b), "--out", str(tmp_path / "n.png"), "--no-mean"]) == 0
+    assert "mean" not in labels and labels.count("a") == 7
+
+
 def test_missing_or_foreign_csv_is_one_line_error(tmp_path: Path,
                                                   caplog: pytest.LogCaptureFixture) -> None:
     assert main(["--runs", str(tmp_path / "nope"), "--out", str(tmp_path / "x.png")]) == 2

@@ -9,7 +9,9 @@ Each run is a folder holding ``curves.csv`` (written by ``trainer.learning.train
 or the CSV itself. The figure has one panel per quantity: team return, success rate, mean risk
 (P_tot per alive agent-tick) and, where the runs logged them, the multipliers alpha and beta
 and the constraints C_pi and C2. Every run is one thin line; with several runs the mean is a
-thick line over them. Iterations of the critic warm-up (no policy step) are shaded.
+thick line over them (``--no-mean`` leaves it out: runs that are not seeds of one setting
+are not to be averaged). Iterations of the first run's critic warm-up (no policy step) are
+shaded.
 """
 
 from __future__ import annotations
@@ -61,8 +63,10 @@ def load_curve(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def plot_curves(runs: Sequence[str | Path], out: str | Path, title: str = "") -> Path:
-    """Draw the panels of :data:`PANELS` that any run has; return the PNG path."""
+def plot_curves(runs: Sequence[str | Path], out: str | Path, title: str = "",
+                mean: bool = True) -> Path:
+    """Draw the panels of :data:`PANELS` that any run has; return the PNG path. ``mean``
+    adds the mean over the runs (for seeds of one setting)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,10 +85,10 @@ def plot_curves(runs: Sequence[str | Path], out: str | Path, title: str = "") ->
                 continue
             ax.plot(c["iteration"], c[key], lw=0.8, alpha=0.6, label=Path(run).stem)
             ys.append((c["iteration"], c[key]))
-        if len(ys) > 1:
+        if mean and len(ys) > 1:
             n = min(len(x) for x, _ in ys)
-            mean = np.nanmean(np.stack([y[:n] for _, y in ys]), axis=0)
-            ax.plot(ys[0][0][:n], mean, lw=2.2, color="black", label="mean")
+            avg = np.nanmean(np.stack([y[:n] for _, y in ys]), axis=0)
+            ax.plot(ys[0][0][:n], avg, lw=2.2, color="black", label="mean")
         warm = curves[0].get("critic_only")
         if warm is not None and np.nansum(warm) > 0:
             last = float(curves[0]["iteration"][warm > 0].max())
@@ -113,10 +117,12 @@ def main(argv: list[str] | None = None) -> int:
                         help="run folders (with curves.csv) or curves CSV files")
     parser.add_argument("--out", required=True, help="PNG to write")
     parser.add_argument("--title", default="")
+    parser.add_argument("--no-mean", action="store_true",
+                        help="no mean line (the runs are not seeds of one setting)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
-        path = plot_curves(args.runs, args.out, args.title)
+        path = plot_curves(args.runs, args.out, args.title, mean=not args.no_mean)
     except TrainerError as exc:
         _LOG.error("%s", exc)
         return 2
