@@ -178,6 +178,12 @@ def episode_to_json(e: EpisodeMetrics) -> dict[str, Any]:
     return d
 
 
+def deviation_from_json(dev: list[Any]) -> npt.NDArray[np.float64]:
+    """A deviation stored as nested lists (null for NaN) back as a (T, N, 2) array."""
+    return np.array([[[np.nan if x is None else x for x in a] for a in t] for t in dev],
+                    np.float64)
+
+
 def episode_from_json(d: dict[str, Any]) -> EpisodeMetrics:
     """Inverse of :func:`episode_to_json`."""
     dev = d.get("deviation")
@@ -187,8 +193,7 @@ def episode_from_json(d: dict[str, Any]) -> EpisodeMetrics:
         team_reward=float(d["team_reward"]), team_risk=float(d["team_risk"]),
         ticks=int(d["ticks"]), statuses=[int(x) for x in d["statuses"]],
         deviation=(None if dev is None else
-                   np.array([[[np.nan if x is None else x for x in a] for a in t]
-                             for t in dev], np.float64).reshape(-1, len(d["success"]), 2)),
+                   deviation_from_json(dev).reshape(-1, len(d["success"]), 2)),
     )
 
 
@@ -639,22 +644,40 @@ def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> l
             plot_action_deviation(out / name, label, series)
             written.append(name)
     # Fig. 9: team risk per method, no attack vs all attacked.
-    shown = [c for c in ("none", "all") if c in conds]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(methods), 3.4))
-    width = 0.8 / max(len(shown), 1)
-    for k, c in enumerate(shown):
-        means = [m["conditions"][c]["summary"]["team_risk_mean"] for m in methods.values()]
-        stds = [m["conditions"][c]["summary"]["team_risk_std"] for m in methods.values()]
-        ax.bar(np.arange(len(methods)) + k * width, means, width, yerr=stds, capsize=3,
-               label=_CONDITION_TITLES[c])
-    ax.set_xticks(np.arange(len(methods)) + width * (len(shown) - 1) / 2, list(methods))
-    ax.set_ylabel("team risk")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "fig_team_risk.png", dpi=100)
-    plt.close(fig)
+    plot_team_risk(out / "fig_team_risk.png", list(methods), {
+        c: ([m["conditions"][c]["summary"]["team_risk_mean"] for m in methods.values()],
+            [m["conditions"][c]["summary"]["team_risk_std"] for m in methods.values()])
+        for c in conds}, "team risk")
     written.append("fig_team_risk.png")
     return written
+
+
+def plot_team_risk(path: Path, labels: list[str],
+                   per_condition: dict[str, tuple[list[float], list[float]]],
+                   ylabel: str) -> None:
+    """Fig. 9: bars of the team risk per method (mean, error bar), no attack vs all attacked.
+
+    ``per_condition`` maps a condition to (means, errors), one per label; conditions other
+    than ``none`` and ``all`` are left out.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [c for c in ("none", "all") if c in per_condition]
+    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(labels), 3.4))
+    width = 0.8 / max(len(shown), 1)
+    for k, c in enumerate(shown):
+        means, errors = per_condition[c]
+        ax.bar(np.arange(len(labels)) + k * width, means, width, yerr=errors, capsize=3,
+               label=_CONDITION_TITLES[c])
+    ax.set_xticks(np.arange(len(labels)) + width * (len(shown) - 1) / 2, labels)
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _safe(label: str) -> str:

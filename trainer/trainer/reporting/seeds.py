@@ -38,7 +38,9 @@ from trainer.reporting.evaluate import (
     _METRICS,
     _safe,
     _write_table,
+    deviation_from_json,
     plot_action_deviation,
+    plot_team_risk,
 )
 
 __all__ = ["aggregate", "load_results", "write_seed_outputs", "main"]
@@ -135,8 +137,7 @@ def aggregate(results: list[dict[str, Any]], names: list[str]) -> dict[str, Any]
 
 def _mean_deviation(devs: list[Any]) -> list[list[list[float | None]]]:
     """Per tick, agent and channel, the mean over the seeds that still drive (NaN-padded)."""
-    arrays = [np.array([[[np.nan if x is None else x for x in a] for a in t] for t in d],
-                       np.float64) for d in devs]
+    arrays = [deviation_from_json(d) for d in devs]
     ticks = max(a.shape[0] for a in arrays)
     stack = np.full((len(arrays), ticks, *arrays[0].shape[1:]), np.nan)
     for i, a in enumerate(arrays):
@@ -233,26 +234,16 @@ def _write_seed_figures(target: Path, agg: dict[str, Any]) -> list[str]:
         dev = m["conditions"].get("all", {}).get("deviation_first_episode")
         if dev is None:
             continue
-        arr = np.array([[[np.nan if x is None else x for x in a] for a in t] for t in dev])
+        arr = deviation_from_json(dev)
         name = f"fig_action_deviation_{_safe(lb)}.png"
         plot_action_deviation(target / name, f"{lb} (mean of {m['seeds']} seeds)",
                               {a + 1: (np.arange(arr.shape[0]), arr[:, a, 0], arr[:, a, 1])
                                for a in range(arr.shape[1])})
         written.append(name)
-    shown = [c for c in ("none", "all") if c in conds]
-    fig, ax = plt.subplots(figsize=(1.6 + 1.4 * len(methods), 3.4))
-    width = 0.8 / max(len(shown), 1)
-    for k, c in enumerate(shown):
-        means = [m["conditions"][c]["team_risk"]["mean"] for m in methods.values()]
-        sds = [m["conditions"][c]["team_risk"]["sd"] for m in methods.values()]
-        ax.bar(np.arange(len(methods)) + k * width, means, width, yerr=sds, capsize=3,
-               label=_CONDITION_TITLES[c])
-    ax.set_xticks(np.arange(len(methods)) + width * (len(shown) - 1) / 2, list(methods))
-    ax.set_ylabel("team risk (mean ± sd over seeds)")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(target / "fig_team_risk.png", dpi=100)
-    plt.close(fig)
+    plot_team_risk(target / "fig_team_risk.png", list(methods), {
+        c: ([m["conditions"][c]["team_risk"]["mean"] for m in methods.values()],
+            [m["conditions"][c]["team_risk"]["sd"] for m in methods.values()])
+        for c in conds}, "team risk (mean ± sd over seeds)")
     written.append("fig_team_risk.png")
     return written
 
