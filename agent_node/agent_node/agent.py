@@ -32,7 +32,13 @@ from agent_node.convert import (
     stamp_key,
 )
 from agent_node.errors import AgentError
-from agent_node.runner import AgentConfig, CameraWatch, PolicyRunner, TickExchange
+from agent_node.runner import (
+    AgentConfig,
+    CameraWatch,
+    PolicyRunner,
+    TickExchange,
+    peers_not_linked,
+)
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
@@ -74,7 +80,8 @@ class AgentNode(Node):
 
         self.features_pub = self.create_publisher(EncodedFeatures, wire.LEAF_FEATURES, QOS)
         self.control_pub = self.create_publisher(VehicleControl, wire.LEAF_CONTROL, QOS)
-        self.create_subscription(Image, wire.LEAF_IMAGE, self.on_image, READER_QOS)
+        self.image_sub = self.create_subscription(Image, wire.LEAF_IMAGE, self.on_image,
+                                                  READER_QOS)
         # the state subscription is what the sim waits for before tick 0: it is made only
         # once this agent's publishers have matched every reader the graph shows (a recorder,
         # a probe), so nobody misses the first ticks' features and controls (see
@@ -83,15 +90,19 @@ class AgentNode(Node):
         self.matched_since: float | None = None
         self.start_wall = time.monotonic()
         self.match_timer = self.create_timer(0.05, self.publishers_matched)
-        for peer in self.config.peers:
-            self.create_subscription(
+        self.peer_subs = {
+            peer: self.create_subscription(
                 EncodedFeatures, wire.vehicle_topic(peer, wire.LEAF_FEATURES),
                 lambda msg, peer=peer: self.on_neighbour(peer, msg), READER_QOS)
+            for peer in self.config.peers}
         self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
         self.add_on_set_parameters_callback(self.on_parameters)
         # timeouts are checked on a short timer; arrivals are handled in their callbacks
         self.create_timer(0.005, self.check_timeouts)
         self.camera_topic = self.resolve_topic_name(wire.LEAF_IMAGE)
+        self.state_topic = self.resolve_topic_name(wire.LEAF_STATE)
+        self.said_waiting = False
+        self.sim_seen_at: float | None = None  # match_timeout_s counts from here
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
             f"({self.runner.loaded.method}), peers {list(self.config.peers)}, "
@@ -257,25 +268,57 @@ class AgentNode(Node):
                 self.get_logger().warning(text)
 
     def publishers_matched(self) -> None:
-        """Timer until ready: subscribe to the state once ``features`` and ``control`` have
-        matched every subscription in the graph for ``match_settle_s`` in a row (or after
-        ``match_timeout_s``: then go on, saying which readers may miss the first ticks)."""
+        """Timer until ready: once the sim's state writer is in the graph, subscribe to the
+        state when ``features`` and ``control`` have matched every subscription in the graph,
+        the camera reader has matched its writer and the features link with every peer is up
+        both ways, for ``match_settle_s`` in a row (or ``match_timeout_s`` after the sim
+        appeared: then go on, saying which readers, camera and peers may miss the first
+        ticks)."""
         now = time.monotonic()
         short = [p.topic_name for p in (self.features_pub, self.control_pub)
                  if p.get_subscription_count() < self.count_subscribers(p.topic_name)]
-        if short:
+        # the sim's state writer (and the camera's) must be known before the state
+        # subscription is made: a reader matches the writers it already knows at once, while
+        # one made earlier can be seen by the sim, which then ticks, before it has matched
+        # (under load the first two ticks' states were lost that way). No timeout for the
+        # state: subscribing before the sim exists gains nothing.
+        no_sim = self.count_publishers(self.state_topic) < 1
+        no_camera = self.image_sub.get_publisher_count() < 1
+        if no_sim:
+            if not self.said_waiting and now - self.start_wall >= self.config.match_timeout_s:
+                self.said_waiting = True
+                self.get_logger().info(f"waiting for the sim: no writer on {self.state_topic}")
+            self.matched_since = None
+            return
+        if self.sim_seen_at is None:
+            self.sim_seen_at = now
+        readers = {info.node_namespace for info in
+                   self.get_subscriptions_info_by_topic(self.features_pub.topic_name)}
+        unlinked = peers_not_linked(
+            self.config.peers, readers,
+            {peer: sub.get_publisher_count() for peer, sub in self.peer_subs.items()})
+        if short or unlinked or no_camera:
             self.matched_since = None
         elif self.matched_since is None:
             self.matched_since = now
         settled = self.matched_since is not None and (
             now - self.matched_since >= self.config.match_settle_s)
-        timed_out = now - self.start_wall >= self.config.match_timeout_s
+        timed_out = now - self.sim_seen_at >= self.config.match_timeout_s
         if not (settled or timed_out):
             return
         if short:
             self.get_logger().warning(
                 f"readers of {short} not matched after {self.config.match_timeout_s:g} s; "
                 "starting anyway (they may miss the first ticks)")
+        if no_camera:
+            self.get_logger().warning(
+                f"no writer on {self.camera_topic} after {self.config.match_timeout_s:g} s; "
+                "starting anyway (the first frames may be lost)")
+        if unlinked:
+            self.get_logger().warning(
+                f"features link with vehicle(s) {unlinked} not up after "
+                f"{self.config.match_timeout_s:g} s; starting anyway (their first ticks may "
+                "wait out neighbour_timeout_s)")
         self.match_timer.cancel()
         self.state_sub = self.create_subscription(VehicleState, wire.LEAF_STATE, self.on_state,
                                                   READER_QOS)

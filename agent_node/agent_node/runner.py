@@ -20,6 +20,7 @@ import torch
 from agent_node.checkpoint import LoadedCheckpoint, default_checkpoint_path, load_checkpoint
 from agent_node.errors import AgentError
 from agent_node.model import images_to_tensor, order_neighbours, raw_to_command
+from rccmarl_common import contract as wire
 from rccmarl_common.writers import DEFAULT_TRUSTED
 
 
@@ -43,9 +44,14 @@ class AgentConfig:
             states keep coming) means the camera topic went silent (e.g. the attacker in front
             of it died): logged as such, once, until frames come back.
         match_settle_s: before subscribing to its state (which lets the sim start), the
-            agent waits until its publishers have matched every reader in the graph for this
-            long in a row, so a recorder or monitor sees tick 0.
-        match_timeout_s: ... but never longer than this after start.
+            agent waits until its publishers have matched every reader in the graph and its
+            features link with every peer is up both ways (the peer reads its features, it
+            has matched the peer's writer) for this long in a row, so a recorder or monitor
+            sees tick 0 and no neighbour's tick-0 features are lost. It first waits (without
+            limit) until the graph shows the sim's ``state`` writer, and the camera reader has
+            matched its writer: a state reader made earlier can let the sim tick before it
+            has matched the sim's writer, and lose the first ticks.
+        match_timeout_s: ... but never longer than this after the sim's writer appeared.
         authenticate: sign own features and controls, act only on states the sim signed, and
             accept only neighbours' features with a valid tag (docs/security.md); false =
             unsigned, accepts anything well formed.
@@ -98,6 +104,20 @@ class AgentConfig:
     def peers(self) -> tuple[int, ...]:
         """Ids of the neighbours whose features this agent fuses."""
         return tuple(i for i in range(1, self.num_agents + 1) if i != self.vehicle_id)
+
+
+def peers_not_linked(peers: tuple[int, ...], reader_namespaces: set[str],
+                     writers_heard: dict[int, int]) -> list[int]:
+    """The peers whose features link with this agent is not up yet, in both directions.
+
+    ``reader_namespaces``: namespaces of the nodes the graph shows reading this agent's
+    ``features`` (a peer agent runs in its vehicle's namespace); ``writers_heard``: per peer,
+    how many writers this agent's subscription to that peer's ``features`` has matched. A peer
+    is linked when it reads this agent's features and this agent has matched its writer; before
+    that, a tick-0 message on the link can be lost and lockstep waits out a timeout for it.
+    """
+    return [p for p in peers
+            if wire.vehicle_namespace(p) not in reader_namespaces or writers_heard.get(p, 0) < 1]
 
 
 @dataclass(frozen=True)

@@ -291,13 +291,15 @@ class SimNode(Node):
         if not self.started:
             now = time.monotonic()
             if self.ready_at is None:
-                # every agent is up: its control publisher is in the graph, its state
-                # subscription and (unless told otherwise) a camera subscription, the agent's
-                # or the attacker's, are matched with our publishers (else tick 0 is lost)
+                # every agent is up: a node that publishes the vehicle's control reads its
+                # state, matched with our writer, and (unless told otherwise) a camera
+                # subscription, the agent's or the attacker's, is matched (else tick 0 is
+                # lost). Any other reader of the state does not count: a recorder started
+                # first reads every state topic, and tick 0 went out before the agents
+                # subscribed (under load the recorder's marker can be seen after its readers).
                 cams = self.config.wait_for_cameras
                 recorders = self.recorder_nodes() if cams else set()
-                ready = all(self.count_publishers(wire.vehicle_topic(k, wire.LEAF_CONTROL)) > 0
-                            and self.state_pubs[k].get_subscription_count() > 0
+                ready = all(self.controller_reads_state(k)
                             and (not cams or self.camera_readers(k, recorders) > 0)
                             for k in self.agent_ids)
                 ready = ready and (self.info_pub.get_subscription_count()
@@ -341,6 +343,18 @@ class SimNode(Node):
         return {(i.node_namespace, i.node_name)
                 for topic in (wire.RECORDER_PENDING, wire.RECORDER_READY)
                 for i in self.get_subscriptions_info_by_topic(topic)}
+
+    def controller_reads_state(self, vid: int) -> bool:
+        """A node publishing vehicle ``vid``'s control (its agent, a driver) subscribes to its
+        state, and our state writer has matched a reader."""
+        def nodes(infos: Any) -> set[tuple[str, str]]:
+            return {(i.node_namespace, i.node_name) for i in infos}
+
+        controllers = nodes(self.get_publishers_info_by_topic(
+            wire.vehicle_topic(vid, wire.LEAF_CONTROL)))
+        pub = self.state_pubs[vid]
+        readers = nodes(self.get_subscriptions_info_by_topic(pub.topic_name))
+        return bool(controllers & readers) and pub.get_subscription_count() > 0
 
     def camera_readers(self, vid: int, recorders: set[tuple[str, str]]) -> int:
         """Matched readers of vehicle ``vid``'s camera that are not recorders: a recorder's
