@@ -44,6 +44,7 @@ import logging
 import math
 import os
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -560,77 +561,112 @@ def _fmt(v: float) -> str:
     return f"{v:.2f}"
 
 
-def _write_tables(out: Path, ser: dict[str, Any]) -> list[str]:
-    methods = ser["methods"]
-    conds = ser["config"]["conditions"]
+def write_result_tables(out: Path, labels: list[str], conds: list[str],
+                        cells: Callable[[str, str, str], list[str]],
+                        team: Callable[[str, str], tuple[str, str]],
+                        captions: dict[str, str]) -> list[str]:
+    """The paper's three tables under ``out``: ``table_normal`` (if "none" is among
+    ``conds``), ``table_attacks`` (if any attack is) and ``table_team``.
+
+    ``cells(label, cond, metric_key)`` gives the per-agent cells of one metric,
+    ``team(label, cond)`` the team reward and team risk cells; ``captions`` has a caption
+    for "normal", "attacks" and "team". Shared by one evaluation and the seed aggregate.
+    """
     written = []
     if "none" in conds:
         rows = []
-        for label, m in methods.items():
-            s = m["conditions"]["none"]["summary"]
+        for label in labels:
             for i, (title, key) in enumerate(_METRICS):
-                rows.append([label if i == 0 else "", title, *map(_fmt, s[key])])
+                rows.append([label if i == 0 else "", title, *cells(label, "none", key)])
         _write_table(out, "table_normal", ["Method", "Metrics", *_AGENT_COLS], rows,
-                     "Individual performance, normal (no attack) observations "
-                     f"({ser['config']['scenario']})")
+                     captions["normal"])
         written.append("table_normal")
     attacks = [c for c in conds if c != "none"]
     if attacks:
         header = ["Method", "Metrics"] + [f"{_CONDITION_TITLES[c]}: {a}"
                                           for c in attacks for a in _AGENT_COLS]
         rows = []
-        for label, m in methods.items():
+        for label in labels:
             for i, (title, key) in enumerate(_METRICS):
-                vals = [_fmt(v) for c in attacks for v in m["conditions"][c]["summary"][key]]
+                vals = [v for c in attacks for v in cells(label, c, key)]
                 rows.append([label if i == 0 else "", title, *vals])
-        _write_table(out, "table_attacks", header, rows,
-                     "Individual performance under attacks "
-                     f"({ser['config']['scenario']}, eps={ser['config']['eps']}, "
-                     f"BIM-{ser['config']['iterations']} {ser['config']['variant']})")
+        _write_table(out, "table_attacks", header, rows, captions["attacks"])
         written.append("table_attacks")
-    rows = []
-    for label, m in methods.items():
-        for c in conds:
-            s = m["conditions"][c]["summary"]
-            rows.append([label, _CONDITION_TITLES[c],
-                         f"{s['team_reward_mean']:.2f} ± {s['team_reward_std']:.2f}",
-                         f"{s['team_risk_mean']:.2f} ± {s['team_risk_std']:.2f}"])
+    rows = [[label, _CONDITION_TITLES[c], *team(label, c)] for label in labels for c in conds]
     _write_table(out, "table_team", ["Method", "Condition", "Team reward", "Team risk"], rows,
-                 "Team reward and team risk (mean ± std over episodes)")
+                 captions["team"])
     written.append("table_team")
     return written
 
 
+def _write_tables(out: Path, ser: dict[str, Any]) -> list[str]:
+    methods = ser["methods"]
+    cfg = ser["config"]
+
+    def summary(label: str, cond: str) -> dict[str, Any]:
+        return dict(methods[label]["conditions"][cond]["summary"])
+
+    def team(label: str, cond: str) -> tuple[str, str]:
+        s = summary(label, cond)
+        return (f"{s['team_reward_mean']:.2f} ± {s['team_reward_std']:.2f}",
+                f"{s['team_risk_mean']:.2f} ± {s['team_risk_std']:.2f}")
+
+    return write_result_tables(
+        out, list(methods), cfg["conditions"],
+        lambda label, cond, key: [_fmt(v) for v in summary(label, cond)[key]], team,
+        {"normal": f"Individual performance, normal (no attack) observations "
+                   f"({cfg['scenario']})",
+         "attacks": f"Individual performance under attacks ({cfg['scenario']}, "
+                    f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']})",
+         "team": "Team reward and team risk (mean ± std over episodes)"})
+
+
 # ---------------------------------------------------------------------------- figures
-def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> list[str]:
+def plot_team_reward(path: Path, conds: list[str],
+                     series: dict[str, dict[str, tuple[Any, Any, Any, float | None]]],
+                     ylabel: str) -> None:
+    """Figs. 6-7: one subplot per condition, per label a line over the episodes with a
+    shaded band and, if given, a dashed level. ``series[label][cond] = (y, lo, hi, level)``.
+    Shared by one evaluation (its episodes, their mean ± std) and the seed aggregate (the
+    mean over seeds per episode ± the seeds' sd)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.4), squeeze=False)
+    for ax, c in zip(axes[0], conds):
+        for j, (label, by_cond) in enumerate(series.items()):
+            y, lo, hi, level = by_cond[c]
+            x = np.arange(1, len(y) + 1)
+            color = f"C{j}"
+            ax.plot(x, y, color=color, lw=1.2, label=label)
+            if level is not None:
+                ax.axhline(level, color=color, lw=0.7, ls="--")
+            ax.fill_between(x, lo, hi, color=color, alpha=0.15)
+        ax.set_title(_CONDITION_TITLES[c])
+        ax.set_xlabel("episode")
+        ax.set_ylabel(ylabel)
+    axes[0][0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _write_figures(out: Path, results: dict[str, Any], ser: dict[str, Any]) -> list[str]:
     methods = ser["methods"]
     conds = ser["config"]["conditions"]
     written = []
     # Fig. 6-7: team reward per episode, one subplot per condition, one line per method.
-    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.4), squeeze=False)
-    for ax, c in zip(axes[0], conds):
-        for j, (label, m) in enumerate(methods.items()):
+    lines: dict[str, dict[str, tuple[Any, Any, Any, float | None]]] = {}
+    for label, m in methods.items():
+        lines[label] = {}
+        for c in conds:
             s = m["conditions"][c]["summary"]
-            r = np.array(s["team_rewards"])
-            x = np.arange(1, len(r) + 1)
-            color = f"C{j}"
-            ax.plot(x, r, color=color, lw=1.2, label=label)
-            ax.axhline(s["team_reward_mean"], color=color, lw=0.7, ls="--")
-            ax.fill_between(x, s["team_reward_mean"] - s["team_reward_std"],
-                            s["team_reward_mean"] + s["team_reward_std"], color=color,
-                            alpha=0.15)
-        ax.set_title(_CONDITION_TITLES[c])
-        ax.set_xlabel("episode")
-        ax.set_ylabel("team reward")
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "fig_team_reward.png", dpi=100)
-    plt.close(fig)
+            mean, sd = s["team_reward_mean"], s["team_reward_std"]
+            r = np.array(s["team_rewards"], np.float64)
+            lines[label][c] = (r, np.full_like(r, mean - sd), np.full_like(r, mean + sd), mean)
+    plot_team_reward(out / "fig_team_reward.png", conds, lines, "team reward")
     written.append("fig_team_reward.png")
     # Fig. 8: action deviation over the first all-attacked episode, per agent.
     if "all" in conds:

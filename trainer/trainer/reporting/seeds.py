@@ -33,14 +33,13 @@ import numpy as np
 from trainer.cli import guarded, prepare_output
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import (
-    _AGENT_COLS,
-    _CONDITION_TITLES,
     _METRICS,
     _safe,
-    _write_table,
     deviation_from_json,
     plot_action_deviation,
+    plot_team_reward,
     plot_team_risk,
+    write_result_tables,
 )
 
 __all__ = ["aggregate", "load_results", "write_seed_outputs", "main"]
@@ -159,46 +158,24 @@ def write_seed_outputs(out: str | Path, agg: dict[str, Any]) -> list[str]:
     cfg = agg["config"]
     conds = cfg["conditions"]
     methods = agg["methods"]
-    written = []
-    label_of = {lb: f"{lb} (n={m['seeds']})" for lb, m in methods.items()}
-    if "none" in conds:
-        rows = []
-        for lb, m in methods.items():
-            s = m["conditions"]["none"]
-            for i, (title, key) in enumerate(_METRICS):
-                rows.append([label_of[lb] if i == 0 else "", title,
-                             *map(_pm, s[key]["mean"], s[key]["sd"])])
-        _write_table(target, "table_normal", ["Method", "Metrics", *_AGENT_COLS], rows,
-                     f"Individual performance, no attack ({cfg['scenario']}; mean ± sd over "
-                     "training seeds)")
-        written.append("table_normal")
-    attacks = [c for c in conds if c != "none"]
-    if attacks:
-        header = ["Method", "Metrics"] + [f"{_CONDITION_TITLES[c]}: {a}"
-                                          for c in attacks for a in _AGENT_COLS]
-        rows = []
-        for lb, m in methods.items():
-            for i, (title, key) in enumerate(_METRICS):
-                vals = [_pm(mu, sd) for c in attacks
-                        for mu, sd in zip(m["conditions"][c][key]["mean"],
-                                          m["conditions"][c][key]["sd"])]
-                rows.append([label_of[lb] if i == 0 else "", title, *vals])
-        _write_table(target, "table_attacks", header, rows,
-                     f"Individual performance under attacks ({cfg['scenario']}, "
-                     f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']}; mean ± sd "
-                     "over training seeds)")
-        written.append("table_attacks")
-    rows = []
-    for lb, m in methods.items():
-        for c in conds:
-            s = m["conditions"][c]
-            rows.append([label_of[lb], _CONDITION_TITLES[c],
-                         _pm(s["team_reward"]["mean"], s["team_reward"]["sd"]),
-                         _pm(s["team_risk"]["mean"], s["team_risk"]["sd"])])
-    _write_table(target, "table_team", ["Method", "Condition", "Team reward", "Team risk"],
-                 rows, "Team reward and team risk (per seed the mean over episodes; here "
-                 "mean ± sd over training seeds)")
-    written.append("table_team")
+    label_of = {f"{lb} (n={m['seeds']})": lb for lb, m in methods.items()}
+
+    def cells(label: str, cond: str, key: str) -> list[str]:
+        s = methods[label_of[label]]["conditions"][cond][key]
+        return list(map(_pm, s["mean"], s["sd"]))
+
+    def team(label: str, cond: str) -> tuple[str, str]:
+        s = methods[label_of[label]]["conditions"][cond]
+        return (_pm(s["team_reward"]["mean"], s["team_reward"]["sd"]),
+                _pm(s["team_risk"]["mean"], s["team_risk"]["sd"]))
+
+    over = "mean ± sd over training seeds"
+    written = write_result_tables(target, list(label_of), conds, cells, team, {
+        "normal": f"Individual performance, no attack ({cfg['scenario']}; {over})",
+        "attacks": f"Individual performance under attacks ({cfg['scenario']}, "
+                   f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']}; {over})",
+        "team": "Team reward and team risk (per seed the mean over episodes; here "
+                f"{over})"})
     written += _write_seed_figures(target, agg)
     (target / "seeds.json").write_text(json.dumps(agg, indent=1, allow_nan=False))
     _LOG.info("wrote %s and seeds.json to %s", ", ".join(written), target)
@@ -206,29 +183,19 @@ def write_seed_outputs(out: str | Path, agg: dict[str, Any]) -> list[str]:
 
 
 def _write_seed_figures(target: Path, agg: dict[str, Any]) -> list[str]:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     conds = agg["config"]["conditions"]
     methods = agg["methods"]
     written = []
-    fig, axes = plt.subplots(1, len(conds), figsize=(4.2 * len(conds), 3.4), squeeze=False)
-    for ax, c in zip(axes[0], conds):
-        for j, (lb, m) in enumerate(methods.items()):
+    series: dict[str, dict[str, tuple[Any, Any, Any, float | None]]] = {}
+    for lb, m in methods.items():
+        by_cond: dict[str, tuple[Any, Any, Any, float | None]] = {}
+        series[f"{lb} (n={m['seeds']})"] = by_cond
+        for c in conds:
             by_ep = m["conditions"][c]["team_rewards_by_episode"]
             mean, sd = np.array(by_ep["mean"]), np.array(by_ep["sd"])
-            x = np.arange(1, len(mean) + 1)
-            ax.plot(x, mean, color=f"C{j}", lw=1.2, label=f"{lb} (n={m['seeds']})")
-            ax.fill_between(x, mean - sd, mean + sd, color=f"C{j}", alpha=0.15)
-        ax.set_title(_CONDITION_TITLES[c])
-        ax.set_xlabel("episode")
-        ax.set_ylabel("team reward (mean over seeds)")
-    axes[0][0].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(target / "fig_team_reward.png", dpi=100)
-    plt.close(fig)
+            by_cond[c] = (mean, mean - sd, mean + sd, None)
+    plot_team_reward(target / "fig_team_reward.png", conds, series,
+                     "team reward (mean over seeds)")
     written.append("fig_team_reward.png")
     for lb, m in methods.items():
         dev = m["conditions"].get("all", {}).get("deviation_first_episode")
