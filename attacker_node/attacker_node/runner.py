@@ -99,6 +99,9 @@ class AttackerConfig:
         loss: attack loss, one of ``intent`` (default), ``eq7``, ``kl`` (docs/model.md).
         step_size: per-iteration step in pixel units; 0 = the variant's default (``eps`` for
             ``paper``, ``2.5 * eps / iterations`` for ``projected``).
+        random_start: half-width of a uniform random start in pixel units (clipped to the
+            eps ball for ``projected``); < 0 = the loss's default (1e-3 for ``kl``, whose
+            gradient vanishes at the clean image, else 0: the attack starts at the frame).
         checkpoint: the agents' policy checkpoint (white box); "" = agent_node's default.
         expect_checkpoint_id: when set, the loaded checkpoint must have this id.
         shadow: publish adversarial frames on ``camera/image_adversarial`` (for training)
@@ -129,6 +132,7 @@ class AttackerConfig:
     variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     step_size: float = 0.0
+    random_start: float = -1.0
     checkpoint: str = ""
     expect_checkpoint_id: str = ""
     shadow: bool = False
@@ -170,6 +174,10 @@ class AttackerConfig:
         if not (math.isfinite(self.step_size) and self.step_size >= 0):
             raise AttackError(
                 f"step_size must be >= 0 (0 = the variant's default), got {self.step_size}")
+        if not math.isfinite(self.random_start):
+            raise AttackError(
+                f"random_start must be a finite number (< 0 = the loss's default), got "
+                f"{self.random_start}")
         if not (math.isfinite(self.deadline_s) and self.deadline_s > 0):
             raise AttackError(f"deadline_s must be a finite number > 0, got {self.deadline_s}")
         if self.late_policy not in LATE_POLICIES:
@@ -198,6 +206,7 @@ class AttackerConfig:
             variant=self.variant,
             loss=self.loss,
             step_size=float(self.step_size) if self.step_size > 0 else None,
+            random_start=float(self.random_start) if self.random_start >= 0 else None,
             seed=self.seed,
         )
 

@@ -62,10 +62,17 @@ def fake_result(vid: int, clean: np.ndarray) -> FrameAttack:
     (dict(deadline_s=0.0), "deadline_s"),
     (dict(step_size=-1.0), "step_size"),
     (dict(num_agents=0), "num_agents"),
+    (dict(random_start=float("nan")), "random_start"),
 ])
 def test_config_errors_name_the_parameter(kwargs: dict, name: str) -> None:
     with pytest.raises(AttackError, match=rf"^{name}\b"):
         AttackerConfig(**kwargs)
+
+
+def test_random_start_reaches_the_attack_and_negative_means_the_loss_default() -> None:
+    assert AttackerConfig(random_start=0.02).attack_config().random_start == 0.02
+    assert AttackerConfig(random_start=0.0).attack_config().random_start == 0.0
+    assert AttackerConfig().attack_config().random_start is None
 
 
 def test_config_iterations_zero_is_fine_without_targets_and_eps_zero_is_a_placebo() -> None:
