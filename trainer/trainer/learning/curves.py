@@ -20,6 +20,7 @@ import argparse
 import csv
 import logging
 import math
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -87,7 +88,9 @@ def plot_curves(runs: Sequence[str | Path], out: str | Path, title: str = "",
             ys.append((c["iteration"], c[key]))
         if mean and len(ys) > 1:
             n = min(len(x) for x, _ in ys)
-            avg = np.nanmean(np.stack([y[:n] for _, y in ys]), axis=0)
+            with warnings.catch_warnings():  # iterations where no run logged this value
+                warnings.simplefilter("ignore", category=RuntimeWarning)
+                avg = np.nanmean(np.stack([y[:n] for _, y in ys]), axis=0)
             ax.plot(ys[0][0][:n], avg, lw=2.2, color="black", label="mean")
         warm = curves[0].get("critic_only")
         if warm is not None and np.nansum(warm) > 0:
