@@ -100,9 +100,6 @@ class AgentNode(Node):
         # timeouts are checked on a short timer; arrivals are handled in their callbacks
         self.create_timer(0.005, self.check_timeouts)
         self.camera_topic = self.resolve_topic_name(wire.LEAF_IMAGE)
-        self.state_topic = self.resolve_topic_name(wire.LEAF_STATE)
-        self.said_waiting = False
-        self.sim_seen_at: float | None = None  # match_timeout_s counts from here
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
             f"({self.runner.loaded.method}), peers {list(self.config.peers)}, "
@@ -268,30 +265,17 @@ class AgentNode(Node):
                 self.get_logger().warning(text)
 
     def publishers_matched(self) -> None:
-        """Timer until ready: once the sim's state writer is in the graph, subscribe to the
-        state when ``features`` and ``control`` have matched every subscription in the graph,
-        the camera reader has matched its writer and the features link with every peer is up
-        both ways, for ``match_settle_s`` in a row (or ``match_timeout_s`` after the sim
-        appeared: then go on, saying which readers, camera and peers may miss the first
-        ticks)."""
+        """Timer until ready: subscribe to the state when ``features`` and ``control`` have
+        matched every subscription in the graph, the camera reader has matched its writer and
+        the features link with every peer is up both ways, for ``match_settle_s`` in a row
+        (or after ``match_timeout_s``: then go on, saying which readers, camera and peers may
+        miss the first ticks). The state reader comes last: the sim starts once it sees it."""
         now = time.monotonic()
         short = [p.topic_name for p in (self.features_pub, self.control_pub)
                  if p.get_subscription_count() < self.count_subscribers(p.topic_name)]
-        # the sim's state writer (and the camera's) must be known before the state
-        # subscription is made: a reader matches the writers it already knows at once, while
-        # one made earlier can be seen by the sim, which then ticks, before it has matched
-        # (under load the first two ticks' states were lost that way). No timeout for the
-        # state: subscribing before the sim exists gains nothing.
-        no_sim = self.count_publishers(self.state_topic) < 1
+        # the camera reader must have matched its writer (the sim's, or the attacker's in
+        # front of it), else the first frames can be lost
         no_camera = self.image_sub.get_publisher_count() < 1
-        if no_sim:
-            if not self.said_waiting and now - self.start_wall >= self.config.match_timeout_s:
-                self.said_waiting = True
-                self.get_logger().info(f"waiting for the sim: no writer on {self.state_topic}")
-            self.matched_since = None
-            return
-        if self.sim_seen_at is None:
-            self.sim_seen_at = now
         readers = {info.node_namespace for info in
                    self.get_subscriptions_info_by_topic(self.features_pub.topic_name)}
         unlinked = peers_not_linked(
@@ -303,7 +287,7 @@ class AgentNode(Node):
             self.matched_since = now
         settled = self.matched_since is not None and (
             now - self.matched_since >= self.config.match_settle_s)
-        timed_out = now - self.sim_seen_at >= self.config.match_timeout_s
+        timed_out = now - self.start_wall >= self.config.match_timeout_s
         if not (settled or timed_out):
             return
         if short:

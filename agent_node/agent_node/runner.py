@@ -47,11 +47,11 @@ class AgentConfig:
             agent waits until its publishers have matched every reader in the graph and its
             features link with every peer is up both ways (the peer reads its features, it
             has matched the peer's writer) for this long in a row, so a recorder or monitor
-            sees tick 0 and no neighbour's tick-0 features are lost. It first waits (without
-            limit) until the graph shows the sim's ``state`` writer, and the camera reader has
-            matched its writer: a state reader made earlier can let the sim tick before it
-            has matched the sim's writer, and lose the first ticks.
-        match_timeout_s: ... but never longer than this after the sim's writer appeared.
+            sees tick 0 and no neighbour's tick-0 features are lost; its camera reader must
+            have matched its writer too. (A state replayer such as
+            ``trainer.live.action_deviation`` waits for the state reader, so the agent cannot
+            wait for the state's writer.)
+        match_timeout_s: ... but never longer than this after start.
         authenticate: sign own features and controls, act only on states the sim signed, and
             accept only neighbours' features with a valid tag (docs/security.md); false =
             unsigned, accepts anything well formed.

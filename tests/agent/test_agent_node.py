@@ -46,9 +46,11 @@ def test_full_lockstep_system_completes_an_episode(ros_system):
     # Started the other way round, an agent could pass its own "every reader matched" check
     # before it had even discovered the probe's readers (under load discovery lags), subscribe
     # to its state and let the sim tick while the probe was not yet matched: the probe missed
-    # a vehicle's first features. Now every probe subscription is in the graph before the sim
-    # exists, and an agent subscribes to its state only after it has seen the sim's writer.
+    # a vehicle's first features. Now every probe subscription is matched with its writer
+    # (graph-based, no settle time) before the sim exists.
     agents = start_agents(ros_system)
+    for k in (1, 2, 3):
+        ros_system.wait_for_subscribers(f"/vehicle_{k}/state")  # the agent passed its check
     # step_info_subscribers: tick 0 waits for the probe's step-info reader too (else a
     # 0.5 s episode can end before that reader is matched: CI saw none of the 31 step infos)
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "max_ticks": 30,
