@@ -48,9 +48,8 @@ class AgentConfig:
             features link with every peer is up both ways (the peer reads its features, it
             has matched the peer's writer) for this long in a row, so a recorder or monitor
             sees tick 0 and no neighbour's tick-0 features are lost; its camera reader must
-            have matched its writer too. (A state replayer such as
-            ``trainer.live.action_deviation`` waits for the state reader, so the agent cannot
-            wait for the state's writer.)
+            have matched its writer too (not the state's writer: a replayer such as
+            ``trainer.live.action_deviation`` publishes only once the state reader exists).
         match_timeout_s: ... but never longer than this after start.
         authenticate: sign own features and controls, act only on states the sim signed, and
             accept only neighbours' features with a valid tag (docs/security.md); false =

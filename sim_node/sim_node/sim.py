@@ -55,6 +55,11 @@ READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 UNRESPONSIVE_FRAME_EVERY = 20
 
 
+def _node_keys(infos: Any) -> set[tuple[str, str]]:
+    """(namespace, name) of the nodes behind graph endpoint infos."""
+    return {(i.node_namespace, i.node_name) for i in infos}
+
+
 class SimNode(Node):
     """Thin shell around :class:`IntersectionEnv` and :class:`ControlGate`."""
 
@@ -340,20 +345,16 @@ class SimNode(Node):
 
     def recorder_nodes(self) -> set[tuple[str, str]]:
         """(namespace, name) of every recorder in the graph (by its marker subscription)."""
-        return {(i.node_namespace, i.node_name)
-                for topic in (wire.RECORDER_PENDING, wire.RECORDER_READY)
-                for i in self.get_subscriptions_info_by_topic(topic)}
+        return {key for topic in (wire.RECORDER_PENDING, wire.RECORDER_READY)
+                for key in _node_keys(self.get_subscriptions_info_by_topic(topic))}
 
     def controller_reads_state(self, vid: int) -> bool:
         """A node publishing vehicle ``vid``'s control (its agent, a driver) subscribes to its
         state, and our state writer has matched a reader."""
-        def nodes(infos: Any) -> set[tuple[str, str]]:
-            return {(i.node_namespace, i.node_name) for i in infos}
-
-        controllers = nodes(self.get_publishers_info_by_topic(
+        controllers = _node_keys(self.get_publishers_info_by_topic(
             wire.vehicle_topic(vid, wire.LEAF_CONTROL)))
         pub = self.state_pubs[vid]
-        readers = nodes(self.get_subscriptions_info_by_topic(pub.topic_name))
+        readers = _node_keys(self.get_subscriptions_info_by_topic(pub.topic_name))
         return bool(controllers & readers) and pub.get_subscription_count() > 0
 
     def camera_readers(self, vid: int, recorders: set[tuple[str, str]]) -> int:
