@@ -30,6 +30,7 @@ from sensor_msgs.msg import Image
 
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
+from rccmarl_common.graph import controller_nodes, node_keys
 from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
@@ -53,11 +54,6 @@ READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 #: ticks between camera frames of a vehicle the sim marked unresponsive (see publish_tick)
 UNRESPONSIVE_FRAME_EVERY = 20
-
-
-def _node_keys(infos: Any) -> set[tuple[str, str]]:
-    """(namespace, name) of the nodes behind graph endpoint infos."""
-    return {(i.node_namespace, i.node_name) for i in infos}
 
 
 class SimNode(Node):
@@ -346,16 +342,13 @@ class SimNode(Node):
     def recorder_nodes(self) -> set[tuple[str, str]]:
         """(namespace, name) of every recorder in the graph (by its marker subscription)."""
         return {key for topic in (wire.RECORDER_PENDING, wire.RECORDER_READY)
-                for key in _node_keys(self.get_subscriptions_info_by_topic(topic))}
+                for key in node_keys(self.get_subscriptions_info_by_topic(topic))}
 
     def controller_reads_state(self, vid: int) -> bool:
         """A node publishing vehicle ``vid``'s control (its agent, a driver) subscribes to its
         state, and our state writer has matched a reader."""
-        controllers = _node_keys(self.get_publishers_info_by_topic(
-            wire.vehicle_topic(vid, wire.LEAF_CONTROL)))
-        pub = self.state_pubs[vid]
-        readers = _node_keys(self.get_subscriptions_info_by_topic(pub.topic_name))
-        return bool(controllers & readers) and pub.get_subscription_count() > 0
+        return (bool(controller_nodes(self, vid))
+                and self.state_pubs[vid].get_subscription_count() > 0)
 
     def camera_readers(self, vid: int, recorders: set[tuple[str, str]]) -> int:
         """Matched readers of vehicle ``vid``'s camera that are not recorders: a recorder's

@@ -111,3 +111,33 @@ def test_the_summary_warns_about_a_topic_with_fewer_messages_than_ticks(ros_syst
     time.sleep(0.5)
     ros_system.stop(rec)
     assert "WARNING: /vehicle_3/control has 0 messages, the recorded episodes need" in rec.log()
+
+
+def test_a_stranger_on_the_control_topic_does_not_make_the_recorder_ready(ros_system, tmp_path):
+    """Publishers on every core topic, but no node reads vehicle 1's state: still pending.
+    Once the node that publishes the control also reads the state (a controller), ready."""
+    from rosgraph_msgs.msg import Clock
+    from sensor_msgs.msg import Image
+
+    from rccmarl_msgs.msg import (
+        EncodedFeatures,
+        StepInfo,
+        TrafficState,
+        VehicleControl,
+        VehicleState,
+    )
+
+    rec = ros_system.start("trainer", "record", name="record",
+                           params={"output": str(tmp_path / "bag"), "expect_vehicles": [1]})
+    rec.wait_for_log("recording into", timeout_s=60)
+    for topic, kind in (("/clock", Clock), ("/sim/step_info", StepInfo),
+                        ("/sim/traffic", TrafficState), ("/vehicle_1/camera/image_raw", Image),
+                        ("/vehicle_1/state", VehicleState),
+                        ("/vehicle_1/features", EncodedFeatures),
+                        ("/vehicle_1/control", VehicleControl)):
+        ros_system.publisher(topic, kind, wait_for=1)
+    time.sleep(3.0)  # the recorder checks every 50 ms: long enough to have turned ready
+    assert "ready" not in rec.log().split("recording into")[-1], rec.log()[-2000:]
+    ros_system.collect("/vehicle_1/state", VehicleState)  # the probe now reads the state too
+    rec.wait_for_log("matched every publisher to record: ready", timeout_s=30)
+    assert ros_system.stop(rec) == 0

@@ -8,14 +8,17 @@ bag.
 QoS: the wire contract's (:data:`rccmarl_common.contract.QOS`: keep-last, reliable, volatile) with
 depth ``qos_depth`` (100: the design card measured no loss at the lockstep rate), best effort
 only where a publisher of the topic offers no more (a reliable reader would not match it);
-volatile durability matches transient-local publishers too.
+volatile durability matches transient-local publishers too. With ``qos_depth`` 0 (keep all) a
+reader has no depth, but Fast DDS still caps it at 5000 samples; the recorder raises that cap for
+its own process (:func:`reader_limits_profile`).
 
 Log time of a message = the DDS *received* timestamp from the message info (system clock, ns),
 falling back to the recorder's system clock when the middleware gives none; sim time is in the
 messages' header stamps, which is what the dataset joins on.
 
 Completeness (docs/bags.md): until every subscription has matched every publisher the graph
-shows on its topic, and every core topic of ``expect_vehicles`` has a matched publisher, the
+shows on its topic, every core topic of ``expect_vehicles`` has a matched publisher, and each of
+those vehicles has a controller (a node publishing its control that reads its state), the
 recorder holds a subscription on ``/rccmarl/recorder/pending``; then it moves it to
 ``/rccmarl/recorder/ready``. The sim does not step tick 0 while any recorder is pending, so an
 episode is recorded from its first message, however the nodes were started. The summary warns
@@ -31,9 +34,12 @@ without its metadata.yaml (see :mod:`trainer.bags.bagio`). SIGINT / SIGTERM, ``d
 
 from __future__ import annotations
 
+import contextlib
 import fnmatch
+import os
 import re
 import sys
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -41,6 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from rccmarl_common import contract as wire
+from rccmarl_common.graph import controller_nodes
 from rccmarl_common.node_util import declare_config, drain, message_class, run
 from trainer.bags.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
@@ -172,6 +179,15 @@ class Recorder:
             # features are optional (a rule-based driver publishes none); matched if present
             if (self.cfg.wants(topic) and not topic.endswith("/" + wire.LEAF_FEATURES)
                     and self.node.count_publishers(topic) < 1):
+                return False
+        # a publisher of a vehicle's control is not enough: a stranger's junk writer on it
+        # made the recorder ready before it had discovered the agent, whose tick-0 features
+        # were then lost. Wait for the vehicle's controller (graph.controller_nodes): the agent
+        # creates its features writer before its control writer, and a node's writers are
+        # discovered in that order, so its features writer is then known and matched below.
+        for vid in self.cfg.expect_vehicles:
+            if (self.cfg.wants(wire.vehicle_topic(vid, wire.LEAF_CONTROL))
+                    and not controller_nodes(self.node, vid)):
                 return False
         return all(sub.get_publisher_count() >= max(1, self.node.count_publishers(topic))
                    for topic, sub in self._subs.items())
@@ -360,11 +376,58 @@ def _record(node: Any, stop: threading.Event) -> int:
     return 0
 
 
+#: samples a keep-all subscription of the recorder may hold (its backlog behind a flood). Fast
+#: DDS's default is 5000: a keep-all reader that far behind turns new samples away and they
+#: never come again, not even from a writer that still holds them (measured on Jazzy's Fast DDS
+#: 2.14: of 8000 samples sent to a reader not taking, 5000 arrived, none of the rest within
+#: 20 s); under the fuzz flood the recorder lost genuine controls that way.
+KEEP_ALL_MAX_SAMPLES = 1_000_000
+
+_READER_LIMITS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
+<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
+  <data_reader profile_name="rccmarl_recorder_reader" is_default_profile="true">
+    <topic>
+      <resourceLimitsQos>
+        <max_samples>{n}</max_samples>
+        <max_instances>1</max_instances>
+        <max_samples_per_instance>{n}</max_samples_per_instance>
+        <allocated_samples>100</allocated_samples>
+      </resourceLimitsQos>
+    </topic>
+  </data_reader>
+</profiles>
+"""
+
+#: the environment variable Fast DDS 2.14 (Jazzy) reads its XML profiles from
+PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
+
+
+def reader_limits_profile(directory: str | None = None) -> str | None:
+    """Write the recorder's Fast DDS profile (only the data readers' resource limits, see
+    :data:`KEEP_ALL_MAX_SAMPLES`; transports and every other setting stay the defaults) and
+    point this process's :data:`PROFILES_ENV` at it; returns its path, or None (nothing
+    changed) when the user's environment names a profile file already."""
+    if os.environ.get(PROFILES_ENV):
+        return None
+    fd, path = tempfile.mkstemp(prefix="rccmarl_recorder_", suffix=".xml", dir=directory)
+    with os.fdopen(fd, "w") as f:
+        f.write(_READER_LIMITS_XML.format(n=KEEP_ALL_MAX_SAMPLES))
+    os.environ[PROFILES_ENV] = path
+    return path
+
+
 def main(args: list[str] | None = None) -> int:
     """Entry point of ``ros2 run trainer record`` (also ``python -m trainer.record``)."""
-    # SIGINT and SIGTERM both mean "close the bag properly and stop"
-    return run(_make_node, spin=_record, args=args, soft_stop=True,
-               user_errors=(TrainerError, OSError))
+    profile = reader_limits_profile()  # read once, when rclpy makes this process's participant
+    try:
+        # SIGINT and SIGTERM both mean "close the bag properly and stop"
+        return run(_make_node, spin=_record, args=args, soft_stop=True,
+                   user_errors=(TrainerError, OSError))
+    finally:
+        if profile is not None:
+            os.environ.pop(PROFILES_ENV, None)
+            with contextlib.suppress(OSError):
+                os.unlink(profile)
 
 
 if __name__ == "__main__":
