@@ -12,7 +12,8 @@ from test_ppo import fake_episode, tiny_config
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.errors import TrainerError
-from trainer.learning.train import Trainer, main
+from trainer.learning.config import TrainConfig
+from trainer.learning.train import Trainer, main, parse_args
 
 
 def _weights(model: torch.nn.Module) -> list[torch.Tensor]:
@@ -76,6 +77,24 @@ def test_cli_unknown_method_exits_with_message(capsys: pytest.CaptureFixture[str
         main(["--method", "sac", "--out", "x"])
     assert "invalid choice" in capsys.readouterr().err
 
+
+def test_presets_set_defaults_and_explicit_options_win() -> None:
+    base = ["--method", "rccmarl", "--out", "unused"]
+    table1 = parse_args(base)
+    assert (table1.reg_form, table1.reg_coef, table1.mu_pi, table1.lagrange_lr) == (
+        TrainConfig.reg_form, TrainConfig.reg_coef, TrainConfig.mu_pi, TrainConfig.lagrange_lr)
+    dual = parse_args([*base, "--preset", "dual"])
+    assert (dual.reg_form, dual.reg_coef, dual.mu_pi, dual.lagrange_lr) == (
+        "action", 0.0, 0.03, 2.0)
+    mixed = parse_args([*base, "--mu-pi", "0.05", "--preset", "dual"])
+    assert (mixed.mu_pi, mixed.reg_form) == (0.05, "action")
+
+
+def test_cli_unknown_preset_exits_with_message(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--method", "rccmarl", "--out", "unused", "--preset", "fast"])
+    assert exc.value.code == 2
+    assert "invalid choice: 'fast'" in capsys.readouterr().err
 
 
 @pytest.mark.slow

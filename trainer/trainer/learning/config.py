@@ -16,7 +16,7 @@ from agent_node.model import ModelConfig
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 from trainer.errors import ConfigError
 
-__all__ = ["METHODS", "TrainConfig"]
+__all__ = ["METHODS", "PRESETS", "TrainConfig"]
 
 #: PPO-family training methods (``--method``); "bc" (behaviour cloning) is separate.
 METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
@@ -25,6 +25,15 @@ CREDIT_SIGNS: tuple[str, ...] = ("penalise", "as_printed")
 #: with the attacked Beta given the clean one's concentration (only the mean action may move;
 #: docs/training.md says why).
 REG_FORMS: tuple[str, ...] = ("paper", "mean", "action")
+#: named sets of TrainConfig values for ``python -m trainer.train --preset``: ``table1`` is the
+#: dataclass defaults (the paper's Table 1); ``dual`` is what the shipped R-CCMARL runs use
+#: (docs/training.md: with Table 1's reg_coef and Lagrange lr, alpha rose 0.003 per iteration
+#: and D stayed flat; the mean-action distance, because eq. 21's KL is 1.3 at eps 0.005 on the
+#: clone's concentrated Betas). Options given on the command line win over a preset's.
+PRESETS: dict[str, dict[str, object]] = {
+    "table1": {},
+    "dual": {"reg_form": "action", "reg_coef": 0.0, "mu_pi": 0.03, "lagrange_lr": 2.0},
+}
 #: What R-CCMARL's training attack maximises (attacker_node.bim.LOSSES names).
 TRAIN_ATTACK_LOSSES: tuple[str, ...] = ("kl", "intent")
 

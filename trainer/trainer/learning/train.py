@@ -43,6 +43,7 @@ from trainer.learning import losses
 from trainer.learning.config import (
     CREDIT_SIGNS,
     METHODS,
+    PRESETS,
     REG_FORMS,
     TRAIN_ATTACK_LOSSES,
     TrainConfig,
@@ -618,6 +619,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", required=True, choices=[*METHODS, "bc"])
+    p.add_argument("--preset", default="table1", choices=sorted(PRESETS),
+                   help="defaults for the options below: table1 (the paper's Table 1) or dual "
+                        "(the shipped R-CCMARL runs: --reg-form action --reg-coef 0 --mu-pi "
+                        "0.03 --lagrange-lr 2.0); options given explicitly win")
     p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
     p.add_argument("--episodes-per-iter", type=int, default=TrainConfig.episodes_per_iter)
     p.add_argument("--memory-size", type=int, default=TrainConfig.memory_size)
@@ -682,13 +687,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-@guarded("python -m trainer.train")
-def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The CLI's options: ``--preset``'s values as the defaults, explicit options over them."""
     parser = build_parser()
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out run (else refused unless --resume)")
-    args = parser.parse_args(argv)
+    first = argparse.ArgumentParser(prog=parser.prog, add_help=False)
+    first.add_argument("--preset", default="table1", choices=sorted(PRESETS))
+    known, _ = first.parse_known_args(argv)  # only the preset: other errors are parse_args's
+    parser.set_defaults(**PRESETS[known.preset])
+    return parser.parse_args(argv)
+
+
+@guarded("python -m trainer.train")
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the process exit code (2 with a message on a TrainerError)."""
+    args = parse_args(argv)
     if args.resume is None and os.environ.get("RANK", "0") == "0":
         # One rank decides (under torchrun the others would find rank 0's fresh folder).
         prepare_output(args.out, overwrite=args.overwrite, what="run folder",
