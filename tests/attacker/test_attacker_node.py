@@ -167,11 +167,17 @@ def test_targeted_frames_perturbed_untargeted_byte_identical(ros_system):
 
 def test_frames_queued_before_a_stop_are_still_attacked_and_relayed(ros_system):
     """SIGINT right after a burst: the attacker works off its readers (drain_s) before it
-    closes, so every frame sent before the stop reaches the agents' topic."""
+    closes, so every frame its readers hold at the stop reaches the agents' topic."""
+    from rclpy.duration import Duration
+
     node, out, reports, imgs, states = relaying_attacker(ros_system)
     burst = range(FIRST_SEC, FIRST_SEC + 20)
     for sec in burst:
         publish_tick(imgs, states, sec)
+    # in the attacker's readers, not still on the way (under load a frame published just
+    # before the signal came in after the drain had found its readers quiet and stopped)
+    for pub in (*imgs.values(), *states.values()):
+        assert pub.wait_for_all_acked(Duration(seconds=20)), pub.topic_name
     assert ros_system.stop(node) == 0
     mine = lambda m: m.header.stamp.sec >= FIRST_SEC  # noqa: E731
     for k in IDS:
