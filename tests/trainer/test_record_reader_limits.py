@@ -29,14 +29,14 @@ writer, reader = rclpy.create_node("limits_writer"), rclpy.create_node("limits_r
 got = []
 reader.create_subscription(Int32, "/limits", lambda m: got.append(m.data), QoSProfile(
     history=HistoryPolicy.KEEP_ALL, depth=1, reliability=ReliabilityPolicy.RELIABLE))
-pub = writer.create_publisher(Int32, "/limits", QoSProfile(depth=50))
+pub = writer.create_publisher(Int32, "/limits", QoSProfile(depth=1000))
 deadline = time.monotonic() + 20
 while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
     time.sleep(0.05)
 time.sleep(0.5)
 for i in range({SENT}):
     pub.publish(Int32(data=i))
-    if i % 200 == 0:
+    if i % 50 == 0:
         time.sleep(0.002)  # the reader's transport keeps up; only its queue is not read
 time.sleep(1.0)
 end = time.monotonic() + 5
