@@ -614,15 +614,19 @@ def behaviour_clone(
 # ---------------------------------------------------------------------- CLI
 
 
+def _add_preset(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="table1", choices=sorted(PRESETS),
+                   help="defaults for the options below: table1 (the paper's Table 1) or dual "
+                        "(the shipped R-CCMARL runs: --reg-form action --reg-coef 0 --mu-pi "
+                        "0.03 --lagrange-lr 2.0); options given explicitly win")
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The command-line interface (see the module docstring)."""
     p = argparse.ArgumentParser(prog="python -m trainer.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", required=True, choices=[*METHODS, "bc"])
-    p.add_argument("--preset", default="table1", choices=sorted(PRESETS),
-                   help="defaults for the options below: table1 (the paper's Table 1) or dual "
-                        "(the shipped R-CCMARL runs: --reg-form action --reg-coef 0 --mu-pi "
-                        "0.03 --lagrange-lr 2.0); options given explicitly win")
+    _add_preset(p)
     p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
     p.add_argument("--episodes-per-iter", type=int, default=TrainConfig.episodes_per_iter)
     p.add_argument("--memory-size", type=int, default=TrainConfig.memory_size)
@@ -693,7 +697,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace an existing --out run (else refused unless --resume)")
     first = argparse.ArgumentParser(prog=parser.prog, add_help=False)
-    first.add_argument("--preset", default="table1", choices=sorted(PRESETS))
+    _add_preset(first)
     known, _ = first.parse_known_args(argv)  # only the preset: other errors are parse_args's
     parser.set_defaults(**PRESETS[known.preset])
     return parser.parse_args(argv)
