@@ -181,3 +181,57 @@ def test_a_partial_last_line_is_dropped_and_a_damaged_one_named(
     record.write_text("not json\n" + whole)
     assert main([*base, "--resume"]) == 2
     assert re.search(r"episodes.jsonl is damaged at line 1", capsys.readouterr().err)
+
+
+def test_reuse_reads_other_folders_and_packed_archives(ckpts: list[str], full_run: Path,
+                                                       tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from trainer.reporting.records import main as pack_main
+
+    base = ["--checkpoints", ckpts[0], "--labels", "MAPPO", *_FAST[2:], "--conditions",
+            "none,all"]
+    first = tmp_path / "ten"
+    assert main([*base, "--episodes", "1", "--out", str(first)]) == 0
+    # A fresh folder that starts from another one's episodes: episode 0 read back, 1 run.
+    grown = tmp_path / "fifty"
+    assert main([*base, "--episodes", "2", "--out", str(grown), "--reuse", str(first)]) == 0
+    res = json.loads((grown / "results.json").read_text())
+    assert res["reused_episodes"] == 2
+    assert set(res["seconds_per_episode"]) == {"MAPPO/none", "MAPPO/all"}
+    lines = (grown / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 4 and {json.loads(x)["label"] for x in lines} == {"MAPPO"}
+    whole = json.loads((full_run / "results.json").read_text())["methods"]["MAPPO"]
+    for c in ("none", "all"):
+        assert res["methods"]["MAPPO"]["conditions"][c] == whole["conditions"][c]
+    # Packed into one archive (twice: duplicates dropped, the same bytes), then read back.
+    archive = tmp_path / "docs" / "S1.jsonl.gz"
+    assert pack_main([str(first), str(grown), "--out", str(archive)]) == 0
+    assert "4 episodes (2 duplicate lines dropped)" in capsys.readouterr().out
+    packed = archive.read_bytes()
+    assert pack_main([str(grown), "--out", str(archive)]) == 0
+    assert archive.read_bytes() == packed
+    again = tmp_path / "fresh_machine"
+    assert main([*base, "--episodes", "2", "--out", str(again), "--reuse", str(archive)]) == 0
+    res = json.loads((again / "results.json").read_text())
+    assert res["reused_episodes"] == 4 and res["seconds_per_episode"] == {}  # nothing ran
+    for c in ("none", "all"):
+        got, want = res["methods"]["MAPPO"]["conditions"][c], whole["conditions"][c]
+        assert got["summary"] == want["summary"]
+        assert len(got["episodes"]) == len(want["episodes"]) == 2
+        for g, w in zip(got["episodes"], want["episodes"]):
+            assert {k: v for k, v in g.items() if k != "deviation"} == \
+                {k: v for k, v in w.items() if k != "deviation"}
+            if c == "all":  # Fig. 8's deviations, rounded to 3 decimals in the archive
+                assert len(g["deviation"]) == len(w["deviation"]) > 0
+                assert all(x is None or abs(x - y) <= 5e-4 for ta, tb in
+                           zip(g["deviation"], w["deviation"]) for a, b in zip(ta, tb)
+                           for x, y in zip(a, b))
+    # A missing source and a damaged archive are named, before any episode runs.
+    assert main([*base, "--out", str(tmp_path / "x1"), "--reuse", str(tmp_path / "nope")]) == 2
+    assert "nope: no such episode record" in capsys.readouterr().err
+    bad = tmp_path / "bad.jsonl.gz"
+    bad.write_bytes(packed[: len(packed) // 2])
+    assert main([*base, "--out", str(tmp_path / "x2"), "--reuse", str(bad)]) == 2
+    assert re.search(r"episode archive .*bad.jsonl.gz is damaged", capsys.readouterr().err)
+    assert pack_main([str(first), "--out", str(tmp_path / "a.zip")]) == 2
+    assert "must end in .jsonl.gz" in capsys.readouterr().err

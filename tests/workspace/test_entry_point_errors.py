@@ -68,6 +68,8 @@ CASES = [
      "no.pt: no such file"),
     ("aggregate", ["trainer", "aggregate", "--results", "{tmp}/nothing", "--out", "{tmp}/g"],
      "nothing: no results.json"),
+    ("pack_episodes", ["trainer", "pack_episodes", "{tmp}/nothing", "--out", "{tmp}/p.jsonl.gz"],
+     "nothing: no such episode record"),
     ("live_eval", ["trainer", "live_eval", "--checkpoint", "{tmp}/no.pt", "--out", "{tmp}/l"],
      "no.pt: no such file"),
     ("action_deviation", ["trainer", "action_deviation", "--bag", "{tmp}/nobag",

@@ -28,6 +28,10 @@ under torchrun). ``--resume`` goes on in an existing ``--out``: an episode alrea
 for the same checkpoint (by id), condition, episode seed and attack settings is read back
 instead of run, so a long evaluation (5 conditions x 50 episodes per checkpoint) can be split
 over several sessions, stopped at any point and continued, and ``--episodes`` can grow.
+``--reuse SOURCE ...`` reads episodes back from other folders, record files or the committed
+archives of ``python -m trainer.pack_episodes`` (:mod:`trainer.reporting.records`) as well, and
+copies those it uses into ``<out>/episodes.jsonl``: a 50-episode run can start from a 10-episode
+folder, or from ``docs/episodes/`` on a fresh machine.
 
 ``--bags`` computes the same metrics from recorded bags
 (:func:`trainer.bags.dataset.load_episodes`) instead of running episodes: one bag list per method
@@ -66,6 +70,7 @@ from trainer.cli import (
 )
 from trainer.errors import TrainerError
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
+from trainer.reporting.records import RecordFile, record_files
 from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
 
 __all__ = [
@@ -205,19 +210,29 @@ class EpisodeRecord:
     :class:`EvalConfig` an episode depends on (scenario, attack settings, episode length), so a
     resumed run reuses only episodes that it would otherwise run identically. A run killed while
     writing leaves at most a partial last line, which is dropped (and cut from the file) with a
-    warning; any other unreadable line names the file and line as damaged.
+    warning; any other unreadable line names the file and line as damaged
+    (:class:`trainer.reporting.records.RecordFile`).
+
+    ``reuse`` names further sources, read only (other evaluation folders, record files, archives
+    of ``python -m trainer.pack_episodes``): an episode found there is copied into this folder's
+    record when it is used, so the folder stands alone for a later ``--resume``.
     """
 
     def __init__(self, folder: str | os.PathLike[str], cfg: EvalConfig, rank: int = 0,
-                 world_size: int = 1) -> None:
+                 world_size: int = 1,
+                 reuse: tuple[str | os.PathLike[str], ...] = ()) -> None:
         self.folder = Path(folder)
         self.settings = self._settings(cfg)
         self.entries: dict[tuple[str, str, int], EpisodeMetrics] = {}
+        self.foreign: set[tuple[str, str, int]] = set()
         self.reused = 0
         name = "episodes.jsonl" if world_size == 1 else f"episodes.rank{rank}.jsonl"
         self.path = self.folder / name
         for path in sorted(self.folder.glob("episodes*.jsonl")):
-            self._load(path, truncate=path == self.path)
+            self._load(path, truncate=path == self.path, foreign=False)
+        sources = [f for src in reuse for f in record_files(src)]
+        for path in sources:
+            self._load(path, truncate=False, foreign=True)
 
     @staticmethod
     def _settings(cfg: EvalConfig) -> dict[str, Any]:
@@ -226,39 +241,37 @@ class EpisodeRecord:
             d.pop(k)
         return d
 
-    def _load(self, path: Path, truncate: bool) -> None:
-        raw = path.read_bytes()
-        lines = raw.split(b"\n")
-        good = len(raw)
-        for number, line in enumerate(lines, 1):
-            if not line.strip():
+    def _load(self, path: Path, truncate: bool, foreign: bool) -> None:
+        record = RecordFile(path)
+        for number, entry in enumerate(record.entries, 1):
+            if entry["settings"] != self.settings:
                 continue
+            key = (str(entry["checkpoint_id"]), str(entry["condition"]),
+                   int(entry["episode"]["seed"]))
+            if foreign and key in self.entries:
+                continue  # this folder's own record wins
             try:
-                entry = json.loads(line)
-                key = (str(entry["checkpoint_id"]), str(entry["condition"]),
-                       int(entry["episode"]["seed"]))
-                metrics = episode_from_json(entry["episode"])
-                settings = entry["settings"]
+                self.entries[key] = episode_from_json(entry["episode"])
             except (ValueError, KeyError, TypeError) as exc:
-                if number == len(lines) and not raw.endswith(b"\n"):
-                    _LOG.warning("%s: dropped a partial last line (a run stopped while "
-                                 "writing it); that episode runs again", path)
-                    good = len(raw) - len(line)
-                    break
-                raise TrainerError(f"episode record {path} is damaged at line {number} "
-                                   f"({type(exc).__name__}: {exc}); remove that line or the "
-                                   "file to run those episodes again") from exc
-            if settings == self.settings:
-                self.entries[key] = metrics
-        if truncate and good < len(raw):
+                raise TrainerError(f"episode record {path} is damaged: entry {number} "
+                                   f"({type(exc).__name__}: {exc})") from None
+            if foreign:
+                self.foreign.add(key)
+        if truncate and record.good_bytes < path.stat().st_size:
             with open(path, "r+b") as fh:
-                fh.truncate(good)
+                fh.truncate(record.good_bytes)
 
-    def get(self, checkpoint_id: str, condition: str, seed: int) -> EpisodeMetrics | None:
-        """The recorded episode, or None; counts what is reused."""
-        found = self.entries.get((checkpoint_id, condition, seed))
+    def get(self, checkpoint_id: str, condition: str, seed: int,
+            label: str = "") -> EpisodeMetrics | None:
+        """The recorded episode, or None; counts what is reused. An episode from a ``reuse``
+        source is appended to this folder's record (under ``label``) first."""
+        key = (checkpoint_id, condition, seed)
+        found = self.entries.get(key)
         if found is not None:
             self.reused += 1
+            if key in self.foreign:
+                self.put(checkpoint_id, label, condition, found)
+                self.foreign.discard(key)
         return found
 
     def put(self, checkpoint_id: str, label: str, condition: str, e: EpisodeMetrics) -> None:
@@ -419,12 +432,14 @@ def evaluate_checkpoints(
     paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
     videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
     world: Dist = SINGLE, record_dir: str | os.PathLike[str] | None = None,
+    reuse: tuple[str | os.PathLike[str], ...] = (),
 ) -> dict[str, Any]:
     """Run every checkpoint under every condition; return the raw results (``results.json``).
 
     With ``record_dir`` every finished episode is appended to its :class:`EpisodeRecord`, and
     episodes already recorded there are read back instead of run (``--resume``; no video is
-    made for those).
+    made for those). ``reuse`` adds read-only sources of recorded episodes
+    (:class:`EpisodeRecord`); it needs ``record_dir``.
 
     ``videos`` > 0 writes a video of each of the first ``videos`` episodes per method and
     condition into ``video_dir`` (``<label>_<condition>_seed<seed>.mp4``). With several
@@ -442,7 +457,9 @@ def evaluate_checkpoints(
     if len(set(labels)) != len(labels):
         raise TrainerError(f"labels must be unique, got {labels}")
     loaded = _load_models(paths)
-    record = (EpisodeRecord(record_dir, cfg, world.rank, world.world_size)
+    if reuse and record_dir is None:
+        raise TrainerError("reusing recorded episodes needs a record folder")
+    record = (EpisodeRecord(record_dir, cfg, world.rank, world.world_size, reuse)
               if record_dir is not None else None)
     seeds = cfg.episode_seeds()
     methods: dict[str, Any] = {}
@@ -462,7 +479,7 @@ def evaluate_checkpoints(
                         if i % world.world_size != world.rank:
                             continue
                         bar.set_postfix_str(f"{label}/{cond}")
-                        done = (record.get(ck.checkpoint_id, cond, seed)
+                        done = (record.get(ck.checkpoint_id, cond, seed, label)
                                 if record is not None else None)
                         if done is None:
                             video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
@@ -836,9 +853,15 @@ def main(argv: list[str] | None = None) -> int:
                         help="go on in an existing --out: episodes recorded in its "
                         "episodes.jsonl (same checkpoint, condition, seed and attack) are read "
                         "back instead of run")
+    parser.add_argument("--reuse", nargs="+", default=[], metavar="SOURCE",
+                        help="also read recorded episodes back from these evaluation folders, "
+                        "record files or archives (python -m trainer.pack_episodes); those "
+                        "used are copied into --out's episodes.jsonl")
     args = parser.parse_args(argv)
     if args.resume and (args.overwrite or args.bags):
         parser.error("--resume goes with --checkpoints and without --overwrite")
+    if args.reuse and args.bags:
+        parser.error("--reuse goes with --checkpoints, not --bags")
     if not args.checkpoints and not args.bags:
         parser.error("give --checkpoints or --bags")
     if args.labels is not None and len(set(args.labels)) != len(args.labels):
@@ -878,7 +901,7 @@ def main(argv: list[str] | None = None) -> int:
             results = evaluate_checkpoints(
                 args.checkpoints, labels, cfg, progress=not args.no_progress and world.is_main,
                 videos=args.videos, video_dir=Path(args.out) / "videos", world=world,
-                record_dir=args.out)
+                record_dir=args.out, reuse=tuple(args.reuse))
         finally:
             world.close()
         if not world.is_main:

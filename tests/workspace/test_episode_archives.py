@@ -1,0 +1,95 @@
+"""The committed episode archives (``docs/episodes/*.jsonl.gz``, ``trainer.pack_episodes``) read
+back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
+tables (``docs/seed_tables/<scenario>/``, ``trainer.aggregate`` over 10 episodes per seed)."""
+
+from __future__ import annotations
+
+import re
+import statistics
+from collections import defaultdict
+from functools import cache
+from pathlib import Path
+
+import pytest
+
+from agent_node.checkpoint import load_checkpoint
+from trainer.reporting.records import episode_key, read_record
+
+REPO = Path(__file__).resolve().parents[2]
+ARCHIVES = {p.name.split(".")[0]: p
+            for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
+#: the seed tables' label of each ``--method`` folder under models/<scenario>/
+LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
+#: the seed tables' protocol: projected BIM-20 at eps 0.1 (intent loss), episode seeds 1000-1009
+PROTOCOL = {"eps": 0.1, "iterations": 20, "variant": "projected", "loss": "intent",
+            "max_ticks": None}
+SEEDS = range(1000, 1010)
+CONDITIONS = ("agent1", "agent2", "agent3", "all")
+
+
+@cache
+def committed() -> dict[str, Path]:
+    """checkpoint id -> committed checkpoint (models/ and the shipped default policy)."""
+    paths = [*sorted((REPO / "models").rglob("*.pt")),
+             REPO / "agent_node" / "agent_node" / "data" / "default.pt"]
+    return {load_checkpoint(p).checkpoint_id: p for p in paths}
+
+
+def test_both_scenarios_are_archived_with_committed_checkpoints_only() -> None:
+    assert set(ARCHIVES) == {"S1", "S2"}
+    ids = committed()
+    for scenario, path in ARCHIVES.items():
+        keys = [episode_key(e) for e in read_record([path])]
+        assert len(keys) == len(set(keys)), f"{path.name} repeats an episode"
+        assert keys == sorted(keys), f"{path.name} is not in pack_episodes' order"
+        for e in read_record([path]):
+            assert e["settings"]["scenario"] == scenario, path.name
+            assert e["checkpoint_id"] in ids, (
+                f"{path.name}: episodes of checkpoint {e['checkpoint_id']} ({e['label']}), "
+                "which is not committed")
+
+
+def _table_success(path: Path) -> dict[str, list[str]]:
+    """Method (without its ``(n=3)``) -> the cells of its Success rate row."""
+    rows = {}
+    for line in path.read_text().splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) > 2 and cells[1] == "Success rate":
+            rows[re.sub(r" \(n=\d+\)$", "", cells[0])] = cells[2:]
+    return rows
+
+
+@pytest.mark.parametrize("scenario", ["S1", "S2"])
+def test_the_seed_tables_come_back_from_the_archive(scenario: str) -> None:
+    ids = {p: i for i, p in committed().items()}
+    per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
+    want_settings = {"scenario": scenario, **PROTOCOL}
+    for e in read_record([ARCHIVES[scenario]]):
+        if e["settings"] == want_settings and e["episode"]["seed"] in SEEDS:
+            per[(e["checkpoint_id"], e["condition"])].append(
+                [float(s) for s in e["episode"]["success"]])
+    normal = _table_success(REPO / "docs" / "seed_tables" / scenario / "table_normal.md")
+    attacks = _table_success(REPO / "docs" / "seed_tables" / scenario / "table_attacks.md")
+    assert set(normal) == set(attacks) and normal
+    for folder, label in LABELS.items():
+        if label not in normal:
+            continue
+        seeds = sorted((REPO / "models" / scenario / folder).glob("seed*.pt"))
+        assert seeds, f"{label} is in the {scenario} table but has no checkpoint"
+
+        def cells(cond: str) -> list[str]:
+            rates = []  # per training seed: the success rate of each agent over SEEDS
+            for ckpt in seeds:
+                eps = per[(ids[ckpt], cond)]
+                assert len(eps) == len(SEEDS), f"{ckpt.name} {cond}: {len(eps)} episodes"
+                rates.append([sum(col) / len(eps) for col in zip(*eps)])
+            out = []
+            for agent in zip(*rates):
+                mean = statistics.fmean(agent)
+                out.append(f"{mean:.2f}" if len(agent) == 1 else
+                           f"{mean:.2f} ± {statistics.stdev(agent):.2f}")
+            return out
+
+        assert normal[label] == cells("none"), f"{scenario} {label}: no attack"
+        assert attacks[label] == [c for cond in CONDITIONS for c in cells(cond)], \
+            f"{scenario} {label}: attacks"
