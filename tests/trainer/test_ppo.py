@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -10,7 +12,7 @@ from agent_node.model import ModelConfig, UniversalPolicy
 from attacker_node.bim import intent_loss
 from rccmarl_common.contract import Status
 from trainer.bags.schema import EpisodeData
-from trainer.errors import ConfigError
+from trainer.errors import ConfigError, DataError
 from trainer.learning import losses, ppo
 from trainer.learning.config import METHODS, TrainConfig
 from trainer.learning.methods import get_method, pgd_images
@@ -259,3 +261,43 @@ def test_the_action_form_constrains_the_mean_action_distance() -> None:
                            torch.Generator().manual_seed(0))
     assert 0.0 < stats["reg"] <= 2 ** 0.5
     assert stats["c_pi"] == pytest.approx(cfg.mu_pi - stats["reg"], abs=1e-3)
+
+
+def test_stored_adversaries_are_the_regularisers_s_a() -> None:
+    """train_attack_source "stored" (Algorithm 1 lines 7, 9, 14): the regulariser compares the
+    policy on the collector's stored frames, not on a fresh attack: stored copies of the clean
+    frames give D = 0, stored perturbed frames a D > 0 and their own L-inf."""
+    cfg = tiny_config("rccmarl", train_attack_source="stored", reg_form="action")
+    episodes = [fake_episode(0), fake_episode(1)]
+    batch = ppo.build_batch(episodes, cfg)
+    assert batch.adv_images is not None and batch.adv_mask is not None
+    assert batch.adv_images.shape == batch.images.shape and bool(batch.adv_mask.all())
+
+    def update(b: ppo.Batch) -> dict[str, float]:
+        torch.manual_seed(0)
+        model = UniversalPolicy(TINY_MODEL)
+        opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+        return ppo.ppo_update(model, opt, b, cfg, ppo.Multipliers(0.01, 0.01),
+                              torch.Generator().manual_seed(0))
+
+    perturbed = update(batch)
+    stored_linf = float(np.abs(batch.adv_images.astype(int) - batch.images.astype(int)).max())
+    assert perturbed["reg"] > 0.0
+    assert perturbed["attack_linf"] == pytest.approx(stored_linf / 255.0, abs=1e-6)
+    same = ppo.build_batch(
+        [dataclasses.replace(ep, adv_images=ep.images.copy()) for ep in episodes], cfg)
+    assert update(same)["reg"] == pytest.approx(0.0, abs=1e-6)
+    assert update(same)["attack_linf"] == 0.0
+    # Ticks without a stored adversary (adv_mask False) are never used.
+    masked = [dataclasses.replace(ep, extra={**ep.extra, "adv_mask": np.arange(5) % 2 == 0})
+              for ep in episodes]
+    assert int(ppo.build_batch(masked, cfg).adv_mask.sum()) == 6  # type: ignore[union-attr]
+    # Episodes without stored frames cannot train it: a clear error, not a silent fresh attack.
+    bare = ppo.build_batch([fake_episode(0, adv=False)], cfg)
+    assert bare.adv_images is None
+    with pytest.raises(DataError, match="needs the collector's adversarial frames"):
+        update(bare)
+    with pytest.raises(ConfigError, match="train_attack_source must be one of"):
+        tiny_config("rccmarl", train_attack_source="cached")
+    with pytest.raises(ConfigError, match="attack_eps_ramp_iters must be 0"):
+        tiny_config("rccmarl", train_attack_source="stored", attack_eps_ramp_iters=3)

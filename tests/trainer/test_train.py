@@ -119,6 +119,29 @@ def test_in_process_two_iterations(tmp_path: Path, method: str) -> None:
 
 
 @pytest.mark.slow
+def test_in_process_stored_adversaries(tmp_path: Path) -> None:
+    """R-CCMARL with train_attack_source "stored": the collector makes a BIM adversary for every
+    alive agent of every tick (inside the eps ball), and the update regularises on them."""
+    pytest.importorskip("pybullet")
+    cfg = tiny_config("rccmarl", iterations=1, episodes_per_iter=1, max_ticks=4,
+                      train_attack_source="stored", attack_iterations=3)
+    trainer = Trainer(cfg, tmp_path, progress=False)
+    assert trainer.collector.generate_adv
+    assert trainer.collector.attack_config.loss == cfg.train_attack_loss == "kl"
+    (ep,), _ = trainer.collector.collect(1)
+    assert ep.adv_images is not None and bool(np.all(ep.extra["adv_mask"]))
+    diff = np.abs(ep.adv_images.astype(int) - ep.images.astype(int))
+    assert 0 < diff.max() <= round(cfg.attack_eps * 255) + 1
+    history = trainer.train()
+    assert history[-1]["reg"] > 0.0
+    assert 0.0 < history[-1]["attack_linf"] <= cfg.attack_eps + 1.0 / 255
+    # MAPPO with the same option collects no adversaries (it has no regulariser).
+    mappo = Trainer(tiny_config("mappo", iterations=1, episodes_per_iter=1, max_ticks=4,
+                                train_attack_source="stored"), tmp_path / "m", progress=False)
+    assert not mappo.collector.generate_adv
+
+
+@pytest.mark.slow
 def test_in_process_resume_is_bit_exact(tmp_path: Path) -> None:
     pytest.importorskip("pybullet")
     cfg = tiny_config("rccmarl", iterations=3, episodes_per_iter=1, max_ticks=3,

@@ -36,6 +36,10 @@ PRESETS: dict[str, dict[str, object]] = {
 }
 #: What R-CCMARL's training attack maximises (attacker_node.bim.LOSSES names).
 TRAIN_ATTACK_LOSSES: tuple[str, ...] = ("kl", "intent")
+#: Where R-CCMARL's s_A comes from: "fresh" PGD against the current policy in every minibatch,
+#: or "stored": BIM adversaries made by the collector against the policy that collected the
+#: iteration (Algorithm 1 lines 7 and 9), at the evaluation attack's strength.
+TRAIN_ATTACK_SOURCES: tuple[str, ...] = ("fresh", "stored")
 
 
 @dataclass(frozen=True)
@@ -118,6 +122,10 @@ class TrainConfig:
     # symmetric), "intent" = the evaluation attacker's (throttle up; biased, docs/training.md)
     train_attack_loss: str = "kl"
     adv_fraction: float = 0.5  # R-CCMARL: share of a minibatch's ticks given a fresh s_A
+    # R-CCMARL: "fresh" (PGD-train_attack_steps in the update) or "stored" (the collector's
+    # BIM-attack_iterations adversaries of every adv_every_k_ticks-th tick, maximising
+    # train_attack_loss; adv_fraction of the minibatch's ticks that have one are used)
+    train_attack_source: str = "fresh"
     # -- ERNIE (adversarial regularisation of the policy's smoothness) -----------------------
     ernie_steps: int = 3  # projected gradient steps to find the worst perturbation
     ernie_step_size: float | None = None  # None: 2.5 * eps / steps (PGD rule)
@@ -140,6 +148,12 @@ class TrainConfig:
         _choice("credit_sign", self.credit_sign, CREDIT_SIGNS)
         _choice("reg_form", self.reg_form, REG_FORMS)
         _choice("train_attack_loss", self.train_attack_loss, TRAIN_ATTACK_LOSSES)
+        _choice("train_attack_source", self.train_attack_source, TRAIN_ATTACK_SOURCES)
+        if self.train_attack_source == "stored" and self.attack_eps_ramp_iters:
+            raise ConfigError(
+                "TrainConfig.attack_eps_ramp_iters must be 0 with train_attack_source 'stored' "
+                f"(the collector's adversaries use the full attack_eps), got "
+                f"{self.attack_eps_ramp_iters}")
         _choice("attack_variant", self.attack_variant, VARIANTS)
         for name in (
             "iterations", "episodes_per_iter", "memory_size", "update_epochs",

@@ -92,6 +92,10 @@ class Batch:
     episode_returns: list[float] = field(default_factory=list)  # team return per episode
     episode_success: list[float] = field(default_factory=list)  # share of agents at the goal
     episode_risk: list[float] = field(default_factory=list)  # mean P_tot per alive agent-tick
+    # the collector's stored adversaries (M, N, 80, 160, 3) and the ticks that have them (M,);
+    # None unless every episode carries them (R-CCMARL's train_attack_source "stored")
+    adv_images: npt.NDArray[np.uint8] | None = None
+    adv_mask: torch.Tensor | None = None
 
     @property
     def num_frames(self) -> int:
@@ -208,6 +212,7 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
     def as_t(x: npt.NDArray) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=np.float32))
 
+    with_adv = all(ep.adv_images is not None for ep in episodes)
     for ep in episodes:
         ep.validate()
         terminals = _episode_terminals(ep)
@@ -242,6 +247,12 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
         # Rows of done vehicles get a harmless interior action: the Beta log-density of the
         # stored zeros is -inf, whose gradient would be NaN even when masked out.
         actions = np.where(alive[..., None], np.asarray(ep.raw_actions, np.float32), 0.5)
+        if with_adv:
+            assert ep.adv_images is not None
+            parts.setdefault("adv_images", []).append(np.asarray(ep.adv_images, np.uint8))
+            stored = ep.extra.get("adv_mask")
+            parts.setdefault("adv_mask", []).append(
+                np.ones(ep.num_ticks, bool) if stored is None else np.asarray(stored, bool))
         for name, value in (
             ("images", np.asarray(ep.images, dtype=np.uint8)),
             ("numeric", np.asarray(ep.numeric, dtype=np.float32)),
@@ -265,10 +276,13 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
         ep_risk.append(float(np.mean(np.asarray(ep.p_tot)[alive])) if alive.any() else 0.0)
     cat = {name: np.concatenate(arrs, axis=0) for name, arrs in parts.items()}
     images = cat.pop("images")
+    adv_images = cat.pop("adv_images", None)
+    adv_mask = cat.pop("adv_mask", None)
     tensors = {name: torch.from_numpy(arr) for name, arr in cat.items()}
     return Batch(
         images=images, episode_returns=ep_returns, episode_success=ep_success,
-        episode_risk=ep_risk, **tensors,
+        episode_risk=ep_risk, adv_images=adv_images,
+        adv_mask=None if adv_mask is None else torch.from_numpy(adv_mask), **tensors,
     )
 
 
@@ -399,55 +413,74 @@ def ppo_update(
             log("approx_kl", pg.approx_kl)
             log("clip_fraction", pg.clip_fraction)
 
-            c_pi_value = 0.0
+            c_pi_value: float | None = 0.0
 
             def policy_fn(x: torch.Tensor) -> PolicyOutput:
                 return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
 
+            stored = cfg.train_attack_source == "stored"
+            if spec.constraints and stored and (batch.adv_images is None
+                                                or batch.adv_mask is None):
+                raise DataError(
+                    "train_attack_source 'stored' needs the collector's adversarial frames in "
+                    "every episode (bags recorded without them cannot train it); use 'fresh'")
             if spec.constraints:
-                # Fresh s_A against the current policy (all agents of a tick attacked,
-                # neighbours' features from the attacked images), inside the evaluation's
-                # budget, on a random ``adv_fraction`` of the minibatch's ticks.
+                # s_A of all agents of a tick (neighbours' features from the attacked images),
+                # inside the evaluation's budget, on a random ``adv_fraction`` of the
+                # minibatch's ticks: fresh PGD against the current policy, or the collector's
+                # stored BIM adversaries (of the ticks that have one).
                 m_frames, n_agents = mb_idx.shape[0], mb_idx.shape[1]
-                k_frames = max(1, round(cfg.adv_fraction * m_frames))
-                if k_frames < m_frames:
-                    pick = torch.randperm(m_frames, generator=generator)[:k_frames].sort()[0]
+                cand = (torch.nonzero(batch.adv_mask[mb_inds]).flatten()  # type: ignore[index]
+                        if stored else torch.arange(m_frames))
+                k_frames = max(1, round(cfg.adv_fraction * cand.numel())) if cand.numel() else 0
+                if k_frames < cand.numel():
+                    pick = cand[torch.randperm(cand.numel(), generator=generator)[:k_frames]]
+                    pick = pick.sort()[0]
                 else:
-                    pick = torch.arange(m_frames)
-                rows = (pick[:, None] * n_agents + torch.arange(n_agents)).reshape(-1)
-                sub_images, sub_numeric = mb_images[rows], mb_numeric[rows]
-                sub_idx, sub_mask, sub_valid = mb_idx[pick], mb_mask[pick], mb_valid[rows]
-
-                def sub_policy(x: torch.Tensor) -> PolicyOutput:
-                    return forward_frames(model, x, sub_numeric, sub_idx, sub_mask)[0]
-
-                clean_alpha, clean_beta = out.alpha[rows].detach(), out.beta[rows].detach()
-                adv_x = pgd_images(
-                    sub_policy, sub_images,
-                    PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
-                                 safety=out.safety[rows]),
-                    ATTACK_LOSSES[cfg.train_attack_loss], eps,
-                    cfg.train_attack_steps, None, generator,
-                )
-                out_adv = sub_policy(adv_x)
-                # The clean policy is the target (detached): the term pulls the attacked
-                # policy toward it, not the clean one toward the attacked (docs/training.md).
-                if cfg.reg_form == "action":
-                    per_sample = losses.mean_action_distance(
-                        clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps)
+                    pick = cand
+                if pick.numel() == 0 and not world.active:
+                    c_pi_value = None  # no stored adversary in these ticks: no C_pi step
+                elif pick.numel() == 0:  # still joins the ranks' mean of D (count 0)
+                    c_pi_value = cfg.mu_pi - _mean_over_ranks(0.0, 0.0, world)
                 else:
-                    per_sample = losses.kl_regulariser(
-                        clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps,
-                        mean_only=cfg.reg_form == "mean")
-                divergence = losses.masked_mean(per_sample, sub_valid)
-                loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
-                c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()),
-                                                          float(sub_valid.sum()), world)
-                linf = float((adv_x - sub_images).abs().amax())
-                log("reg", divergence)
-                log("c_pi", c_pi_value)
-                log("attack_linf", linf)
-                log("c1", eps - linf)
+                    rows = (pick[:, None] * n_agents + torch.arange(n_agents)).reshape(-1)
+                    sub_images, sub_numeric = mb_images[rows], mb_numeric[rows]
+                    sub_idx, sub_mask, sub_valid = mb_idx[pick], mb_mask[pick], mb_valid[rows]
+
+                    def sub_policy(x: torch.Tensor) -> PolicyOutput:
+                        return forward_frames(model, x, sub_numeric, sub_idx, sub_mask)[0]
+
+                    clean_alpha, clean_beta = out.alpha[rows].detach(), out.beta[rows].detach()
+                    if stored:
+                        frames = mb_inds[pick].numpy()
+                        adv_x = _frames_to_tensor(batch.adv_images[frames])  # type: ignore[index]
+                    else:
+                        adv_x = pgd_images(
+                            sub_policy, sub_images,
+                            PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
+                                         safety=out.safety[rows]),
+                            ATTACK_LOSSES[cfg.train_attack_loss], eps,
+                            cfg.train_attack_steps, None, generator,
+                        )
+                    out_adv = sub_policy(adv_x)
+                    # The clean policy is the target (detached): the term pulls the attacked
+                    # policy toward it, not the clean one toward the attacked (docs/training.md).
+                    if cfg.reg_form == "action":
+                        per_sample = losses.mean_action_distance(
+                            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps)
+                    else:
+                        per_sample = losses.kl_regulariser(
+                            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps,
+                            mean_only=cfg.reg_form == "mean")
+                    divergence = losses.masked_mean(per_sample, sub_valid)
+                    loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
+                    c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()),
+                                                              float(sub_valid.sum()), world)
+                    linf = float((adv_x - sub_images).abs().amax())
+                    log("reg", divergence)
+                    log("c_pi", c_pi_value)
+                    log("attack_linf", linf)
+                    log("c1", eps - linf)
             if spec.ernie:
                 ernie_reg = losses.masked_mean(
                     ernie_regulariser(
@@ -470,9 +503,10 @@ def ppo_update(
 
             if spec.constraints:
                 # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
-                multipliers.alpha = losses.dual_ascent(
-                    multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max
-                )
+                if c_pi_value is not None:
+                    multipliers.alpha = losses.dual_ascent(
+                        multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max
+                    )
                 multipliers.beta = losses.dual_ascent(
                     multipliers.beta, c2_value, cfg.lagrange_lr, cfg.multiplier_max
                 )

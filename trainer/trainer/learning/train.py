@@ -46,6 +46,7 @@ from trainer.learning.config import (
     PRESETS,
     REG_FORMS,
     TRAIN_ATTACK_LOSSES,
+    TRAIN_ATTACK_SOURCES,
     TrainConfig,
 )
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
@@ -155,8 +156,10 @@ class Trainer:
         if self.offline is None:
             from trainer.rollout.collector import Collector
 
+            stored = self.spec.constraints and cfg.train_attack_source == "stored"
             self.collector = Collector(self.model, cfg, sim_overrides=sim_overrides,
-                                       rank=world.rank)
+                                       rank=world.rank, generate_adv=stored,
+                                       attack_loss=cfg.train_attack_loss if stored else None)
         self.writer: Any = None
         self.history: list[dict[str, float]] = []
 
@@ -656,6 +659,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "or intent (the evaluation attacker's loss)")
     p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
                    help="rccmarl: share of each minibatch's ticks given a fresh s_A")
+    p.add_argument("--train-attack-source", default=TrainConfig.train_attack_source,
+                   choices=TRAIN_ATTACK_SOURCES,
+                   help="rccmarl: fresh (PGD-<train-attack-steps> against the current policy "
+                        "in every minibatch) or stored (Algorithm 1: the collector's BIM-20 "
+                        "adversaries of the collecting policy, maximising "
+                        "--train-attack-loss)")
     p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
                    help="rccmarl: fixed weight of the KL regulariser (alpha adds to it)")
     p.add_argument("--reg-form", default=TrainConfig.reg_form, choices=REG_FORMS,
@@ -747,6 +756,7 @@ def main(argv: list[str] | None = None) -> int:
             adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
             reg_coef=args.reg_coef, reg_form=args.reg_form,
             train_attack_loss=args.train_attack_loss,
+            train_attack_source=args.train_attack_source,
             multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
             lagrange_lr=args.lagrange_lr, lr_start=args.lr_start, lr_end=args.lr_end,
             alpha_init=args.alpha_init,

@@ -72,7 +72,10 @@ class Collector:
     Args:
         model: the policy (used under ``torch.no_grad``; its mode is restored afterwards).
         cfg: training configuration (scenario, max_ticks, seed, attack and action settings).
-        generate_adv: store BIM adversarial frames beside the clean ones (for bags).
+        generate_adv: store BIM adversarial frames beside the clean ones (for bags, and for
+            R-CCMARL's ``train_attack_source = "stored"``).
+        attack_loss: what those adversaries maximise (``attacker_node.bim.LOSSES``); None:
+            the attacker's default (``intent``, the evaluation's).
         sim_overrides: extra ``SimConfig`` fields (e.g. ``{"traffic_count": 0}``).
         rank: the data-parallel rank (:mod:`trainer.learning.distributed`): rank 0 uses the
             single-process seed streams, every other rank streams of its own.
@@ -85,6 +88,7 @@ class Collector:
         generate_adv: bool = False,
         sim_overrides: dict[str, Any] | None = None,
         rank: int = 0,
+        attack_loss: str | None = None,
     ) -> None:
         # Imported here so the rest of the trainer (offline learning from bags) does not
         # need pybullet.
@@ -107,7 +111,7 @@ class Collector:
         self.seed_rng = np.random.Generator(np.random.PCG64(seeds[0]))
         self.action_rng = np.random.Generator(np.random.PCG64(seeds[1]))
         self.episodes_done = 0
-        self.attack_config = self._attack_config()
+        self.attack_config = self._attack_config(attack_loss)
 
     # ----------------------------------------------------------------- state (resume)
     def state_dict(self) -> dict[str, Any]:
@@ -156,13 +160,14 @@ class Collector:
         stats.wall_s = time.perf_counter() - start
         return out, stats
 
-    def _attack_config(self) -> Any:
+    def _attack_config(self, loss: str | None) -> Any:
         from attacker_node.bim import AttackConfig
 
         return AttackConfig(
             eps=self.cfg.attack_eps,
             iterations=self.cfg.attack_iterations,
             variant=self.cfg.attack_variant,
+            loss=AttackConfig.loss if loss is None else loss,
             seed=self.cfg.seed,
         )
 
