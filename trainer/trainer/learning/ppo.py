@@ -343,6 +343,11 @@ def ppo_update(
         )
         counts[name] = counts.get(name, 0) + 1
 
+    stored = cfg.train_attack_source == "stored"
+    if spec.constraints and stored and (batch.adv_images is None or batch.adv_mask is None):
+        raise DataError(
+            "train_attack_source 'stored' needs the collector's adversarial frames in every "
+            "episode (bags recorded without them cannot train it); use 'fresh'")
     for _epoch in range(cfg.update_epochs):
         b_inds = torch.randperm(num_frames, generator=generator)
         kl_exceeded = False
@@ -418,12 +423,6 @@ def ppo_update(
             def policy_fn(x: torch.Tensor) -> PolicyOutput:
                 return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
 
-            stored = cfg.train_attack_source == "stored"
-            if spec.constraints and stored and (batch.adv_images is None
-                                                or batch.adv_mask is None):
-                raise DataError(
-                    "train_attack_source 'stored' needs the collector's adversarial frames in "
-                    "every episode (bags recorded without them cannot train it); use 'fresh'")
             if spec.constraints:
                 # s_A of all agents of a tick (neighbours' features from the attacked images),
                 # inside the evaluation's budget, on a random ``adv_fraction`` of the
