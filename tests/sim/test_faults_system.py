@@ -71,10 +71,18 @@ def test_a_killed_agent_is_braked_and_the_others_go_on_at_full_pace(ros_system):
     assert not any(m.unresponsive[0] or m.unresponsive[2] for m in steps)
     late_others = [m.tick for m in steps if m.control_timed_out[0] or m.control_timed_out[2]]
     assert len(late_others) <= 3, late_others
-    # after it was dropped the others run at full pace: no tick waits for the timeout
+    # After it was dropped the others run at full pace: no tick waits for the timeout. "Full
+    # pace" is the pace of this run before the kill (a ratio, not a wall-clock figure: a loaded
+    # CI machine ticks at ~0.05 s where this one ticks at ~0.03 s); a sim still waiting for
+    # vehicle 2 would take at least TIMEOUT_S per tick.
+    before = arrivals[1:killed_at]
+    before_gaps = [b - a for a, b in zip(before, before[1:])]
     after = arrivals[killed_at + MISS_LIMIT + 2:]
     gaps = [b - a for a, b in zip(after, after[1:])]
-    assert gaps and statistics.median(gaps) < 0.1 * TIMEOUT_S, gaps
+    assert before_gaps and gaps
+    pace = statistics.median(gaps)
+    assert pace < 0.5 * TIMEOUT_S, gaps
+    assert pace <= 2.0 * statistics.median(before_gaps) + 0.02, (before_gaps, gaps)
     assert sum(g >= TIMEOUT_S for g in gaps) <= 3, f"ticks waiting out the timeout: {gaps}"
     assert "vehicle 2 is unresponsive" in sim.log()
     outcomes_logged(sim)
