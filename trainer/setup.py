@@ -29,6 +29,7 @@ setup(
             "evaluate = trainer.reporting.evaluate:main",
             "aggregate = trainer.reporting.seeds:main",
             "pack_episodes = trainer.reporting.records:main",
+            "breakdown = trainer.reporting.breakdown:main",
             "bag_repair = trainer.bags.repair:main",
             "live_eval = trainer.live.live_eval:main",
             "action_deviation = trainer.live.action_deviation:main",

@@ -9,7 +9,13 @@ import pytest
 
 from sim_node.core import autopilot
 from sim_node.core.config import SimConfig
-from sim_node.core.env import AgentObservation, IntersectionEnv, Status, VehicleCommand
+from sim_node.core.env import (
+    AgentObservation,
+    IntersectionEnv,
+    Status,
+    VehicleCommand,
+    drawn_geometry,
+)
 from sim_node.core.errors import SimError
 
 BRAKE = VehicleCommand(steer=0.0, throttle=0.0)
@@ -101,6 +107,17 @@ def test_different_seeds_give_different_spawns(make_env) -> None:
         geometries.add(env.last_info.geometry)
     assert len(spawns) == 8
     assert geometries == {0, 1}  # both S1 junctions are drawn from the seed
+
+
+def test_drawn_geometry_names_the_junction_reset_builds(make_env) -> None:
+    env = make_env(scenario="S1", render_images=False)
+    for seed in (0, 1, 2, 3, 1000, 5000):
+        env.reset(seed=seed)
+        assert drawn_geometry(seed, "S1") == env.last_info.geometry
+    env.reset(seed=7, scenario="S2")
+    assert drawn_geometry(7, "S2") == env.last_info.geometry == 0
+    with pytest.raises(SimError, match="unknown scenario 'S3'"):
+        drawn_geometry(0, "S3")
 
 
 @pytest.mark.parametrize("scenario,geometry", [("S1", 0), ("S1", 1), ("S2", 0)])

@@ -70,6 +70,7 @@ CASES = [
      "nothing: no results.json"),
     ("pack_episodes", ["trainer", "pack_episodes", "{tmp}/nothing", "--out", "{tmp}/p.jsonl.gz"],
      "nothing: no such episode record"),
+    ("breakdown", ["trainer", "breakdown", "{tmp}/nothing"], "nothing: no such episode record"),
     ("live_eval", ["trainer", "live_eval", "--checkpoint", "{tmp}/no.pt", "--out", "{tmp}/l"],
      "no.pt: no such file"),
     ("action_deviation", ["trainer", "action_deviation", "--bag", "{tmp}/nobag",

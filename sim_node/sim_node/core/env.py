@@ -35,7 +35,7 @@ from sim_node.core.vehicle import VehicleState, step_vehicle, wrap_angle
 from sim_node.core.world import CollisionWorld
 
 __all__ = ["IntersectionEnv", "VehicleCommand", "AgentObservation", "StepResult",
-           "StepInfoData", "Status", "TrafficData"]
+           "StepInfoData", "Status", "TrafficData", "drawn_geometry"]
 
 _log = logging.getLogger(__name__)
 
@@ -55,6 +55,18 @@ TRAFFIC_SPAWN_CLEARANCE_M = 10.0
 AGENT_COLORS = {1: (220, 40, 40), 2: (40, 90, 230), 3: (250, 140, 20)}
 TRAFFIC_COLORS = ((230, 230, 230), (40, 160, 80), (30, 190, 200), (120, 60, 170),
                   (25, 25, 25), (160, 160, 40), (240, 120, 180))
+
+
+def _draw_geometry(rng: np.random.Generator, scenario: str) -> int:
+    """The episode's first draw: its junction geometry (when the config does not fix it)."""
+    return int(rng.integers(GEOMETRY_COUNT[scenario]))
+
+
+def drawn_geometry(seed: int, scenario: str) -> int:
+    """The junction geometry ``reset(seed, scenario)`` draws with the default ``geometry=-1``."""
+    if scenario not in SCENARIOS:
+        raise SimError(f"unknown scenario {scenario!r}, use one of {SCENARIOS}")
+    return _draw_geometry(np.random.default_rng(int(seed)), scenario)
 
 
 def agent_goal_s(route: Route, cfg: SimConfig) -> float:
@@ -202,11 +214,10 @@ class IntersectionEnv:
                            f"{SCENARIOS}")
         cfg = self.config
         rng = np.random.default_rng(int(seed))
-        n_geom = GEOMETRY_COUNT[scenario]
         if cfg.geometry >= 0 and scenario == cfg.scenario:
             geometry = cfg.geometry
         else:
-            geometry = int(rng.integers(n_geom))
+            geometry = _draw_geometry(rng, scenario)
         key = (scenario, geometry)
         if key not in self._layouts:
             self._layouts[key] = build_layout(scenario, geometry)
