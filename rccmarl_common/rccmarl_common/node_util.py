@@ -29,7 +29,7 @@ import tempfile
 import threading
 import traceback
 import typing
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any, TypeVar
 
 C = TypeVar("C")
@@ -284,6 +284,47 @@ def drain(spin_once: Callable[[], None], progress: Callable[[], int], limit_s: f
     return last - before
 
 
+#: How long :func:`run` waits in all, after ``close()``, for readers to acknowledge the node's
+#: last messages before the node and its writers are destroyed.
+FLUSH_BUDGET_S = 1.0
+
+
+def flush_publishers(publishers: Iterable[Any], budget_s: float,
+                     clock: Callable[[], float] | None = None) -> list[str]:
+    """Wait until every reliable reader has acknowledged what ``publishers`` sent.
+
+    A writer destroyed with samples still unacknowledged loses them for every reader that had
+    not got them yet (a node's last state, control or relayed frame). Each publisher's
+    ``wait_for_all_acked`` gets what is left of ``budget_s`` (one total deadline, so a dead
+    reader cannot hold a stop for long; once it has passed, the rest are only checked);
+    returns the topics not acknowledged in time.
+    """
+    import time
+
+    from rclpy.duration import Duration
+
+    now_fn = clock or time.monotonic
+    deadline = now_fn() + budget_s
+    late = []
+    for pub in publishers:
+        left = max(0.0, deadline - now_fn())  # past the deadline: a check that does not wait
+        if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+            late.append(str(pub.topic_name))
+    return late
+
+
+def _flush_at_stop(node: Any) -> None:
+    """:func:`flush_publishers` of a node that is stopping; a warning names what may be lost."""
+    try:
+        late = flush_publishers(list(node.publishers), FLUSH_BUDGET_S)
+    except Exception:  # the context is gone (an external shutdown): nothing left to wait for
+        return
+    if late:
+        node.get_logger().warning(
+            f"stopping with messages not acknowledged by every reader within "
+            f"{FLUSH_BUDGET_S:g} s on {', '.join(sorted(set(late)))}")
+
+
 def entry_point(make_node: Callable[[], Any], **run_kwargs: Any
                 ) -> Callable[[list[str] | None], int]:
     """The ``main(args)`` of a node executable: :func:`run` of ``make_node`` with
@@ -307,7 +348,8 @@ def run(make_node: Callable[[], Any], *,
     spinning thread. ``user_errors`` raised while building or spinning become one line and
     status 2 (``RCCMARL_TRACEBACK=1`` shows the traceback), as bad parameters do; any other
     exception is a bug: its traceback, a line saying so, and status 1. The node's ``close()``
-    (if any) runs in every case.
+    (if any) runs in every case; then, while the context is up, its publishers are flushed
+    (:func:`flush_publishers`, :data:`FLUSH_BUDGET_S` in all) before the node is destroyed.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -366,6 +408,8 @@ def run(make_node: Callable[[], Any], *,
             close = getattr(node, "close", None)
             if callable(close):
                 close()
+            if rclpy.ok():
+                _flush_at_stop(node)
             try:
                 node.destroy_node()
             except Exception:  # already destroyed with the context

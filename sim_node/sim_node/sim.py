@@ -388,12 +388,7 @@ class SimNode(Node):
         return response
 
     def close(self) -> None:
-        """Deliver what is still in flight (the final tick), then log counters."""
-        from rclpy.duration import Duration
-
-        for pub in [*self.image_pubs.values(), *self.state_pubs.values(), self.traffic_pub,
-                    self.info_pub]:
-            pub.wait_for_all_acked(Duration(seconds=1.0))
+        """Log counters (``node_util.run`` then delivers what is in flight: the final tick)."""
         self.get_logger().info(
             f"stopping after {self.episodes_done} episode(s); {self.rejected} controls rejected")
         self.env.close()

@@ -127,3 +127,87 @@ def test_drain_stops_at_its_limit_and_zero_means_not_at_all():
     assert drain(node.spin_once, lambda: node.handled, limit_s=0.0,
                  clock=lambda: node.now) == 0
     assert node.spins == 0
+
+
+class _FakePublisher:
+    """``wait_for_all_acked`` that is acknowledged after ``ack_after_s`` (None: never) on a
+    fake clock that the wait advances."""
+
+    def __init__(self, topic: str, ack_after_s: float | None, clock: list[float]) -> None:
+        self.topic_name, self.ack_after_s, self.clock, self.waits = topic, ack_after_s, clock, []
+
+    def wait_for_all_acked(self, timeout) -> bool:
+        wait_s = timeout.nanoseconds / 1e9
+        self.waits.append(wait_s)
+        if self.ack_after_s is not None and self.ack_after_s <= wait_s:
+            self.clock[0] += self.ack_after_s
+            return True
+        self.clock[0] += wait_s
+        return False
+
+
+def test_flush_shares_one_deadline_and_names_what_was_not_acknowledged():
+    from rccmarl_common.node_util import flush_publishers
+
+    clock = [0.0]
+    pubs = [_FakePublisher("/a", 0.25, clock), _FakePublisher("/dead", None, clock),
+            _FakePublisher("/b", 0.0, clock), _FakePublisher("/c", 0.5, clock)]
+    late = flush_publishers(pubs, budget_s=1.0, clock=lambda: clock[0])
+    # /a takes 0.25 s, the dead reader's topic the remaining 0.75 s; then /b (acknowledged
+    # already) and /c are only checked, without waiting
+    assert late == ["/dead", "/c"]
+    assert [p.waits for p in pubs] == [[1.0], [0.75], [0.0], [0.0]]
+    assert clock[0] == 1.0
+
+
+FLUSH_PROGRAM = textwrap.dedent("""
+    import sys
+
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import String
+
+    from rccmarl_common.node_util import run
+
+
+    class LastWords(Node):
+        def __init__(self):
+            super().__init__("last_words")
+            qos = QoSProfile(depth=1, history=HistoryPolicy.KEEP_ALL,
+                             reliability=ReliabilityPolicy.RELIABLE)
+            self.pub = self.create_publisher(String, "/last_words", qos)
+            self.timer = self.create_timer(0.05, self.check)
+
+        def check(self):
+            if self.pub.get_subscription_count() >= 1:
+                self.get_logger().info("matched")
+                self.timer.cancel()
+
+        def close(self):
+            # a burst at stop, as the attacker's pending frames: large, all sent at once
+            for k in range(int(sys.argv[1])):
+                self.pub.publish(String(data=f"{k}:" + "x" * 200_000))
+            self.get_logger().info("sent the last words")
+
+
+    sys.exit(run(LastWords))
+""")
+
+
+@pytest.mark.system
+def test_messages_sent_while_stopping_reach_every_reader(ros_system, tmp_path):
+    from std_msgs.msg import String
+
+    count = 60
+    script = tmp_path / "last_words.py"
+    script.write_text(FLUSH_PROGRAM)
+    got = ros_system.collect("/last_words", String)
+    proc = ros_system.start_command([sys.executable, str(script), str(count)],
+                                    name="last_words")
+    ros_system.wait_for_topic("/last_words")
+    proc.wait_for_log("matched", timeout_s=30)
+    ros_system.stop(proc)
+    assert "sent the last words" in proc.log()
+    msgs = got.wait_for(count, timeout_s=20)
+    assert [int(m.data.split(":")[0]) for m in msgs] == list(range(count))
+    assert "not acknowledged" not in proc.log(), proc.log()
