@@ -121,10 +121,15 @@ def test_topic_info(live):
             break
         out = ros2(live, "topic", "info", "/vehicle_1/control", *WHOLE_GRAPH)
     assert out.stdout.splitlines() == want
-    assert verbose.stdout.startswith("Type: rccmarl_msgs/msg/StepInfo\nPublisher count: 1\n\n"
-                                     "Node name: sim\nNode namespace: /\nTopic type: "
-                                     "rccmarl_msgs/msg/StepInfo\nEndpoint type: PUBLISHER\n"
-                                     "QoS profile:\n  Reliability: RELIABLE\n"), verbose.stdout
+    verbose_head = ("Type: rccmarl_msgs/msg/StepInfo\nPublisher count: 1\n\n"
+                    "Node name: sim\nNode namespace: /\nTopic type: "
+                    "rccmarl_msgs/msg/StepInfo\nEndpoint type: PUBLISHER\n"
+                    "QoS profile:\n  Reliability: RELIABLE\n")
+    for _ in range(3):  # the same late discovery as above, for the default spin time
+        if verbose.stdout.startswith(verbose_head):
+            break
+        verbose = ros2(live, "topic", "info", "sim/step_info", "--verbose", *WHOLE_GRAPH)
+    assert verbose.stdout.startswith(verbose_head), verbose.stdout
     assert one_line_error(unknown) == "Unknown topic '/nope'"
 
 
