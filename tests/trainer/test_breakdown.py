@@ -54,6 +54,9 @@ def test_rows_split_success_and_reward_by_the_drawn_geometry() -> None:
     assert by_geometry["all"]["success"][1] == round(n1 / 10, 3)
     assert by_geometry["all"]["team_reward"] == round((10.0 * n0 + 30.0 * n1) / 10, 2)
     # without a seed block the out-of-block episode counts; other labels are separate groups
+    # the same episode read from two sources (a folder and the archive) counts once
+    assert breakdown(entries + entries, first_seed=1000, episodes=10,
+                     conditions=["none"]) == rows
     everything = breakdown(entries + [_entry(1000, [True] * 3, 1.0, label="B", ckpt="c2")])
     groups = {(r["label"], r["condition"]) for r in everything}
     assert groups == {("A", "none"), ("A", "all"), ("B", "none")}

@@ -27,7 +27,7 @@ import numpy as np
 from sim_node.core.env import drawn_geometry
 from trainer.cli import guarded, nonnegative_int, positive_int
 from trainer.errors import TrainerError
-from trainer.reporting.records import read_record
+from trainer.reporting.records import episode_key, read_record
 
 __all__ = ["COLUMNS", "breakdown", "format_markdown", "main"]
 
@@ -43,12 +43,18 @@ def breakdown(entries: list[dict[str, Any]], *, first_seed: int | None = None,
 
     ``first_seed`` and ``episodes`` keep the episode seeds ``first_seed .. first_seed +
     episodes - 1`` (the block ``trainer.evaluate --seed --episodes`` runs); ``labels`` and
-    ``conditions`` keep those only. ``success`` is the per-agent success rate, ``team_reward``
-    the mean team reward.
+    ``conditions`` keep those only. An episode read twice (same checkpoint, condition, seed and
+    attack settings: ``--resume``'s key) counts once. ``success`` is the per-agent success rate,
+    ``team_reward`` the mean team reward.
     """
     groups: dict[tuple[str, str, str, str, float], dict[int | str, list[dict[str, Any]]]]
     groups = defaultdict(lambda: defaultdict(list))
+    seen: set[tuple[str, str, int, str]] = set()
     for entry in entries:
+        key_ = episode_key(entry)
+        if key_ in seen:  # the same episode from two sources (a folder and the archive)
+            continue
+        seen.add(key_)
         episode, settings = entry["episode"], entry["settings"]
         seed = int(episode["seed"])
         if first_seed is not None and seed < first_seed:
