@@ -27,7 +27,7 @@ import numpy as np
 from sim_node.core.env import drawn_geometry
 from trainer.cli import guarded, nonnegative_int, positive_int
 from trainer.errors import TrainerError
-from trainer.reporting.records import episode_key, read_record
+from trainer.reporting.records import read_record, unique_records
 
 __all__ = ["COLUMNS", "breakdown", "format_markdown", "main"]
 
@@ -49,12 +49,7 @@ def breakdown(entries: list[dict[str, Any]], *, first_seed: int | None = None,
     """
     groups: dict[tuple[str, str, str, str, float], dict[int | str, list[dict[str, Any]]]]
     groups = defaultdict(lambda: defaultdict(list))
-    seen: set[tuple[str, str, int, str]] = set()
-    for entry in entries:
-        key_ = episode_key(entry)
-        if key_ in seen:  # the same episode from two sources (a folder and the archive)
-            continue
-        seen.add(key_)
+    for entry in unique_records(entries)[0]:
         episode, settings = entry["episode"], entry["settings"]
         seed = int(episode["seed"])
         if first_seed is not None and seed < first_seed:

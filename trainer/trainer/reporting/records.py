@@ -23,14 +23,15 @@ import json
 import logging
 import os
 import zlib
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
 from trainer.cli import guarded, nonnegative_int
 from trainer.errors import TrainerError
 
-__all__ = ["RecordFile", "episode_key", "main", "pack", "read_record", "record_files"]
+__all__ = ["RecordFile", "episode_key", "main", "pack", "read_record", "record_files",
+           "unique_records"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -112,6 +113,23 @@ def read_record(sources: list[str | os.PathLike[str]]) -> Iterator[dict[str, Any
             yield from RecordFile(path).entries
 
 
+def unique_records(entries: Iterable[dict[str, Any]]) -> tuple[list[dict[str, Any]], int]:
+    """The first line of every distinct episode (:func:`episode_key`), in reading order, and the
+    number of later lines dropped as repeats (an episode reused into a folder and also read from
+    its archive)."""
+    seen: set[tuple[str, str, int, str]] = set()
+    kept = []
+    repeats = 0
+    for entry in entries:
+        key = episode_key(entry)
+        if key in seen:
+            repeats += 1
+            continue
+        seen.add(key)
+        kept.append(entry)
+    return kept, repeats
+
+
 def _round_deviation(dev: Any, decimals: int) -> Any:
     return [[[None if x is None else round(float(x), decimals) for x in a] for a in t]
             for t in dev]
@@ -129,17 +147,13 @@ def pack(sources: list[str | os.PathLike[str]], out: str | os.PathLike[str],
     if not out_path.name.endswith(".jsonl.gz"):
         raise TrainerError(f"--out {out_path} must end in .jsonl.gz (a gzip of JSON lines)")
     inputs: list[str | os.PathLike[str]] = [out_path] if out_path.exists() else []
+    entries, duplicates = unique_records(read_record([*inputs, *sources]))
     merged: dict[tuple[str, str, int, str], dict[str, Any]] = {}
-    duplicates = 0
-    for entry in read_record([*inputs, *sources]):
-        key = episode_key(entry)
-        if key in merged:
-            duplicates += 1
-            continue
+    for entry in entries:
         episode = dict(entry["episode"])
         if episode.get("deviation") is not None:
             episode["deviation"] = _round_deviation(episode["deviation"], deviation_decimals)
-        merged[key] = {**entry, "episode": episode}
+        merged[episode_key(entry)] = {**entry, "episode": episode}
     body = "".join(json.dumps(merged[k], separators=(",", ":"), allow_nan=False) + "\n"
                    for k in sorted(merged))
     out_path.parent.mkdir(parents=True, exist_ok=True)
