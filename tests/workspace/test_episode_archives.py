@@ -1,6 +1,7 @@
 """The committed episode archives (``docs/episodes/*.jsonl.gz``, ``trainer.pack_episodes``) read
 back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
-tables (``docs/seed_tables/<scenario>/``, ``trainer.aggregate`` over 10 episodes per seed)."""
+tables (``trainer.aggregate``): ``docs/seed_tables/<scenario>/`` over 10 episodes per seed and
+``docs/seed_tables/S1_50/`` over the protocol's 50."""
 
 from __future__ import annotations
 
@@ -20,10 +21,12 @@ ARCHIVES = {p.name.split(".")[0]: p
             for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
 #: the seed tables' label of each ``--method`` folder under models/<scenario>/
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
-#: the seed tables' protocol: projected BIM-20 at eps 0.1 (intent loss), episode seeds 1000-1009
+#: the seed tables' protocol: projected BIM-20 at eps 0.1 (intent loss)
 PROTOCOL = {"eps": 0.1, "iterations": 20, "variant": "projected", "loss": "intent",
             "max_ticks": None}
-SEEDS = range(1000, 1010)
+#: seed table folder under docs/seed_tables/ -> (scenario, its episode seeds)
+TABLES = {"S1": ("S1", range(1000, 1010)), "S2": ("S2", range(1000, 1010)),
+          "S1_50": ("S1", range(1000, 1050))}
 CONDITIONS = ("agent1", "agent2", "agent3", "all")
 
 
@@ -59,17 +62,18 @@ def _table_success(path: Path) -> dict[str, list[str]]:
     return rows
 
 
-@pytest.mark.parametrize("scenario", ["S1", "S2"])
-def test_the_seed_tables_come_back_from_the_archive(scenario: str) -> None:
+@pytest.mark.parametrize("table", sorted(TABLES))
+def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
+    scenario, seeds_run = TABLES[table]
     ids = {p: i for i, p in committed().items()}
     per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     want_settings = {"scenario": scenario, **PROTOCOL}
     for e in read_record([ARCHIVES[scenario]]):
-        if e["settings"] == want_settings and e["episode"]["seed"] in SEEDS:
+        if e["settings"] == want_settings and e["episode"]["seed"] in seeds_run:
             per[(e["checkpoint_id"], e["condition"])].append(
                 [float(s) for s in e["episode"]["success"]])
-    normal = _table_success(REPO / "docs" / "seed_tables" / scenario / "table_normal.md")
-    attacks = _table_success(REPO / "docs" / "seed_tables" / scenario / "table_attacks.md")
+    normal = _table_success(REPO / "docs" / "seed_tables" / table / "table_normal.md")
+    attacks = _table_success(REPO / "docs" / "seed_tables" / table / "table_attacks.md")
     assert set(normal) == set(attacks) and normal
     for folder, label in LABELS.items():
         if label not in normal:
@@ -78,10 +82,10 @@ def test_the_seed_tables_come_back_from_the_archive(scenario: str) -> None:
         assert seeds, f"{label} is in the {scenario} table but has no checkpoint"
 
         def cells(cond: str) -> list[str]:
-            rates = []  # per training seed: the success rate of each agent over SEEDS
+            rates = []  # per training seed: the success rate of each agent over seeds_run
             for ckpt in seeds:
                 eps = per[(ids[ckpt], cond)]
-                assert len(eps) == len(SEEDS), f"{ckpt.name} {cond}: {len(eps)} episodes"
+                assert len(eps) == len(seeds_run), f"{ckpt.name} {cond}: {len(eps)} episodes"
                 rates.append([sum(col) / len(eps) for col in zip(*eps)])
             out = []
             for agent in zip(*rates):
@@ -90,6 +94,6 @@ def test_the_seed_tables_come_back_from_the_archive(scenario: str) -> None:
                            f"{mean:.2f} ± {statistics.stdev(agent):.2f}")
             return out
 
-        assert normal[label] == cells("none"), f"{scenario} {label}: no attack"
+        assert normal[label] == cells("none"), f"{table} {label}: no attack"
         assert attacks[label] == [c for cond in CONDITIONS for c in cells(cond)], \
-            f"{scenario} {label}: attacks"
+            f"{table} {label}: attacks"
