@@ -1,7 +1,7 @@
 """The committed episode archives (``docs/episodes/*.jsonl.gz``, ``trainer.pack_episodes``) read
 back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
 tables (``trainer.aggregate``): ``docs/seed_tables/<scenario>/`` over 10 episodes per seed and
-``docs/seed_tables/S1_50/`` over the protocol's 50."""
+``docs/seed_tables/S1_50/`` over the protocol's 50 (``S1_50_paper/``: the printed eq. 6 attack)."""
 
 from __future__ import annotations
 
@@ -21,13 +21,17 @@ ARCHIVES = {p.name.split(".")[0]: p
             for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
 #: the seed tables' label of each ``--method`` folder under models/<scenario>/
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
-#: the seed tables' protocol: projected BIM-20 at eps 0.1 (intent loss)
+#: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss), projected unless a table says
 PROTOCOL = {"eps": 0.1, "iterations": 20, "variant": "projected", "loss": "intent",
             "max_ticks": None}
-#: seed table folder under docs/seed_tables/ -> (scenario, its episode seeds)
-TABLES = {"S1": ("S1", range(1000, 1010)), "S2": ("S2", range(1000, 1010)),
-          "S1_50": ("S1", range(1000, 1050))}
+#: the attacked conditions of a five-condition table, in its column order
 CONDITIONS = ("agent1", "agent2", "agent3", "all")
+#: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, attack variant,
+#: attacked conditions)
+TABLES = {"S1": ("S1", range(1000, 1010), "projected", CONDITIONS),
+          "S2": ("S2", range(1000, 1010), "projected", CONDITIONS),
+          "S1_50": ("S1", range(1000, 1050), "projected", CONDITIONS),
+          "S1_50_paper": ("S1", range(1000, 1050), "paper", ("all",))}
 
 
 @cache
@@ -64,10 +68,10 @@ def _table_success(path: Path) -> dict[str, list[str]]:
 
 @pytest.mark.parametrize("table", sorted(TABLES))
 def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
-    scenario, seeds_run = TABLES[table]
+    scenario, seeds_run, variant, conditions = TABLES[table]
     ids = {p: i for i, p in committed().items()}
     per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
-    want_settings = {"scenario": scenario, **PROTOCOL}
+    want_settings = {"scenario": scenario, **PROTOCOL, "variant": variant}
     for e in read_record([ARCHIVES[scenario]]):
         if e["settings"] == want_settings and e["episode"]["seed"] in seeds_run:
             per[(e["checkpoint_id"], e["condition"])].append(
@@ -95,5 +99,5 @@ def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
             return out
 
         assert normal[label] == cells("none"), f"{table} {label}: no attack"
-        assert attacks[label] == [c for cond in CONDITIONS for c in cells(cond)], \
+        assert attacks[label] == [c for cond in conditions for c in cells(cond)], \
             f"{table} {label}: attacks"
