@@ -21,9 +21,8 @@ ARCHIVES = {p.name.split(".")[0]: p
             for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
 #: the seed tables' label of each ``--method`` folder under models/<scenario>/
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
-#: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss), projected unless a table says
-PROTOCOL = {"eps": 0.1, "iterations": 20, "variant": "projected", "loss": "intent",
-            "max_ticks": None}
+#: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss); each table names its variant
+PROTOCOL = {"eps": 0.1, "iterations": 20, "loss": "intent", "max_ticks": None}
 #: the attacked conditions of a five-condition table, in its column order
 CONDITIONS = ("agent1", "agent2", "agent3", "all")
 #: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, attack variant,
