@@ -83,7 +83,9 @@ def _lose_neighbour_3(ros_system, lose):
     feats, ctls, infos = collect_all(ros_system)
     sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=0.5)
     agents = start_agents(ros_system, neighbour_timeout_s=0.1)
-    ctls[1].wait_for(8, timeout_s=60)
+    # on the sim's own tick, not on the probe's count of agent 1's controls: that reader can
+    # match late, and on a quiet machine the 100 ticks were over before it counted 8 (CI)
+    infos.wait_for(1, where=lambda m: m.tick >= 8, timeout_s=60)
     lose(agents[3])
     assert sim.wait_exit(120) == 0
     assert "no control from vehicle(s) [3]" in sim.log(), "agent 3 was lost mid-episode"

@@ -274,8 +274,11 @@ def test_bag_record_info_and_play(live):
 
     replayed = live.collect("/replayed/step_info", StepInfo)
     # --delay: the player's own match comes before our reader knows it; in CI a 0.3 s settle
-    # was not enough (the first 16 of 35 were lost, three attempts in a row)
-    play = ros2(live, "bag", "play", str(bag), "--rate", "4", "--delay", "2", "--remap",
+    # was not enough (the first 16 of 35 were lost, three attempts in a row).
+    # --wait-for-subscribers: in CI the player's match with this probe took over the default
+    # 2 s, three attempts in a row; it returns as soon as the match is there
+    play = ros2(live, "bag", "play", str(bag), "--rate", "4", "--delay", "2",
+                "--wait-for-subscribers", "20", "--remap",
                 "/sim/step_info:=/replayed/step_info")
     assert play.returncode == 0, play.stdout + play.stderr
     assert "starting without subscribers" not in play.stdout + play.stderr
