@@ -1,7 +1,8 @@
 """The committed episode archives (``docs/episodes/*.jsonl.gz``, ``trainer.pack_episodes``) read
 back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
 tables (``trainer.aggregate``): ``docs/seed_tables/<scenario>/`` over 10 episodes per seed and
-``docs/seed_tables/S1_50/`` over the protocol's 50 (``S1_50_paper/``: the printed eq. 6 attack)."""
+``docs/seed_tables/S1_50/`` over the protocol's 50 (``S1_50_paper/``: the same with the printed
+eq. 6 attack)."""
 
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ CONDITIONS = ("agent1", "agent2", "agent3", "all")
 TABLES = {"S1": ("S1", range(1000, 1010), "projected", CONDITIONS),
           "S2": ("S2", range(1000, 1010), "projected", CONDITIONS),
           "S1_50": ("S1", range(1000, 1050), "projected", CONDITIONS),
-          "S1_50_paper": ("S1", range(1000, 1050), "paper", ("all",))}
+          "S1_50_paper": ("S1", range(1000, 1050), "paper", CONDITIONS)}
 
 
 @cache
