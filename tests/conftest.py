@@ -23,3 +23,25 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     for item in items:
         if item.get_closest_marker("system") and not item.get_closest_marker("flaky"):
             item.add_marker(pytest.mark.flaky(reruns=SYSTEM_RERUNS, reruns_delay=2))
+
+
+#: (test id, the first line of its failure) of every attempt that pytest-rerunfailures reran
+_RERUN_REASONS: list[tuple[str, str]] = []
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    """Keep why each rerun attempt failed (the plugin's own summary names the test only)."""
+    if report.outcome != "rerun":
+        return
+    crash = getattr(report.longrepr, "reprcrash", None)
+    text = crash.message if crash is not None else str(report.longrepr)
+    first = next((line.strip() for line in text.splitlines() if line.strip()), "(no message)")
+    _RERUN_REASONS.append((report.nodeid, f"{report.when}: {first[:300]}"))
+
+
+def pytest_terminal_summary(terminalreporter: pytest.TerminalReporter) -> None:
+    """List every rerun with the first line of its failure, so a CI log says why it flaked."""
+    if _RERUN_REASONS:
+        terminalreporter.section("why each rerun was needed")
+        for nodeid, why in _RERUN_REASONS:
+            terminalreporter.write_line(f"RERUN {nodeid} - {why}")
