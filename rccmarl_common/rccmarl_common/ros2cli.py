@@ -440,8 +440,9 @@ def _bag_record(args: argparse.Namespace) -> Result:
 
 def _bag_play(args: argparse.Namespace) -> Result:
     params: dict[str, Any] = {"bag": args.bag_path, "rate": float(args.rate),
-                              "delay_s": float(args.delay),
-                              "wait_for_subscribers_s": float(args.wait_for_subscribers)}
+                              "delay_s": float(args.delay)}
+    if args.wait_for_subscribers is not None:  # else the player's own default
+        params["wait_for_subscribers_s"] = float(args.wait_for_subscribers)
     if args.topics:
         params["topics"] = [_absolute(t) for t in args.topics]
     if args.remap:
@@ -623,10 +624,11 @@ def add_verbs(verbs: Any) -> None:
     p.add_argument("-d", "--delay", type=float, default=0.0,
                    help="Sleep duration before play, in seconds (after the player has matched "
                    "a subscriber on every topic). Negative durations invalid.")
-    p.add_argument("--wait-for-subscribers", type=float, default=2.0, metavar="SECONDS",
+    p.add_argument("--wait-for-subscribers", type=float, default=None, metavar="SECONDS",
                    help="Wait at most this long for a matched subscriber on every topic "
-                   "before play (default 2; 0: do not wait). Not in rosbag2's play: what is "
-                   "published before a volatile reader matches is lost.")
+                   "before play (default: the player's wait_for_subscribers_s; 0: do not "
+                   "wait). Not in rosbag2's play: what is published before a volatile reader "
+                   "matches is lost.")
     p.add_argument("--topics", nargs="+", help="topics to replay (globs allowed); default: all")
     p.add_argument("-m", "--remap", nargs="+", help="list of topics to be remapped: in the "
                    "form \"old_topic1:=new_topic1 old_topic2:=new_topic2 etc.\"")

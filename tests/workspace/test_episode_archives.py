@@ -24,14 +24,13 @@ ARCHIVES = {p.name.split(".")[0]: p
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
 #: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss); each table names its variant
 PROTOCOL = {"eps": 0.1, "iterations": 20, "loss": "intent", "max_ticks": None}
-#: the attacked conditions of a five-condition table, in its column order
+#: the attacked conditions of every table, in its column order
 CONDITIONS = ("agent1", "agent2", "agent3", "all")
-#: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, attack variant,
-#: attacked conditions)
-TABLES = {"S1": ("S1", range(1000, 1010), "projected", CONDITIONS),
-          "S2": ("S2", range(1000, 1010), "projected", CONDITIONS),
-          "S1_50": ("S1", range(1000, 1050), "projected", CONDITIONS),
-          "S1_50_paper": ("S1", range(1000, 1050), "paper", CONDITIONS)}
+#: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, attack variant)
+TABLES = {"S1": ("S1", range(1000, 1010), "projected"),
+          "S2": ("S2", range(1000, 1010), "projected"),
+          "S1_50": ("S1", range(1000, 1050), "projected"),
+          "S1_50_paper": ("S1", range(1000, 1050), "paper")}
 
 
 @cache
@@ -68,7 +67,7 @@ def _table_success(path: Path) -> dict[str, list[str]]:
 
 @pytest.mark.parametrize("table", sorted(TABLES))
 def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
-    scenario, seeds_run, variant, conditions = TABLES[table]
+    scenario, seeds_run, variant = TABLES[table]
     ids = {p: i for i, p in committed().items()}
     per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     want_settings = {"scenario": scenario, **PROTOCOL, "variant": variant}
@@ -99,5 +98,5 @@ def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
             return out
 
         assert normal[label] == cells("none"), f"{table} {label}: no attack"
-        assert attacks[label] == [c for cond in conditions for c in cells(cond)], \
+        assert attacks[label] == [c for cond in CONDITIONS for c in cells(cond)], \
             f"{table} {label}: attacks"
