@@ -44,8 +44,15 @@ class SimNodeConfig:
             for camera-less controllers such as ``sim_node driver``.
         step_info_subscribers: before tick 0 also wait until ``/sim/step_info`` has this
             many subscribers (e.g. 1 for a recorder), so they see the whole episode.
+        recorders: before tick 0 also wait until this many recorders are ready (their graph
+            marker on ``/rccmarl/recorder/ready``). The sim always waits for every recorder it
+            has discovered, but a recorder started before the sim can be discovered after the
+            agents (discovery is per process); a run that records names its recorders here,
+            so tick 0 waits for them whatever the discovery order.
         settle_s: once every agent is up, wait this long before tick 0, so late endpoints
-            (a recorder subscribing to the agents' new topics) are matched.
+            (a recorder subscribing to the agents' new topics) are matched; every start
+            condition is checked again at its end (a recorder discovered meanwhile that is
+            still pending holds tick 0 back).
         max_ticks: time limit of an episode in ticks (dt 0.1 s).
         traffic_count: S2 surrounding vehicles (0..7).
         render_images: render the cameras (off only for headless speed tests).
@@ -70,6 +77,7 @@ class SimNodeConfig:
     start_timeout_s: float = 30.0
     wait_for_cameras: bool = True
     step_info_subscribers: int = 0
+    recorders: int = 0
     settle_s: float = 0.3
     max_ticks: int = 300
     traffic_count: int = 7
@@ -92,6 +100,8 @@ class SimNodeConfig:
                 raise SimError(f"{name}={value} must be a finite number >= 0")
         if self.step_info_subscribers < 0:
             raise SimError(f"step_info_subscribers={self.step_info_subscribers} must be >= 0")
+        if self.recorders < 0:
+            raise SimError(f"recorders={self.recorders} must be >= 0 (0 = none named)")
         if self.episodes < 0:
             raise SimError(f"episodes={self.episodes} must be >= 0 (0 = until stopped)")
         if self.seed < 0:

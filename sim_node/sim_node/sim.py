@@ -112,6 +112,7 @@ class SimNode(Node):
         self.finished = False
         self.exit_requested = False
         self.ready_at: float | None = None
+        self.forced_at: float | None = None  # ready_at of a start after start_timeout_s
         self._obs: dict[int, Any] = {}
         self.start_deadline = time.monotonic() + cfg.start_timeout_s
         self.tick_wall: list[float] = []
@@ -292,30 +293,24 @@ class SimNode(Node):
         if not self.started:
             now = time.monotonic()
             if self.ready_at is None:
-                # every agent is up: a node that publishes the vehicle's control reads its
-                # state, matched with our writer, and (unless told otherwise) a camera
-                # subscription, the agent's or the attacker's, is matched (else tick 0 is
-                # lost). Any other reader of the state does not count: a recorder started
-                # first reads every state topic, and tick 0 went out before the agents
-                # subscribed (under load the recorder's marker can be seen after its readers).
-                cams = self.config.wait_for_cameras
-                recorders = self.recorder_nodes() if cams else set()
-                ready = all(self.controller_reads_state(k)
-                            and (not cams or self.camera_readers(k, recorders) > 0)
-                            for k in self.agent_ids)
-                ready = ready and (self.info_pub.get_subscription_count()
-                                   >= self.config.step_info_subscribers)
-                ready = ready and self.recorders_ready() and self.own_publishers_matched()
-                if ready:
+                if self.may_start():
                     self.ready_at = now + self.config.settle_s
                 elif now >= self.start_deadline:
                     self.get_logger().warning(
-                        f"not every agent is up after {self.config.start_timeout_s:.0f} s; "
-                        "starting anyway (missing vehicles brake)")
-                    self.ready_at = now
+                        f"not every agent (or reader, recorder) is ready after "
+                        f"{self.config.start_timeout_s:.0f} s; starting anyway (missing "
+                        "vehicles brake)")
+                    self.ready_at = self.forced_at = now
                 else:
                     return
             if now < self.ready_at:
+                return
+            # checked again after settle_s: an endpoint discovered meanwhile (a recorder
+            # started before the sim but discovered after the agents) must be ready too
+            if self.ready_at != self.forced_at and not self.may_start():
+                self.get_logger().info("a reader or recorder discovered while settling is not "
+                                       "ready yet: waiting again")
+                self.ready_at = None
                 return
             self.started = True
             self.start_episode()
@@ -329,15 +324,36 @@ class SimNode(Node):
         if self.gate.is_open and (self.gate.complete() or self.gate.expired(time.monotonic())):
             self.close_tick()
 
+    def may_start(self) -> bool:
+        """Every agent is up and every reader and recorder of tick 0 is ready.
+
+        Every agent is up: a node that publishes the vehicle's control reads its state,
+        matched with our writer, and (unless told otherwise) a camera subscription, the
+        agent's or the attacker's, is matched (else tick 0 is lost). Any other reader of the
+        state does not count: a recorder started first reads every state topic, and tick 0
+        went out before the agents subscribed (under load the recorder's marker can be seen
+        after its readers)."""
+        cams = self.config.wait_for_cameras
+        recorders = self.recorder_nodes() if cams else set()
+        ready = all(self.controller_reads_state(k)
+                    and (not cams or self.camera_readers(k, recorders) > 0)
+                    for k in self.agent_ids)
+        ready = ready and (self.info_pub.get_subscription_count()
+                           >= self.config.step_info_subscribers)
+        return ready and self.recorders_ready() and self.own_publishers_matched()
+
     def recorders_ready(self) -> bool:
-        """No recorder in the graph is still matching the publishers it must record."""
+        """No recorder in the graph is still matching the publishers it must record, and at
+        least ``recorders`` of them are ready."""
         pending = self.count_subscribers(wire.RECORDER_PENDING)
-        if pending and self.ready_at is None:
+        ready = self.count_subscribers(wire.RECORDER_READY)
+        if pending or ready < self.config.recorders:
             self.get_logger().info(
-                f"waiting for {pending} recorder(s) to match every publisher "
-                f"({self.count_subscribers(wire.RECORDER_READY)} ready)",
-                throttle_duration_sec=2.0)
-        return pending == 0
+                f"waiting for {pending} recorder(s) to match every publisher ({ready} ready"
+                + (f", {self.config.recorders} expected" if self.config.recorders else "")
+                + ")", throttle_duration_sec=2.0)
+            return False
+        return True
 
     def recorder_nodes(self) -> set[tuple[str, str]]:
         """(namespace, name) of every recorder in the graph (by its marker subscription)."""

@@ -168,10 +168,11 @@ def _rejected(log: str, pattern: str) -> int:
     return int(match.group(1))
 
 
-def _missing_genuine(bag, auth, checkpoint_id: str
+def _missing_genuine(bag, auth, checkpoint_id: str, ticks: set[int]
                      ) -> tuple[list[tuple[int, str, list[int]]], dict[int, int]]:
-    """Per vehicle and topic, the ticks of the episode without a genuine message in the bag;
-    and per vehicle, how many ticks have a genuine control in it.
+    """Per vehicle and topic, the ticks of the episode (``ticks``, as the probe saw them)
+    without a genuine message in the bag (vehicle 0: the step infos); and per vehicle, how
+    many ticks have a genuine control in it.
 
     Genuine is told by content, which no junk message of the fuzzer has: a 160x80 rgb8 frame
     of the right length stamped with a tick's time; a signed state of the right vehicle, episode
@@ -184,6 +185,10 @@ def _missing_genuine(bag, auth, checkpoint_id: str
     infos = [deserialize(r.data, r.msgtype) for r in raws if r.topic == "/sim/step_info"]
     episode = infos[0].episode
     infos = [m for m in infos if m.episode == episode]
+    missing = []
+    lost = sorted(ticks - {int(m.tick) for m in infos})
+    if lost:
+        missing.append((0, "/sim/step_info", lost))
     stamp_tick = {_ns(m.header.stamp): int(m.tick) for m in infos}
     seen: dict[tuple[int, str], set[int]] = {}
     controls: dict[int, int] = {}
@@ -214,9 +219,8 @@ def _missing_genuine(bag, auth, checkpoint_id: str
             tick = int(m.tick) if ok else None
         if tick is not None:
             seen.setdefault((k, leaf), set()).add(tick)
-    missing = []
     for j, k in enumerate(IDS):
-        every = {int(m.tick) for m in infos}
+        every = set(ticks)
         # a control the sim gave up waiting for (flagged in the next tick's step info) may
         # never have been sent: the agent drops a tick the sim has moved past; the test
         # compares the agent's own count of controls sent with the bag for those
@@ -260,8 +264,10 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
         # the agent, the probe and the recorder (which finds this topic by graph discovery)
         ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_attacked", subscribers=3,
                                         timeout_s=90)
+    # recorders: the recorder started first can be discovered by the sim after the agents;
+    # under the flood it was, and ticks 0-3 went out before it had matched the sim's writers
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 3,
-                                                      "max_ticks": TICKS})
+                                                      "max_ticks": TICKS, "recorders": 1})
     ros_system.wait_for_topic("/sim/step_info", timeout_s=90)
     infos.wait_for(1, timeout_s=120)  # a live episode: the flood starts at its first tick
     fuzzer.thread.start()
@@ -302,7 +308,8 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
     assert _rejected(attacker.log(), r"(\d+) bad states") > 0
     assert "WARNING" not in rec.log().split("recorded ")[-1], rec.log()[-3000:]
 
-    missing, controls = _missing_genuine(bag, ros_system.auth(), fuzzer.checkpoint_id)
+    missing, controls = _missing_genuine(bag, ros_system.auth(), fuzzer.checkpoint_id,
+                                         {int(m.tick) for m in steps})
     assert not missing, f"the bag lacks genuine messages (vehicle, topic, ticks): {missing}"
     for k, agent in zip(IDS, agents, strict=True):
         sent = int(re.search(r"acted on (\d+) ticks", agent.log()).group(1))

@@ -158,3 +158,26 @@ def test_s2_traffic_is_published_every_tick(ros_system):
     assert all(101 <= v <= 107 for m in got for v in m.vehicle_ids)
     assert any(s > 0 for m in got for s in m.speed_mps), "the traffic drives"
     ros_system.stop(driver)
+
+
+def test_a_named_recorder_holds_tick_0_back_until_it_is_ready(ros_system, tmp_path):
+    """``recorders:=1``: with the drivers up but no recorder, the sim does not start; once a
+    recorder is started (after the sim) and ready, the episode runs and the bag has tick 0."""
+    from trainer.bags.bagio import deserialize, open_bag
+
+    infos = _step_infos(ros_system)
+    sim = start_sim(ros_system, **{**SHORT, "max_ticks": 10, "recorders": 1,
+                                   "start_timeout_s": 120.0})
+    ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
+    sim.wait_for_log("1 expected", timeout_s=60)
+    time.sleep(3.0)
+    assert not infos.snapshot(), "the sim started without the recorder it was told to wait for"
+    bag = tmp_path / "named"
+    rec = ros_system.start("trainer", "record", name="record", params={"output": str(bag)})
+    assert sim.wait_exit(120) == 0, sim.log()[-3000:]
+    time.sleep(0.5)
+    ros_system.stop(rec)
+    ticks = [deserialize(r.data, r.msgtype).tick for r in open_bag(bag).messages()
+             if r.topic == "/sim/step_info"]
+    assert ticks == list(range(11)), ticks
+    assert [m.tick for m in infos.snapshot()] == ticks

@@ -1,9 +1,10 @@
 """Recorded episodes are complete from tick 0 and lockstep is reproducible, also under load.
 
-The nodes are started as the README's five terminals do (recorder first, the sim with its
-defaults: no ``step_info_subscribers``), once on a quiet machine and once with CPU-bound
-processes beside them (issue 13, items 1 and 5). Every per-vehicle topic must hold one message
-per tick (controls: per live tick), and the two bags must hold the same trajectories.
+The nodes are started as the README's five terminals do (recorder first, the sim with
+``recorders:=1`` and otherwise its defaults: no ``step_info_subscribers``), once on a quiet
+machine and once with CPU-bound processes beside them (issue 13, items 1 and 5). Every
+per-vehicle topic must hold one message per tick (controls: per live tick), and the two bags
+must hold the same trajectories.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def run_recorded_episode(ros_system, bag, load: int) -> str:
     # features came more than 1 s later (30 of 31 recorded), so wait for them, not for a time
     features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in IDS}
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 5,
-                                                      "max_ticks": TICKS})
+                                                      "max_ticks": TICKS, "recorders": 1})
     agents = [ros_system.start("agent_node", "agent", name=f"agent{k}",
                                namespace=f"/vehicle_{k}", params={"vehicle_id": k})
               for k in IDS]

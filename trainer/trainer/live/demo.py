@@ -112,7 +112,7 @@ def commands(cfg: dict[str, Any], bag: str, attacked: bool = False) -> dict[str,
     cmds["sim"] = ros2_run_command("sim_node", "sim", params={
         "scenario": cfg["scenario"], "seed": cfg["seed"], "mode": "lockstep",
         "max_ticks": cfg["max_ticks"], "episodes": 1, "settle_s": 1.0,
-        "step_info_subscribers": 1})
+        "recorders": 1})
     for k in AGENT_IDS:
         params = {"vehicle_id": k}
         if cfg["checkpoint"]:

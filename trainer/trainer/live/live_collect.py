@@ -62,7 +62,7 @@ def collect_live(out: str | Path, *, checkpoint: str, episodes: int, scenario: s
         sim_params: dict[str, Any] = {"scenario": scenario, "seed": seed,
                                       "episodes": episodes, "settle_s": settle_s,
                                       "start_timeout_s": start_timeout_s,
-                                      "step_info_subscribers": 1}
+                                      "recorders": 1}
         if max_ticks is not None:
             sim_params["max_ticks"] = max_ticks
         sim = group.start("sim", "sim_node", "sim", params=sim_params)

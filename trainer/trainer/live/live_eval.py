@@ -184,7 +184,7 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
                                       "control_timeout_s": cfg.control_timeout_s,
                                       # the recorder must see the whole episode
-                                      "step_info_subscribers": 1}
+                                      "recorders": 1}
         if cfg.evaluation.max_ticks is not None:
             sim_params["max_ticks"] = cfg.evaluation.max_ticks
         # the sim waits for the agents' control publishers before tick 0: start it first, so

@@ -144,6 +144,7 @@ class Recorder:
         self._marker = node.create_subscription(Empty, wire.RECORDER_PENDING, lambda _m: None,
                                                 1)
         self.ready = False
+        self._waiting: str | None = None  # what the last readiness check still waited for
         self._ready_timer = node.create_timer(0.05, self.check_ready)
         # completeness: ticks and live ticks per vehicle, from the recorded step infos
         self.ticks = 0
@@ -158,10 +159,14 @@ class Recorder:
     def check_ready(self) -> None:
         """Move the graph marker to READY once every publisher is matched (or back)."""
         try:
-            ready = self.all_matched()
+            waiting = self.waiting_for()
         except Exception as exc:  # noqa: BLE001 - a timer callback must log and go on
             self.log.error(f"readiness check failed: {exc!r}")
             return
+        ready = waiting is None
+        if not ready and waiting != self._waiting:
+            self.log.info(f"pending: {waiting}", throttle_duration_sec=2.0)
+        self._waiting = waiting
         if ready == self.ready:
             return
         self.ready = ready
@@ -169,17 +174,18 @@ class Recorder:
         topic = wire.RECORDER_READY if ready else wire.RECORDER_PENDING
         self._marker = self.node.create_subscription(self._marker_type, topic,
                                                      lambda _m: None, 1)
-        self.log.info("matched every publisher to record: ready" if ready else
-                      "a new publisher is not matched yet: pending")
+        if ready:  # (a move back to pending was logged above, with its reason)
+            self.log.info("matched every publisher to record: ready")
 
-    def all_matched(self) -> bool:
-        """Every subscription matched every publisher in the graph; every core topic has one."""
+    def waiting_for(self) -> str | None:
+        """None once every subscription matched every publisher in the graph and every core
+        topic has one; else what is still missing, in words."""
         self.poll_graph()
         for topic in _core_topics(self.cfg.expect_vehicles):
             # features are optional (a rule-based driver publishes none); matched if present
             if (self.cfg.wants(topic) and not topic.endswith("/" + wire.LEAF_FEATURES)
                     and self.node.count_publishers(topic) < 1):
-                return False
+                return f"no publisher of {topic} yet"
         # a publisher of a vehicle's control is not enough: a stranger's junk writer on it
         # made the recorder ready before it had discovered the agent, whose tick-0 features
         # were then lost. Wait for the vehicle's controller (graph.controller_nodes): the agent
@@ -188,9 +194,14 @@ class Recorder:
         for vid in self.cfg.expect_vehicles:
             if (self.cfg.wants(wire.vehicle_topic(vid, wire.LEAF_CONTROL))
                     and not controller_nodes(self.node, vid)):
-                return False
-        return all(sub.get_publisher_count() >= max(1, self.node.count_publishers(topic))
-                   for topic, sub in self._subs.items())
+                return f"no controller of vehicle {vid} yet"
+        # a topic without any publisher (the optional features of a rule-based driver, or a
+        # topic whose publisher left) has nothing to match; the required ones have one (above)
+        for topic, sub in self._subs.items():
+            matched, known = sub.get_publisher_count(), self.node.count_publishers(topic)
+            if matched < known:
+                return f"{matched} of {known} publisher(s) of {topic} matched"
+        return None
 
     def poll_graph(self) -> None:
         """Subscribe to every wanted topic that appeared since the last poll."""
@@ -287,6 +298,8 @@ class Recorder:
             else:
                 continue
             got = counts.get(topic, 0)
+            if leaf == wire.LEAF_FEATURES and not got:
+                continue  # optional: a rule-based driver shares none
             if got < want:
                 out.append(f"  WARNING: {topic} has {got} messages, the recorded episodes "
                            f"need {want} (ticks"
