@@ -347,13 +347,15 @@ class SimNode(Node):
         least ``recorders`` of them are ready."""
         pending = self.count_subscribers(wire.RECORDER_PENDING)
         ready = self.count_subscribers(wire.RECORDER_READY)
-        if pending or ready < self.config.recorders:
+        if pending:
             self.get_logger().info(
-                f"waiting for {pending} recorder(s) to match every publisher ({ready} ready"
-                + (f", {self.config.recorders} expected" if self.config.recorders else "")
-                + ")", throttle_duration_sec=2.0)
-            return False
-        return True
+                f"waiting for {pending} recorder(s) to match every publisher ({ready} ready)",
+                throttle_duration_sec=2.0)
+        elif ready < self.config.recorders:
+            self.get_logger().info(
+                f"waiting for recorders: {ready} ready, {self.config.recorders} expected "
+                "(recorders parameter)", throttle_duration_sec=2.0)
+        return not pending and ready >= self.config.recorders
 
     def recorder_nodes(self) -> set[tuple[str, str]]:
         """(namespace, name) of every recorder in the graph (by its marker subscription)."""

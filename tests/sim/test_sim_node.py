@@ -169,7 +169,7 @@ def test_a_named_recorder_holds_tick_0_back_until_it_is_ready(ros_system, tmp_pa
     sim = start_sim(ros_system, **{**SHORT, "max_ticks": 10, "recorders": 1,
                                    "start_timeout_s": 120.0})
     ros_system.start("sim_node", "driver", params={"vehicle_ids": [1, 2, 3]})
-    sim.wait_for_log("1 expected", timeout_s=60)
+    sim.wait_for_log("0 ready, 1 expected", timeout_s=60)
     time.sleep(3.0)
     assert not infos.snapshot(), "the sim started without the recorder it was told to wait for"
     bag = tmp_path / "named"
