@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections import Counter
 
@@ -88,7 +89,9 @@ def _lose_neighbour_3(ros_system, lose):
     infos.wait_for(1, where=lambda m: m.tick >= 8, timeout_s=60)
     lose(agents[3])
     assert sim.wait_exit(120) == 0
-    assert "no control from vehicle(s) [3]" in sim.log(), "agent 3 was lost mid-episode"
+    # (another vehicle may time out on the same tick: agent 1 is checked below, on step info)
+    assert re.search(r"no control from vehicle\(s\) \[(\d+, )*3\]", sim.log()), \
+        f"agent 3 was lost mid-episode:\n{sim.log()[-3000:]}"
     infos.wait_for(1, where=lambda m: m.episode_done, timeout_s=10)
     steps = infos.snapshot()
     # the sim's own account (the probe's control reader may match after the first ticks):
