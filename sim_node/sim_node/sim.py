@@ -112,7 +112,6 @@ class SimNode(Node):
         self.finished = False
         self.exit_requested = False
         self.ready_at: float | None = None
-        self.forced_at: float | None = None  # ready_at of a start after start_timeout_s
         self._obs: dict[int, Any] = {}
         self.start_deadline = time.monotonic() + cfg.start_timeout_s
         self.tick_wall: list[float] = []
@@ -300,14 +299,16 @@ class SimNode(Node):
                         f"not every agent (or reader, recorder) is ready after "
                         f"{self.config.start_timeout_s:.0f} s; starting anyway (missing "
                         "vehicles brake)")
-                    self.ready_at = self.forced_at = now
+                    self.started = True
+                    self.start_episode()
+                    return
                 else:
                     return
             if now < self.ready_at:
                 return
             # checked again after settle_s: an endpoint discovered meanwhile (a recorder
             # started before the sim but discovered after the agents) must be ready too
-            if self.ready_at != self.forced_at and not self.may_start():
+            if not self.may_start():
                 self.get_logger().info("a reader or recorder discovered while settling is not "
                                        "ready yet: waiting again")
                 self.ready_at = None
