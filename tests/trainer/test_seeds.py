@@ -73,6 +73,21 @@ def test_mean_and_sample_sd_over_seeds(tmp_path: Path) -> None:
         assert (out / fig).stat().st_size > 1000
 
 
+def test_a_method_with_one_seed_gets_its_mean_without_a_spread(tmp_path: Path) -> None:
+    # The sd of one seed is undefined: its cells print the mean alone, the others mean ± sd.
+    a = _results(tmp_path / "s0", {"ERNIE": ("e0", [0.2, 0.4, 0.6]),
+                                   "R-CCMARL": ("r0", [1.0, 0.5, 1.0])})
+    b = _results(tmp_path / "s1", {"R-CCMARL": ("r1", [0.8, 0.7, 1.0])})
+    out = tmp_path / "agg"
+    assert main(["--results", str(a), str(b), "--out", str(out)]) == 0
+    rows = {r[0]: r for r in _rows(out / "table_attacks.csv")[1:] if r[1] == "Success rate"}
+    assert rows["ERNIE (n=1)"][2:5] == ["0.20", "0.40", "0.60"]
+    assert rows["R-CCMARL (n=2)"][2:5] == ["0.90 ± 0.14", "0.60 ± 0.14", "1.00 ± 0.00"]
+    team = {(r[0], r[1]): r[2:] for r in _rows(out / "table_team.csv")[1:]}
+    assert team[("ERNIE (n=1)", "No attack")] == ["305.00", "-6.00"]
+    assert team[("R-CCMARL (n=2)", "No attack")] == ["305.00 ± 0.00", "-6.00 ± 0.00"]
+
+
 @pytest.mark.parametrize("bad", ["protocol", "same_checkpoint", "missing", "damaged"])
 def test_folders_that_cannot_be_seeds_are_refused(bad: str, tmp_path: Path,
                                                   capsys: pytest.CaptureFixture[str]) -> None:

@@ -147,8 +147,9 @@ def _mean_deviation(devs: list[Any]) -> list[list[list[float | None]]]:
     return [[[None if np.isnan(x) else float(x) for x in a] for a in t] for t in mean]
 
 
-def _pm(mean: float, sd: float) -> str:
-    return f"{mean:.2f} ± {sd:.2f}"
+def _pm(mean: float, sd: float, seeds: int) -> str:
+    """``mean ± sd``; the mean alone for one seed, whose spread over seeds is undefined."""
+    return f"{mean:.2f}" if seeds == 1 else f"{mean:.2f} ± {sd:.2f}"
 
 
 def write_seed_outputs(out: str | Path, agg: dict[str, Any]) -> list[str]:
@@ -161,13 +162,15 @@ def write_seed_outputs(out: str | Path, agg: dict[str, Any]) -> list[str]:
     label_of = {f"{lb} (n={m['seeds']})": lb for lb, m in methods.items()}
 
     def cells(label: str, cond: str, key: str) -> list[str]:
-        s = methods[label_of[label]]["conditions"][cond][key]
-        return list(map(_pm, s["mean"], s["sd"]))
+        m = methods[label_of[label]]
+        s = m["conditions"][cond][key]
+        return [_pm(mean, sd, m["seeds"]) for mean, sd in zip(s["mean"], s["sd"])]
 
     def team(label: str, cond: str) -> tuple[str, str]:
-        s = methods[label_of[label]]["conditions"][cond]
-        return (_pm(s["team_reward"]["mean"], s["team_reward"]["sd"]),
-                _pm(s["team_risk"]["mean"], s["team_risk"]["sd"]))
+        m = methods[label_of[label]]
+        s = m["conditions"][cond]
+        return (_pm(s["team_reward"]["mean"], s["team_reward"]["sd"], m["seeds"]),
+                _pm(s["team_risk"]["mean"], s["team_risk"]["sd"], m["seeds"]))
 
     over = "mean ± sd over training seeds"
     written = write_result_tables(target, list(label_of), conds, cells, team, {
