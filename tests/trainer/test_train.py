@@ -209,6 +209,72 @@ def test_behaviour_clone_round_without_an_ended_agent(
     assert "bc/goal_rate" not in _tb_scalars(tmp_path / "tb")
 
 
+@pytest.mark.slow
+def test_behaviour_clone_from_a_teacher_labels_its_clean_mean_and_drives_attacked(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """--bc-teacher: the labels are the teacher's clean Beta means; --bc-drive-attack-steps:
+    every second DAgger episode the student drives under the evaluation's attack."""
+    pytest.importorskip("pybullet")
+    from test_ppo import TINY_MODEL
+
+    import trainer.learning.train as train_mod
+    from attacker_node.bim import AttackConfig
+    from sim_node.core.config import SimConfig
+    from sim_node.core.env import IntersectionEnv
+    from trainer.rollout.step import TickView, policy_step
+
+    teacher = train_mod._seeded_model(TINY_MODEL, 1)
+    student = train_mod._seeded_model(TINY_MODEL, 2)
+    attacked_ticks: list[list[int]] = []
+    real = train_mod.attacked_features
+
+    def counting(model, attack, sel, *rest):  # type: ignore[no-untyped-def]
+        assert model is student and attack.iterations == 2
+        attacked_ticks.append(list(sel))
+        return real(model, attack, sel, *rest)
+
+    monkeypatch.setattr(train_mod, "attacked_features", counting)
+    env = IntersectionEnv(SimConfig(scenario="S1", render_images=True, max_ticks=2))
+    data = train_mod._CloneData()
+    try:
+        roll = train_mod._clone_rollouts(
+            env, data, 12, np.random.default_rng(0), np.random.default_rng(1), 0.1, student,
+            teacher, AttackConfig(eps=0.1, iterations=2))
+    finally:
+        env.close()
+    # 3 agents x 2 ticks: two episodes, the second one attacked on both ticks, every agent
+    assert roll["episodes"] == 2.0 and roll["attacked_agents_ended"] == 3.0
+    assert attacked_ticks == [[0, 1, 2], [0, 1, 2]]
+    for frame in range(len(data.labels)):
+        tick = TickView(vids=[1, 2, 3], images=data.images[frame],
+                        numeric=data.numeric[frame], positions=data.positions[frame],
+                        yaw_rad=np.zeros(3), alive=data.alive[frame])
+        want = policy_step(teacher, tick).out.mean().numpy()
+        np.testing.assert_allclose(data.labels[frame], want, rtol=1e-6)
+
+
+def test_cli_bc_passes_the_teacher_and_refuses_an_attack_without_a_budget(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+        caplog: pytest.LogCaptureFixture) -> None:
+    from test_ppo import TINY_MODEL
+
+    import trainer.learning.train as train_mod
+
+    teacher = tmp_path / "teacher.pt"
+    ckpt_id = save_checkpoint(teacher, train_mod._seeded_model(TINY_MODEL, 1), method="rccmarl")
+    seen: dict[str, object] = {}
+    monkeypatch.setattr(train_mod, "behaviour_clone", lambda path, **kw: seen.update(kw) or {})
+    assert main(["--method", "bc", "--out", str(tmp_path / "bc"), "--bc-teacher", str(teacher),
+                 "--bc-adv-eps", "0.1", "--bc-drive-attack-steps", "5"]) == 0
+    assert seen["drive_attack_steps"] == 5 and seen["teacher"] is not None
+    assert seen["teacher_id"] == f"{teacher} (id {ckpt_id})"
+    assert main(["--method", "bc", "--out", str(tmp_path / "bc2"),
+                 "--bc-drive-attack-steps", "5"]) == 2
+    assert "--bc-drive-attack-steps must be >= 0, and > 0 only with --bc-adv-eps > 0" in (
+        caplog.text)
+    assert "Traceback" not in caplog.text
+
+
 def test_cli_bc_writes_tensorboard_under_out(tmp_path: Path,
                                              monkeypatch: pytest.MonkeyPatch) -> None:
     import trainer.learning.train as train_mod

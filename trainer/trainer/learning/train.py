@@ -59,7 +59,7 @@ from trainer.learning.ppo import (
     neighbour_slots,
     ppo_update,
 )
-from trainer.rollout.step import commands, observe, policy_step
+from trainer.rollout.step import attacked_features, commands, observe, policy_step
 
 __all__ = ["Trainer", "behaviour_clone", "main"]
 
@@ -398,32 +398,52 @@ class _CloneData:
 def _clone_rollouts(
     env: Any, data: _CloneData, samples: int, seed_rng: np.random.Generator,
     noise_rng: np.random.Generator, steer_noise: float, model: UniversalPolicy | None,
+    teacher: UniversalPolicy | None = None, drive_attack: Any = None,
 ) -> dict[str, float]:
-    """Drive ``samples`` agent-ticks, labelling every live agent with the autopilot command.
+    """Drive ``samples`` agent-ticks, labelling every live agent with the expert's command.
 
-    ``model`` None: the autopilot drives (plus steering noise); otherwise the policy's Beta
-    mean drives (DAgger: states the learner visits, labels from the expert).
+    The expert is the autopilot, or with ``teacher`` that policy's clean Beta mean
+    (distillation). ``model`` None: the expert drives (plus steering noise); otherwise the
+    policy's Beta mean drives (DAgger: states the learner visits, labels from the expert), and
+    with ``drive_attack`` (an ``AttackConfig``) every second episode it drives with every
+    agent's camera attacked, as the evaluation attacks it, so that the states an attack leads
+    to are labelled too (the labels always come from the clean images).
     """
     from sim_node.core.autopilot import drive
 
     target = data.samples + samples
     episodes = goals = ended = 0
+    attacked_goals = attacked_ended = 0
     while data.samples < target:
         obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
         vids = sorted(obs)
+        under_attack = model is not None and drive_attack is not None and episodes % 2 == 1
         episodes += 1
         while True:
             tick = observe(obs, vids)
             alive = tick.alive
-            labels = drive(env, [v for v, a in zip(vids, alive) if a])
-            raw = np.full((len(vids), 2), 0.5, np.float32)
-            for i, v in enumerate(vids):
-                if alive[i]:
-                    cmd = labels[v]
-                    raw[i] = command_to_raw(cmd.steer, cmd.throttle)
+            if teacher is None:
+                labels = drive(env, [v for v, a in zip(vids, alive) if a])
+                raw = np.full((len(vids), 2), 0.5, np.float32)
+                for i, v in enumerate(vids):
+                    if alive[i]:
+                        cmd = labels[v]
+                        raw[i] = command_to_raw(cmd.steer, cmd.throttle)
+            else:
+                raw = policy_step(teacher, tick).out.mean().numpy().astype(np.float32)
+                raw[~alive] = 0.5
             if model is None:
                 act = raw.copy()
                 act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
+            elif under_attack and alive.any():
+                sel = [i for i in range(len(vids)) if alive[i]]
+
+                def hook(x: Any, num: Any, clean: Any, idx: Any, mask: Any,
+                         sel: list[int] = sel, model: UniversalPolicy = model) -> Any:
+                    return attacked_features(model, drive_attack, sel, x, num, clean, idx,
+                                             mask)[0]
+
+                act = policy_step(model, tick, hook).out.mean().numpy()
             else:
                 act = policy_step(model, tick).out.mean().numpy()
             steer, throttle = raw_to_command(act[:, 0], act[:, 1])
@@ -441,8 +461,13 @@ def _clone_rollouts(
                 statuses = np.asarray(res.info.statuses)
                 goals += int(np.sum(statuses == Status.GOAL))
                 ended += int(np.sum(statuses != Status.ACTIVE))
+                if under_attack:
+                    attacked_goals += int(np.sum(statuses == Status.GOAL))
+                    attacked_ended += int(np.sum(statuses != Status.ACTIVE))
                 break
-    return {"episodes": float(episodes), "agents_ended": float(ended), "goals": float(goals)}
+    return {"episodes": float(episodes), "agents_ended": float(ended), "goals": float(goals),
+            "attacked_agents_ended": float(attacked_ended),
+            "attacked_goals": float(attacked_goals)}
 
 
 def _clone_fit(
@@ -532,11 +557,19 @@ def behaviour_clone(
     adv_eps: float = 0.0,
     adv_steps: int = 2,
     init_model: UniversalPolicy | None = None,
+    teacher: UniversalPolicy | None = None,
+    teacher_id: str = "",
+    drive_attack_steps: int = 0,
 ) -> dict[str, float]:
     """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
 
     ``init_model`` continues from given weights (e.g. the shipped clone) instead of a seeded
-    initialisation; ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`).
+    initialisation; ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`). ``teacher``
+    replaces the autopilot as the expert (its clean Beta mean is the label, and it drives round
+    0): with ``adv_eps`` > 0 that distils a policy into one that acts on attacked images as it
+    does on clean ones. ``drive_attack_steps`` > 0: in the DAgger rounds every second episode
+    is driven under the evaluation's attack (projected BIM of that many steps at ``adv_eps``,
+    intent loss, on every agent), so the states an attack leads to get labels.
 
     Round 0 lets ``sim_node.core.autopilot`` drive (its command plus uniform steering noise of
     +-``steer_noise`` executed, the clean command as the label). Plain cloning drifts off the
@@ -565,6 +598,14 @@ def behaviour_clone(
     sim_kwargs.update(sim_overrides or {})
     env = IntersectionEnv(SimConfig(**sim_kwargs))
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    drive_attack = None
+    if drive_attack_steps > 0:
+        from attacker_node.bim import AttackConfig
+
+        drive_attack = AttackConfig(eps=adv_eps, iterations=drive_attack_steps,
+                                    variant="projected", loss="intent", seed=seed)
+    if teacher is not None:
+        teacher.eval()
     data = _CloneData()
     result: dict[str, float] = {}
     writer = None
@@ -575,15 +616,20 @@ def behaviour_clone(
     try:
         for round_ in range(dagger_rounds + 1):
             roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
-                                   None if round_ == 0 else model)
+                                   None if round_ == 0 else model, teacher, drive_attack)
             nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle,
                                   adv_eps, adv_steps)
-            driver = "autopilot" if round_ == 0 else "policy"
+            expert = "autopilot" if teacher is None else "teacher"
+            driver = expert if round_ == 0 else "policy"
             ended = int(roll["agents_ended"])
             # A round can end before any agent does (few samples, long episodes): say so
             # rather than log a rate of nothing.
             goals = (f"goal rate {roll['goals'] / ended:.2f} of {ended} agents that ended"
                      if ended else "no agent ended")
+            attacked_ended = int(roll["attacked_agents_ended"])
+            if attacked_ended:
+                goals += (f", {roll['attacked_goals'] / attacked_ended:.2f} of the "
+                          f"{attacked_ended} that ended under attack")
             _LOG.info("bc round %d/%d (%s drove, %s) | %d samples | nll %.4f | "
                       "mean-action abs error %.4f", round_, dagger_rounds, driver, goals,
                       data.samples, nll, mae)
@@ -592,7 +638,11 @@ def behaviour_clone(
             if ended:
                 round_stats["goal_rate"] = roll["goals"] / ended
                 result[f"goal_rate_round{round_}"] = round_stats["goal_rate"]
-            result.update({k: v for k, v in round_stats.items() if k != "goal_rate"})
+            if attacked_ended:
+                round_stats["attacked_goal_rate"] = roll["attacked_goals"] / attacked_ended
+                result[f"attacked_goal_rate_round{round_}"] = round_stats["attacked_goal_rate"]
+            result.update({k: v for k, v in round_stats.items()
+                           if k not in ("goal_rate", "attacked_goal_rate")})
             if writer is not None:
                 for key, value in round_stats.items():
                     writer.add_scalar(f"bc/{key}", value, round_)
@@ -607,7 +657,10 @@ def behaviour_clone(
                "seed": seed, "scenario": scenario, "final_nll": result["nll"],
                "final_mean_abs_error": result["mean_abs_error"],
                "adv_eps": adv_eps, "adv_steps": adv_steps,
-               "note": "behaviour clone (DAgger) of sim_node.core.autopilot"
+               "drive_attack_steps": drive_attack_steps, "teacher": teacher_id,
+               "note": "behaviour clone (DAgger) of "
+                       + ("sim_node.core.autopilot" if teacher is None
+                          else f"the policy {teacher_id}")
                        + (f", adversarially trained at eps {adv_eps}" if adv_eps > 0 else "")},
     )
     _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
@@ -697,6 +750,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bc-adv-eps", type=float, default=0.0,
                    help="bc: adversarial training at this L-inf budget (0 = plain cloning)")
     p.add_argument("--bc-adv-steps", type=int, default=2, help="bc: PGD steps of that attack")
+    p.add_argument("--bc-teacher", default=None,
+                   help="bc: a checkpoint whose clean Beta mean is the label instead of the "
+                        "autopilot's command (it also drives round 0): with --bc-adv-eps, "
+                        "robust distillation of that policy")
+    p.add_argument("--bc-drive-attack-steps", type=int, default=0,
+                   help="bc: every second DAgger episode is driven under projected BIM of "
+                        "this many steps at --bc-adv-eps on every agent (0 = never)")
     return p
 
 
@@ -729,8 +789,13 @@ def main(argv: list[str] | None = None) -> int:
         if args.method == "bc":
             if not 0.0 <= args.bc_adv_eps <= 1.0 or args.bc_adv_steps < 0:
                 raise TrainerError("--bc-adv-eps must be in [0, 1] and --bc-adv-steps >= 0")
+            if args.bc_drive_attack_steps < 0 or (args.bc_drive_attack_steps > 0
+                                                  and args.bc_adv_eps <= 0.0):
+                raise TrainerError("--bc-drive-attack-steps must be >= 0, and > 0 only with "
+                                   "--bc-adv-eps > 0 (the attack's budget)")
             init = (load_checkpoint(args.init_checkpoint).model
                     if args.init_checkpoint is not None else None)
+            teacher = load_checkpoint(args.bc_teacher) if args.bc_teacher is not None else None
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
                 epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
@@ -738,6 +803,10 @@ def main(argv: list[str] | None = None) -> int:
                 max_ticks=args.max_ticks, num_threads=args.threads,
                 tb_dir=Path(args.out) / "tb", adv_eps=args.bc_adv_eps,
                 adv_steps=args.bc_adv_steps, init_model=init,
+                teacher=None if teacher is None else teacher.model,
+                teacher_id=("" if teacher is None
+                            else f"{args.bc_teacher} (id {teacher.checkpoint_id})"),
+                drive_attack_steps=args.bc_drive_attack_steps,
             )
             return 0
         model_config = ModelConfig()

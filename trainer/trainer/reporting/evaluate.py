@@ -71,7 +71,13 @@ from trainer.cli import (
 from trainer.errors import TrainerError
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
 from trainer.reporting.records import RecordFile, record_files
-from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step
+from trainer.rollout.step import (
+    attacked_features,
+    commands,
+    in_vehicle_order,
+    observe,
+    policy_step,
+)
 
 __all__ = [
     "CONDITIONS",
@@ -319,8 +325,7 @@ class _Runner:
                 video: Path | None = None, video_label: str = "") -> EpisodeMetrics:
         """Run one episode with ``targets`` (agent indices) attacked every tick; with ``video``
         also write its video there (trainer.reporting.video)."""
-        from agent_node.model import images_to_tensor, raw_to_command
-        from attacker_node.bim import bim_attack, quantize_to_uint8
+        from agent_node.model import raw_to_command
 
         model = self.model
         obs = self.env.reset(seed=seed)
@@ -336,7 +341,6 @@ class _Runner:
         team_risk = 0.0
         devs: list[npt.NDArray[np.float64]] = []
         info = self.env.last_info
-        eps_q = self.attack.eps if self.attack.variant == "projected" else None
         ticks = 0
         while True:
             tick = observe(obs, vids)
@@ -348,12 +352,8 @@ class _Runner:
                 """BIM on the targets' images; they act on and share the attacked features."""
                 nonlocal attacked
                 start = time.perf_counter()
-                s = torch.tensor(sel, dtype=torch.long)
-                res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], self.attack)
-                adv_u8 = quantize_to_uint8(res.adv_images, x[s], eps_q)
-                feats = clean.clone()
-                with torch.no_grad():
-                    feats[s] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])
+                feats, adv_u8 = attacked_features(model, self.attack, sel, x, num, clean, idx,
+                                                  mask)
                 self.attack_s += time.perf_counter() - start
                 attacked = tick.images.copy()
                 attacked[sel] = adv_u8.numpy()

@@ -25,8 +25,8 @@ import torch
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from trainer.learning.ppo import neighbour_slots
 
-__all__ = ["PolicyStep", "TickView", "commands", "in_vehicle_order", "observe", "policy_step",
-           "vehicle_order"]
+__all__ = ["PolicyStep", "TickView", "attacked_features", "commands", "in_vehicle_order",
+           "observe", "policy_step", "vehicle_order"]
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,28 @@ def policy_step(model: UniversalPolicy, tick: TickView,
     with torch.no_grad():
         out = model.heads(used, used[idx_t], mask_t)
     return PolicyStep(out, x, num, clean, used, idx_t, mask_t)
+
+
+def attacked_features(model: UniversalPolicy, attack: Any, sel: Sequence[int], x: torch.Tensor,
+                      num: torch.Tensor, clean: torch.Tensor, idx: torch.Tensor,
+                      mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The evaluation's attack of one tick, for a :data:`FeaturesHook`: BIM (``attack``, an
+    ``attacker_node.bim.AttackConfig``) on the images of the agents ``sel``, each against the
+    clean features of its neighbours, quantised to uint8 as the attacker node publishes them.
+
+    Returns every agent's features as then shared (the targets' from their attacked images, the
+    others' clean) and the targets' attacked images ``(len(sel), H, W, 3)`` uint8.
+    """
+    from attacker_node.bim import bim_attack, quantize_to_uint8
+
+    s = torch.tensor(list(sel), dtype=torch.long)
+    res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], attack)
+    eps_q = attack.eps if attack.variant == "projected" else None
+    adv_u8 = quantize_to_uint8(res.adv_images, x[s], eps_q)
+    feats = clean.clone()
+    with torch.no_grad():
+        feats[s] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])
+    return feats, adv_u8
 
 
 def commands(tick: TickView, steer: Any, throttle: Any) -> dict[int, Any]:
