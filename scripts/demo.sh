@@ -4,7 +4,7 @@
 #
 # The clean one is what a user does by hand in five terminals (see README.md):
 #   ros2 run trainer record --ros-args -p output:=bags/<name>
-#   ros2 run sim_node sim --ros-args -p scenario:=S1 -p mode:=lockstep
+#   ros2 run sim_node sim --ros-args -p scenario:=S1 -p mode:=lockstep -p recorders:=1
 #   ros2 run agent_node agent --ros-args -r __ns:=/vehicle_k -p vehicle_id:=k   (k = 1, 2, 3)
 # the attacked one adds `ros2 run attacker_node attacker --ros-args -p "targets:=[1, 2, 3]"`
 # and starts the agents with `-r camera/image_raw:=camera/image_attacked`. It prints each
