@@ -51,6 +51,10 @@ QOS = wire.rclpy_qos()
 READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 
+#: period of the timer that checks neighbour and camera timeouts (see AgentNode.__init__)
+TIMEOUT_CHECK_PERIOD_S = 0.02
+
+
 class AgentNode(Node):
     """Thin shell around :class:`PolicyRunner` and :class:`TickExchange`."""
 
@@ -97,8 +101,10 @@ class AgentNode(Node):
             for peer in self.config.peers}
         self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
         self.add_on_set_parameters_callback(self.on_parameters)
-        # timeouts are checked on a short timer; arrivals are handled in their callbacks
-        self.create_timer(0.005, self.check_timeouts)
+        # timeouts are checked on a timer; arrivals are handled in their callbacks. 20 ms is
+        # 2 % of the 1 s neighbour timeout; a 5 ms timer cost each idle agent about 30 % of a
+        # core in rclpy's executor, which an attacker on the same 2 cores needs
+        self.create_timer(TIMEOUT_CHECK_PERIOD_S, self.check_timeouts)
         self.camera_topic = self.resolve_topic_name(wire.LEAF_IMAGE)
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "

@@ -60,6 +60,11 @@ RELAY_QOS = wire.rclpy_qos(wire.RELAY_QOS)
 NAN = math.nan
 
 
+#: period of the pump timer (deadlines, launches); every arrival pumps too. 10 ms is an
+#: eighth of the default 80 ms deadline, and leaves the CPU (and the GIL) to the BIM worker
+PUMP_PERIOD_S = 0.01
+
+
 class AttackerNode(Node):
     """Thin shell around :class:`AttackEngine` (worker thread) and :class:`AttackBook`."""
 
@@ -112,7 +117,7 @@ class AttackerNode(Node):
         if cfg.targets:
             self.worker = threading.Thread(target=self._work, name="bim", daemon=True)
             self.worker.start()
-            self.create_timer(0.005, self.pump)
+            self.create_timer(PUMP_PERIOD_S, self.pump)
         where = "adversarial (shadow)" if cfg.shadow else "attacked"
         self.get_logger().info(
             f"targets {list(cfg.targets) or 'none'} of vehicles 1..{cfg.num_agents}: "
@@ -186,7 +191,7 @@ class AttackerNode(Node):
 
     # --- the book and the worker ---------------------------------------------------------
     def pump(self) -> None:
-        """Deadlines, supersession and launches (after every arrival, and on a 5 ms timer)."""
+        """Deadlines, supersession and launches (after every arrival, and on a timer)."""
         jobs, emits = self.book.poll(time.monotonic())
         self.execute(emits)
         for job in jobs:

@@ -56,6 +56,10 @@ READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 UNRESPONSIVE_FRAME_EVERY = 20
 
 
+#: lockstep: period of the timer that polls the start and the control timeout
+LOCKSTEP_POLL_PERIOD_S = 0.02
+
+
 class SimNode(Node):
     """Thin shell around :class:`IntersectionEnv` and :class:`ControlGate`."""
 
@@ -115,7 +119,10 @@ class SimNode(Node):
         self._obs: dict[int, Any] = {}
         self.start_deadline = time.monotonic() + cfg.start_timeout_s
         self.tick_wall: list[float] = []
-        period = 1.0 / cfg.rate_hz if cfg.mode == "realtime" else 0.002
+        # lockstep steps when the last control arrives (on_control); the timer only polls the
+        # start and the control timeout, so 20 ms (1 % of the 2 s timeout) is enough, and a
+        # 2 ms timer cost the waiting sim about 40 % of a core in rclpy's executor
+        period = 1.0 / cfg.rate_hz if cfg.mode == "realtime" else LOCKSTEP_POLL_PERIOD_S
         self.create_timer(period, self.on_timer)
         self.get_logger().info(
             f"{cfg.scenario} {cfg.mode}, seed {cfg.seed}, "
