@@ -17,11 +17,17 @@ so loading a checkpoint never runs pickled code)::
 stored one, so a silently corrupted file is caught. It travels in ``EncodedFeatures`` so an
 agent rejects features encoded by another model.
 
-The shipped default checkpoint (``data/default.pt``) is a behaviour clone of the simulator's
-rule-based autopilot (method "bc"; on 10 S1 episodes, seeds 100-109, deterministic: success
-0.7 / 0.9 / 0.8 for agents 1-3, team reward 249 +- 145). It was made with::
+The shipped default checkpoint (``data/default.pt``, method "bc", id b168db511806914a) is the
+best S1 R-CCMARL policy (seed 0 at iteration 20 of the dual run, id e49b8038dd6c136b, kept at
+``models/variants/default_iter20/``) distilled into a policy that acts on attacked camera images
+as the R-CCMARL policy acts on clean ones (docs/training.md, "Robust distillation"). It was
+made with::
 
-    python -m trainer.train --method bc --seed 0 --bc-dagger-rounds 6 --out runs/bc
+    python -m trainer.train --method bc --seed 0 --threads 1 \
+        --init-checkpoint models/variants/default_iter20/S1/rccmarl/seed0.pt \
+        --bc-teacher models/variants/default_iter20/S1/rccmarl/seed0.pt --bc-adv-eps 0.1 \
+        --bc-adv-steps 3 --bc-drive-attack-steps 5 --bc-dagger-rounds 4 --bc-samples 2000 \
+        --bc-epochs 3 --out runs/distill_A
 
 and saved without the trainer state. A seeded untrained initialisation (method "init"), e.g.
 for tests, comes from::
@@ -282,7 +288,7 @@ def default_checkpoint_path() -> Path:
 def make_default_checkpoint(path: str | os.PathLike[str], *, seed: int = DEFAULT_SEED) -> str:
     """Write a seeded-initialisation checkpoint (method "init") to ``path``; return its id.
 
-    (The shipped default checkpoint is a trained behaviour clone; see the module docstring.)
+    (The shipped default checkpoint is a trained policy; see the module docstring.)
     """
     target = Path(path)
     generator_state = torch.random.get_rng_state()
