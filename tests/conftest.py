@@ -5,11 +5,20 @@ vary from run to run (a reader discovered a second late, a tick that waits out a
 under load). Each test marked ``system`` is rerun up to twice after a failure
 (pytest-rerunfailures, pinned in ros_ws/requirements.txt): a real fault fails all three
 runs, and the report lists every rerun ("R"), so a flaky test stays visible.
+
+A suite started as a background job of a non-interactive shell (``make test &`` in a script)
+inherits SIGINT ignored, and so would every node it starts: the nodes would then be stopped
+with SIGTERM (``rccmarl_common.processes.default_stop_signals``), and the tests of the SIGINT
+path would fail for the shell's reason. The suite restores SIGINT's default first.
 """
 
 import os
+import signal
 
 import pytest
+
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 from harness import pytest_runtest_makereport, ros_system  # noqa: F401  (fixtures/hooks)
 
