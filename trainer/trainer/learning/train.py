@@ -436,7 +436,7 @@ def _clone_rollouts(
                 act = raw.copy()
                 act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
             elif under_attack and alive.any():
-                sel = [i for i in range(len(vids)) if alive[i]]
+                sel = np.flatnonzero(alive).tolist()
 
                 def hook(x: Any, num: Any, clean: Any, idx: Any, mask: Any,
                          sel: list[int] = sel, model: UniversalPolicy = model) -> Any:
