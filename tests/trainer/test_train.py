@@ -61,6 +61,32 @@ def test_resume_is_bit_exact(tmp_path: Path, method: str) -> None:
     assert full.multipliers == rest.multipliers
 
 
+def test_resume_into_another_folder_keeps_the_whole_curve(
+        tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    """The curve travels in the checkpoint: a run resumed into a fresh --out writes rows 1-3,
+    and rows 1-2 are the first run's."""
+    part = _offline(tmp_path / "part", iterations=3)
+    part.train(stop_after=2)
+    first = (tmp_path / "part" / "curves.csv").read_text().splitlines()
+    rest = _offline(tmp_path / "fresh", iterations=3)
+    rest.resume(tmp_path / "part" / "ckpt_last.pt")
+    rest.train()
+    rows = (tmp_path / "fresh" / "curves.csv").read_text().splitlines()
+    assert rows[0] == first[0]
+    assert [r.split(",")[0] for r in rows[1:]] == ["1", "2", "3"]
+    assert rows[1:3] == first[1:3]
+    # A checkpoint from before the curve travelled: a fresh folder gets a warning that names
+    # what the new file lacks; the run's own folder still supplies its rows.
+    legacy = _offline(tmp_path / "fresh2", iterations=3)
+    legacy.iteration = 2
+    with caplog.at_level("WARNING"):
+        assert legacy._resumed_curve("old.pt", None) == []
+    assert "has 0 of its 2 iterations" in caplog.text
+    own = _offline(tmp_path / "part", iterations=3)
+    own.iteration = 2
+    assert own._resumed_curve("old.pt", None) == first[1:3]
+
+
 def test_checkpoint_of_another_shape_is_a_clear_error(tmp_path: Path) -> None:
     other = UniversalPolicy(ModelConfig(feature_dim=8, conv_channels=(2, 2, 2, 2),
                                         cnn_hidden=8, neighbour_hidden=8, head_hidden=8))

@@ -162,6 +162,9 @@ class Trainer:
                                        attack_loss=cfg.train_attack_loss if stored else None)
         self.writer: Any = None
         self.history: list[dict[str, float]] = []
+        # The curve's rows so far: they travel in every checkpoint, so a run resumed into
+        # another --out folder still writes the whole curve from iteration 1.
+        self.curve_rows: list[str] = []
 
     # ------------------------------------------------------------------ checkpoints
     def _load_weights(self, path: str | Path) -> UniversalPolicy:
@@ -190,6 +193,7 @@ class Trainer:
             "optimizer": _optimizer_state_to_extra(self.optimizer.state_dict()),
             "alpha": self.multipliers.alpha,
             "beta": self.multipliers.beta,
+            "curve": {"header": self._curve_header(), "rows": list(self.curve_rows)},
             **self._rank_state(),
         }
         if self.world.active:
@@ -245,7 +249,32 @@ class Trainer:
             self.collector.load_state_dict(own["collector"])
         self.offline_cursor = int(own["offline_cursor"])
         self.iteration = int(state["iteration"])
+        self.curve_rows = self._resumed_curve(path, state.get("curve"))
         _LOG.info("resumed %s at iteration %d", path, self.iteration)
+
+    def _resumed_curve(self, path: str | Path, saved: Any) -> list[str]:
+        """The curve rows up to the resume point: the checkpoint's, else ``curves.csv``'s.
+
+        Checkpoints written before the curve travelled in them have none; then the rows come
+        from ``<out>/curves.csv`` when the run resumes in its own folder, and a warning names
+        the iterations the new file will lack when it does not.
+        """
+        header = self._curve_header()
+        rows: list[str] = []
+        if isinstance(saved, dict) and saved.get("header") == header:
+            rows = [str(r) for r in saved.get("rows", [])]
+        else:
+            csv = self.out_dir / "curves.csv"
+            lines = csv.read_text().splitlines() if csv.is_file() else []
+            if lines and lines[0] == header:
+                rows = lines[1:]
+        rows = [r for r in rows if r and int(r.split(",")[0]) <= self.iteration]
+        if self.iteration and len(rows) < self.iteration and self.world.is_main:
+            _LOG.warning(
+                "%s carries no curve and %s has %d of its %d iterations: the new curves.csv "
+                "lacks the others (copy the old run's curves.csv into --out before resuming "
+                "to keep them)", path, self.out_dir / "curves.csv", len(rows), self.iteration)
+        return rows
 
     # ------------------------------------------------------------------ experience
     def _next_episodes(self) -> tuple[list[EpisodeData], dict[str, float]]:
@@ -335,10 +364,11 @@ class Trainer:
         stats["iteration_time_s"] = time.perf_counter() - started
         self.iteration += 1
         self.history.append(stats)
+        self._add_curve_row(stats)  # before the save, so the checkpoint carries this row
         self.save(self.out_dir / "ckpt_last.pt")
         if self.world.is_main:
             self._log(stats)
-            self._write_curve(stats)
+            self._write_curve()
         return stats
 
     #: Columns of ``<out>/curves.csv``, one row per iteration (small enough to commit).
@@ -350,18 +380,20 @@ class Trainer:
         "collect_time_s", "update_time_s", "iteration_time_s", "train_eps",
     )
 
-    def _write_curve(self, stats: dict[str, float]) -> None:
-        """Append this iteration to ``curves.csv``, dropping rows a resumed run redoes."""
-        path = self.out_dir / "curves.csv"
-        header = "iteration," + ",".join(self.CURVE_COLUMNS)
-        rows: list[str] = []
-        if path.is_file():
-            lines = path.read_text().splitlines()
-            if lines and lines[0] == header:
-                rows = [ln for ln in lines[1:] if ln and int(ln.split(",")[0]) < self.iteration]
+    @classmethod
+    def _curve_header(cls) -> str:
+        return "iteration," + ",".join(cls.CURVE_COLUMNS)
+
+    def _add_curve_row(self, stats: dict[str, float]) -> None:
+        """Add this iteration's row, dropping any a resumed run redoes."""
         values = [f"{stats[c]:.6g}" if c in stats else "" for c in self.CURVE_COLUMNS]
-        rows.append(",".join([str(self.iteration), *values]))
-        path.write_text("\n".join([header, *rows]) + "\n")
+        rows = [r for r in self.curve_rows if int(r.split(",")[0]) < self.iteration]
+        self.curve_rows = [*rows, ",".join([str(self.iteration), *values])]
+
+    def _write_curve(self) -> None:
+        """Write ``curves.csv``: every row so far, a resumed run's earlier ones included."""
+        text = "\n".join([self._curve_header(), *self.curve_rows]) + "\n"
+        (self.out_dir / "curves.csv").write_text(text)
 
     def _log(self, stats: dict[str, float]) -> None:
         names = [
