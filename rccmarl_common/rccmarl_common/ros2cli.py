@@ -439,9 +439,13 @@ def _bag_record(args: argparse.Namespace) -> Result:
 
 
 def _bag_play(args: argparse.Namespace) -> Result:
-    params: dict[str, Any] = {"bag": args.bag_path, "rate": float(args.rate),
-                              "delay_s": float(args.delay)}
-    if args.wait_for_subscribers is not None:  # else the player's own default
+    params: dict[str, Any] = {"bag": args.bag_path}
+    # Options left out keep the player's own defaults (trainer.nodes.replay.ReplayConfig).
+    if args.rate is not None:
+        params["rate"] = float(args.rate)
+    if args.delay is not None:
+        params["delay_s"] = float(args.delay)
+    if args.wait_for_subscribers is not None:
         params["wait_for_subscribers_s"] = float(args.wait_for_subscribers)
     if args.topics:
         params["topics"] = [_absolute(t) for t in args.topics]
@@ -619,11 +623,13 @@ def add_verbs(verbs: Any) -> None:
     p.set_defaults(handler=partial(call, _bag_record))
     p = _sub(bag, "play", "Play back ROS data from a bag (ros2 run trainer replay)")
     p.add_argument("bag_path", help="Bag to open")
-    p.add_argument("-r", "--rate", type=float, default=1.0,
-                   help="rate at which to play back messages. Valid range > 0.0.")
-    p.add_argument("-d", "--delay", type=float, default=0.0,
+    p.add_argument("-r", "--rate", type=float, default=None,
+                   help="rate at which to play back messages (default: the player's rate, "
+                   "1.0). Valid range > 0.0.")
+    p.add_argument("-d", "--delay", type=float, default=None,
                    help="Sleep duration before play, in seconds (after the player has matched "
-                   "a subscriber on every topic). Negative durations invalid.")
+                   "a subscriber on every topic; default: the player's delay_s, 0). Negative "
+                   "durations invalid.")
     p.add_argument("--wait-for-subscribers", type=float, default=None, metavar="SECONDS",
                    help="Wait at most this long for a matched subscriber on every topic "
                    "before play (default: the player's wait_for_subscribers_s; 0: do not "
