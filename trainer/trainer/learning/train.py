@@ -593,15 +593,16 @@ def behaviour_clone(
     teacher_id: str = "",
     drive_attack_steps: int = 0,
 ) -> dict[str, float]:
-    """Clone the sim's rule-based autopilot into the Beta policy; save with method "bc".
+    """Clone an expert into the Beta policy with DAgger; save with method "bc".
 
-    ``init_model`` continues from given weights (e.g. the shipped clone) instead of a seeded
-    initialisation; ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`). ``teacher``
-    replaces the autopilot as the expert (its clean Beta mean is the label, and it drives round
-    0): with ``adv_eps`` > 0 that distils a policy into one that acts on attacked images as it
-    does on clean ones. ``drive_attack_steps`` > 0: in the DAgger rounds every second episode
-    is driven under the evaluation's attack (projected BIM of that many steps at ``adv_eps``,
-    intent loss, on every agent), so the states an attack leads to get labels.
+    The expert is the sim's rule-based autopilot, or ``teacher`` (a trained policy: its clean
+    Beta mean is the label, and it drives round 0); with ``adv_eps`` > 0 a teacher is distilled
+    into a policy that acts on attacked images as it does on clean ones. ``init_model``
+    continues from given weights (e.g. the shipped clone) instead of a seeded initialisation;
+    ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`). ``drive_attack_steps`` > 0: in
+    the DAgger rounds every second episode is driven under the evaluation's attack (projected
+    BIM of that many steps at ``adv_eps``, intent loss, on every agent), so the states an
+    attack leads to get labels.
 
     Round 0 lets ``sim_node.core.autopilot`` drive (its command plus uniform steering noise of
     +-``steer_noise`` executed, the clean command as the label). Plain cloning drifts off the
