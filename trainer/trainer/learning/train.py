@@ -271,9 +271,10 @@ class Trainer:
         rows = [r for r in rows if r and int(r.split(",")[0]) <= self.iteration]
         if self.iteration and len(rows) < self.iteration and self.world.is_main:
             _LOG.warning(
-                "%s carries no curve and %s has %d of its %d iterations: the new curves.csv "
-                "lacks the others (copy the old run's curves.csv into --out before resuming "
-                "to keep them)", path, self.out_dir / "curves.csv", len(rows), self.iteration)
+                "%s carries no curve of this format and %s has %d of its %d iterations: the "
+                "new curves.csv lacks the others (copy the old run's curves.csv into --out "
+                "before resuming to keep them)",
+                path, self.out_dir / "curves.csv", len(rows), self.iteration)
         return rows
 
     # ------------------------------------------------------------------ experience
