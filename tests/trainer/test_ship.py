@@ -47,3 +47,19 @@ def test_unfinished_run_needs_resumable(tmp_path: Path, capsys: pytest.CaptureFi
                     progress=False)
     again.resume(shipped)
     assert again.iteration == 1
+
+
+def test_policy_of_a_stopped_run(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = _run(tmp_path, 3, stop_after=2)
+    ckpt = run / "ckpt_last.pt"
+    out = tmp_path / "policy" / "p.pt"
+    assert main(["--policy-of", str(ckpt), "--out", str(out)]) == 0
+    policy = load_checkpoint(out)
+    assert "trainer_state" not in policy.meta
+    assert policy.meta["iteration"] == 2 and policy.meta["iterations"] == 3
+    assert policy.checkpoint_id == load_checkpoint(ckpt).checkpoint_id
+    # a policy without trainer state is refused, with the reason on one line
+    assert main(["--policy-of", str(out), "--out", str(tmp_path / "again.pt")]) == 2
+    assert "carries no trainer state" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--policy-of", str(ckpt)])  # --out is needed

@@ -3,6 +3,7 @@
 Usage::
 
     python -m trainer.ship --run runs/S1_mappo_seed0 --seed 0 [--models models] [--resumable]
+    python -m trainer.ship --policy-of CHECKPOINT --out PATH
 
 Writes ``models/<scenario>/<method>/seed<k>.pt`` (the run's ``ckpt_last.pt`` without the
 trainer state: a policy checkpoint the agent node loads with ``-p checkpoint:=...``; with
@@ -10,6 +11,11 @@ trainer state: a policy checkpoint the agent node loads with ``-p checkpoint:=..
 run on another machine), ``seed<k>.csv`` (the run's ``curves.csv``) and ``curves.png`` over every
 ``seed*.csv`` of that method (``trainer.learning.curves``). Scenario and method come from the run's
 checkpoint; an unfinished run is refused unless ``--resumable``.
+
+``--policy-of`` writes the policy of one trainer checkpoint (a run's ``ckpt_iter<k>.pt`` or a
+file shipped with ``--resumable``) to ``--out`` without its trainer state: how a run stopped
+early on purpose, at an iteration picked by validation, becomes a policy the agent node loads
+(the default policy is made this way). Its ``extra`` records the iteration it stopped at.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ from trainer.cli import guarded
 from trainer.errors import TrainerError
 from trainer.learning.curves import plot_curves
 
-__all__ = ["main", "ship_run"]
+__all__ = ["main", "ship_policy", "ship_run"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -66,19 +72,46 @@ def ship_run(run: str | Path, seed: int, models: str | Path = "models",
     return out
 
 
+def ship_policy(checkpoint: str | Path, out: str | Path) -> str:
+    """Write the policy of trainer checkpoint ``checkpoint`` to ``out``; return its id."""
+    loaded = load_checkpoint(checkpoint)
+    meta = loaded.meta
+    state = meta.get("trainer_state")
+    if not isinstance(state, dict):
+        raise TrainerError(f"{checkpoint} carries no trainer state; it is a policy already")
+    cfg = state["train_config"]
+    extra = {"iteration": int(state["iteration"]), "iterations": int(cfg["iterations"]),
+             "seed": int(cfg["seed"]), "scenario": str(cfg["scenario"]),
+             "shipped_from": str(meta.get("shipped_from", checkpoint))}
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    return save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
+
+
 @guarded("python -m trainer.ship")
 def main(argv: list[str] | None = None) -> int:
     """CLI (see the module docstring)."""
     parser = argparse.ArgumentParser(prog="python -m trainer.ship",
                                      description="Ship a training run into models/.")
-    parser.add_argument("--run", required=True, help="trainer.train run folder")
-    parser.add_argument("--seed", type=int, required=True, help="k of seed<k>.pt")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--run", help="trainer.train run folder")
+    source.add_argument("--policy-of", metavar="CHECKPOINT",
+                        help="write this trainer checkpoint's policy to --out")
+    parser.add_argument("--seed", type=int, help="k of seed<k>.pt (with --run)")
     parser.add_argument("--models", default="models")
     parser.add_argument("--resumable", action="store_true",
                         help="keep the trainer state (an unfinished run can be resumed)")
+    parser.add_argument("--out", help="policy file to write (with --policy-of)")
     args = parser.parse_args(argv)
+    if args.run is not None and args.seed is None:
+        parser.error("--run needs --seed")
+    if args.policy_of is not None and args.out is None:
+        parser.error("--policy-of needs --out")
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     try:
+        if args.policy_of is not None:
+            ckpt_id = ship_policy(args.policy_of, args.out)
+            _LOG.info("wrote the policy of %s to %s (id %s)", args.policy_of, args.out, ckpt_id)
+            return 0
         out = ship_run(args.run, args.seed, args.models, args.resumable)
     except CheckpointError as exc:
         raise TrainerError(str(exc)) from None
