@@ -17,11 +17,26 @@ so loading a checkpoint never runs pickled code)::
 stored one, so a silently corrupted file is caught. It travels in ``EncodedFeatures`` so an
 agent rejects features encoded by another model.
 
-The shipped default checkpoint (``data/default.pt``, method "bc", id b168db511806914a) is the
-best S1 R-CCMARL policy (seed 0 at iteration 20 of the dual run, id e49b8038dd6c136b, kept at
-``models/variants/default_iter20/``) distilled into a policy that acts on attacked camera images
-as the R-CCMARL policy acts on clean ones (docs/training.md, "Robust distillation"). It was
-made with::
+The shipped default checkpoint (``data/default.pt``, method "rccmarl", id 4f14fe98ce215e3a) is
+S1 R-CCMARL trained for four iterations (stored BIM-20 adversaries) from a distilled policy, the
+iteration picked by a validation rule fixed beforehand (docs/training.md, "R-CCMARL from the
+distilled policy"). It was written from the resumable file with::
+
+    python -m trainer.ship --policy-of models/variants/distilled_ft4/S1/rccmarl/seed0.pt \
+        --out agent_node/agent_node/data/default.pt
+
+and that file was trained with::
+
+    python -m trainer.train --method rccmarl --preset dual --train-attack-source stored \
+        --alpha-init 4.2 --critic-warmup 0 --lr-start 3e-5 --lr-end 3e-5 --iterations 6 \
+        --seed 0 --threads 1 --init-checkpoint models/S1/bc/distilled_default_eps0.1.pt \
+        --out runs/S1_rccmarl_distilled_ft    # stopped after iteration 4
+
+Its starting point (``models/S1/bc/distilled_default_eps0.1.pt``, id b168db511806914a, the
+default before it) is the best S1 R-CCMARL policy of the seed runs (seed 0 at iteration 20 of
+the dual run, id e49b8038dd6c136b, kept at ``models/variants/default_iter20/``) distilled into a
+policy that acts on attacked camera images as the R-CCMARL policy acts on clean ones
+(docs/training.md, "Robust distillation"), made with::
 
     python -m trainer.train --method bc --seed 0 --threads 1 \
         --init-checkpoint models/variants/default_iter20/S1/rccmarl/seed0.pt \
