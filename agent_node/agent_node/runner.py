@@ -423,7 +423,7 @@ class CameraWatch:
         if self.silent:
             self.silent = False
             return (f"camera frames are back after {self.silent_ticks} tick(s) without "
-                    "(its publisher recovered)")
+                    "(its publisher recovered or caught up)")
         return ""
 
     def poll(self, now_s: float) -> str:
@@ -439,4 +439,6 @@ class CameraWatch:
         self.silent = True
         return (f"no camera frame for {len(late)} tick(s) within {self.silence_s:g} s of their "
                 "state: the camera topic is silent (its publisher, the sim or the attacker in "
-                "front of it, died or hangs); not acting until frames come")
+                "front of it, died, hangs, or takes longer than that per frame, as a BIM attack "
+                "can on a loaded machine: raise camera_silence_s for such runs); not acting "
+                "until frames come")
