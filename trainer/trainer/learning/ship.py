@@ -24,6 +24,7 @@ import argparse
 import logging
 import shutil
 from pathlib import Path
+from typing import Any
 
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
@@ -36,6 +37,14 @@ __all__ = ["main", "ship_policy", "ship_run"]
 _LOG = logging.getLogger(__name__)
 
 _TITLES = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
+
+
+def _run_facts(state: dict[str, Any], shipped_from: str) -> dict[str, Any]:
+    """The shipped policy's ``extra``: where its run stood, and where it came from."""
+    cfg = state["train_config"]
+    return {"iteration": int(state["iteration"]), "iterations": int(cfg["iterations"]),
+            "seed": int(cfg["seed"]), "scenario": str(cfg["scenario"]),
+            "shipped_from": shipped_from}
 
 
 def ship_run(run: str | Path, seed: int, models: str | Path = "models",
@@ -59,8 +68,7 @@ def ship_run(run: str | Path, seed: int, models: str | Path = "models",
     out_dir = Path(models) / str(cfg["scenario"]) / loaded.method
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / f"seed{seed}.pt"
-    extra = {"iteration": done, "iterations": total, "seed": int(cfg["seed"]),
-             "scenario": str(cfg["scenario"]), "shipped_from": str(run)}
+    extra = _run_facts(state, str(run))
     if resumable:
         extra["trainer_state"] = state
     save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
@@ -79,10 +87,7 @@ def ship_policy(checkpoint: str | Path, out: str | Path) -> str:
     state = meta.get("trainer_state")
     if not isinstance(state, dict):
         raise TrainerError(f"{checkpoint} carries no trainer state; it is a policy already")
-    cfg = state["train_config"]
-    extra = {"iteration": int(state["iteration"]), "iterations": int(cfg["iterations"]),
-             "seed": int(cfg["seed"]), "scenario": str(cfg["scenario"]),
-             "shipped_from": str(meta.get("shipped_from", checkpoint))}
+    extra = _run_facts(state, str(meta.get("shipped_from", checkpoint)))
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     return save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
 
