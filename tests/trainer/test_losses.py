@@ -183,7 +183,7 @@ def test_masked_mean_ignores_inf_in_unselected_rows() -> None:
     x = torch.tensor([1.0, 3.0, float("inf")], requires_grad=True)
     m = losses.masked_mean(x, _t([True, True, False], torch.bool))
     m.backward()
-    assert float(m) == 2.0
+    assert m.item() == 2.0
     assert torch.isfinite(x.grad).all()  # type: ignore[union-attr]
 
 
