@@ -12,10 +12,11 @@ run on another machine), ``seed<k>.csv`` (the run's ``curves.csv``) and ``curves
 ``seed*.csv`` of that method (``trainer.learning.curves``). Scenario and method come from the run's
 checkpoint; an unfinished run is refused unless ``--resumable``.
 
-``--policy-of`` writes the policy of one trainer checkpoint (a run's ``ckpt_iter<k>.pt`` or a
-file shipped with ``--resumable``) to ``--out`` without its trainer state: how a run stopped
-early on purpose, at an iteration picked by validation, becomes a policy the agent node loads
-(the default policy is made this way). Its ``extra`` records the iteration it stopped at.
+``--policy-of`` writes the policy of one trainer checkpoint (a run's ``ckpt_last.pt``, a copy of
+it kept after some iteration, or a file shipped with ``--resumable``) to ``--out`` without its
+trainer state: how a run stopped early on purpose, at an iteration picked by validation,
+becomes a policy the agent node loads (the default policy is made this way). Its ``extra``
+records the iteration it stopped at.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from agent_node.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from trainer.cli import guarded
 from trainer.errors import TrainerError
@@ -37,6 +38,15 @@ __all__ = ["main", "ship_policy", "ship_run"]
 _LOG = logging.getLogger(__name__)
 
 _TITLES = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
+
+
+def _trainer_state(loaded: LoadedCheckpoint, path: str | Path) -> dict[str, Any]:
+    """The trainer state inside ``loaded`` (read from ``path``), or a one-line error."""
+    state = loaded.meta.get("trainer_state")
+    if not isinstance(state, dict):
+        raise TrainerError(f"{path} carries no trainer state (not a trainer.train checkpoint; "
+                           "a policy file already?)")
+    return state
 
 
 def _run_facts(state: dict[str, Any], shipped_from: str) -> dict[str, Any]:
@@ -57,9 +67,7 @@ def ship_run(run: str | Path, seed: int, models: str | Path = "models",
     if not (run / "curves.csv").is_file():
         raise TrainerError(f"{run} has no curves.csv (written by trainer.train each iteration)")
     loaded = load_checkpoint(ckpt_path)
-    state = loaded.meta.get("trainer_state")
-    if not isinstance(state, dict):
-        raise TrainerError(f"{ckpt_path} carries no trainer state; ship a trainer.train run")
+    state = _trainer_state(loaded, ckpt_path)
     cfg = state["train_config"]
     done, total = int(state["iteration"]), int(cfg["iterations"])
     if done < total and not resumable:
@@ -83,11 +91,8 @@ def ship_run(run: str | Path, seed: int, models: str | Path = "models",
 def ship_policy(checkpoint: str | Path, out: str | Path) -> str:
     """Write the policy of trainer checkpoint ``checkpoint`` to ``out``; return its id."""
     loaded = load_checkpoint(checkpoint)
-    meta = loaded.meta
-    state = meta.get("trainer_state")
-    if not isinstance(state, dict):
-        raise TrainerError(f"{checkpoint} carries no trainer state; it is a policy already")
-    extra = _run_facts(state, str(meta.get("shipped_from", checkpoint)))
+    state = _trainer_state(loaded, checkpoint)
+    extra = _run_facts(state, str(loaded.meta.get("shipped_from", checkpoint)))
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     return save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
 
