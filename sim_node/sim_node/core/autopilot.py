@@ -23,16 +23,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Sequence
+from typing import Protocol, Sequence
 
 import numpy as np
 
 from sim_node.core.api import VehicleCommand
 from sim_node.core.config import SimConfig
 from sim_node.core.layout import Route
-
-if TYPE_CHECKING:
-    from sim_node.core.env import IntersectionEnv
 
 CONFLICT_DISTANCE_M = 2.6
 APPROACH_M = 30.0
@@ -187,7 +184,16 @@ def _route_conflict(me: Route, other: Route) -> _Conflict | None:
     return _Conflict(float(sm.min()), float(sm.max()), float(so.min()), float(so.max()))
 
 
-def drive(env: "IntersectionEnv", vehicle_ids: Sequence[int] | None = None,
+class Drivable(Protocol):
+    """What :func:`drive` needs of a world: its autopilot's commands. ``IntersectionEnv`` is
+    one; a protocol, so that this module does not import ``env`` (which imports it)."""
+
+    def autopilot_commands(self, vehicle_ids: Sequence[int] | None = None,
+                           cruise_speed_mps: float | None = None
+                           ) -> dict[int, VehicleCommand]: ...
+
+
+def drive(env: Drivable, vehicle_ids: Sequence[int] | None = None,
           cruise_speed_mps: float | None = None) -> dict[int, VehicleCommand]:
     """Autopilot commands for the given live agents of ``env`` (all live agents by default)."""
     return env.autopilot_commands(vehicle_ids, cruise_speed_mps)
