@@ -88,3 +88,17 @@ def test_demo_refuses_an_unknown_argument() -> None:
     out = subprocess.run(["bash", str(REPO / "scripts/demo.sh"), "--nope"], cwd=REPO,
                          capture_output=True, text=True, timeout=30)
     assert out.returncode == 2 and "--dry-run" in out.stderr
+
+
+def test_demo_agents_take_their_namespaces_from_the_wire_contract(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    # not written by hand in the demo: a namespace the contract changed is the one it starts
+    from rccmarl_common import contract as wire
+    from trainer.live import demo
+
+    monkeypatch.setattr(wire, "vehicle_namespace", lambda k: f"/car_{k}")
+    cfg = {"checkpoint": "", "scenario": "S1", "seed": 0, "max_ticks": 300}
+    for attacked in (False, True):
+        cmds = demo.commands(cfg, "bags/x", attacked=attacked)
+        assert [cmds[f"agent{k}"][-2:] for k in demo.AGENT_IDS] == [
+            ["-r", f"__ns:=/car_{k}"] for k in demo.AGENT_IDS]

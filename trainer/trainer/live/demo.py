@@ -119,7 +119,7 @@ def commands(cfg: dict[str, Any], bag: str, attacked: bool = False) -> dict[str,
             params["checkpoint"] = cfg["checkpoint"]
         remaps = {wire.LEAF_IMAGE: wire.LEAF_ATTACKED_IMAGE} if attacked else None
         cmds[f"agent{k}"] = ros2_run_command("agent_node", "agent", params=params,
-                                             remaps=remaps, namespace=f"/vehicle_{k}")
+                                             remaps=remaps, namespace=wire.vehicle_namespace(k))
     return cmds
 
 
