@@ -29,27 +29,8 @@ from typing import Any
 
 import numpy as np
 
-from trainer.bags.bagio import (
-    LEAF_ADV_IMAGE,
-    LEAF_ATTACKED_IMAGE,
-    LEAF_CONTROL,
-    LEAF_FEATURES,
-    LEAF_IMAGE,
-    LEAF_STATE,
-    TOPIC_ATTACK_REPORT,
-    TOPIC_CLOCK,
-    TOPIC_STEP_INFO,
-    TOPIC_TRAFFIC,
-    BagError,
-    deserialize,
-    expected_type,
-    image_to_array,
-    is_rccmarl_topic,
-    open_bag,
-    parse_vehicle_topic,
-    stamp_to_ns,
-    vehicle_topic,
-)
+from rccmarl_common import contract as wire
+from trainer.bags.bagio import BagError, deserialize, image_to_array, open_bag, stamp_to_ns
 from trainer.bags.schema import IMAGE_SHAPE, NUM_NUMERIC, EpisodeData, initial_risk_extra
 
 __all__ = ["DatasetReport", "DatasetResult", "load_episodes"]
@@ -156,10 +137,10 @@ def _read_tables(path: Path, report: DatasetReport, attacked_frames: bool = Fals
     for raw in bag.messages():
         tables.topics.add(raw.topic)
         tables.counts[raw.topic] += 1
-        want = expected_type(raw.topic)
-        if want is None or raw.topic in (TOPIC_CLOCK, TOPIC_ATTACK_REPORT):
+        want = wire.expected_type(raw.topic)
+        if want is None or raw.topic in (wire.TOPIC_CLOCK, wire.TOPIC_ATTACK_REPORT):
             continue  # foreign topic, or one the join does not need
-        if not attacked_frames and raw.topic.endswith(LEAF_ATTACKED_IMAGE):
+        if not attacked_frames and raw.topic.endswith(wire.LEAF_ATTACKED_IMAGE):
             continue
         if raw.msgtype != want:
             report.undecodable[f"{raw.topic} (type {raw.msgtype}, expected {want})"] += 1
@@ -193,17 +174,17 @@ def _file_once(table: dict[Any, Any], key: Any, value: Any, topic: str,
 
 def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None:
     """File one decoded message under its join key; count duplicates."""
-    if topic in (TOPIC_STEP_INFO, TOPIC_TRAFFIC):
-        table = tables.step if topic == TOPIC_STEP_INFO else tables.traffic
+    if topic in (wire.TOPIC_STEP_INFO, wire.TOPIC_TRAFFIC):
+        table = tables.step if topic == wire.TOPIC_STEP_INFO else tables.traffic
         _file_once(table, (int(msg.episode), int(msg.tick)), msg, topic, report)
         return
-    parsed = parse_vehicle_topic(topic)
+    parsed = wire.parse_vehicle_topic(topic)
     if parsed is None:
         return
     vid, leaf = parsed
-    if leaf in (LEAF_IMAGE, LEAF_ADV_IMAGE, LEAF_ATTACKED_IMAGE):
-        table = {LEAF_IMAGE: tables.image, LEAF_ADV_IMAGE: tables.adv,
-                 LEAF_ATTACKED_IMAGE: tables.attacked}[leaf]
+    if leaf in (wire.LEAF_IMAGE, wire.LEAF_ADV_IMAGE, wire.LEAF_ATTACKED_IMAGE):
+        table = {wire.LEAF_IMAGE: tables.image, wire.LEAF_ADV_IMAGE: tables.adv,
+                 wire.LEAF_ATTACKED_IMAGE: tables.attacked}[leaf]
         key_img = (vid, stamp_to_ns(msg.header.stamp))
         if key_img in table:
             report.duplicates[topic] += 1
@@ -213,8 +194,8 @@ def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None
             report.undecodable[f"{topic} (not {IMAGE_SHAPE[1]}x{IMAGE_SHAPE[0]} rgb8)"] += 1
         table[key_img] = arr
         return
-    tbl = {LEAF_STATE: tables.state, LEAF_CONTROL: tables.control,
-           LEAF_FEATURES: tables.features}.get(leaf)
+    tbl = {wire.LEAF_STATE: tables.state, wire.LEAF_CONTROL: tables.control,
+           wire.LEAF_FEATURES: tables.features}.get(leaf)
     if tbl is None:
         return
     if int(msg.vehicle_id) != vid:
@@ -225,20 +206,20 @@ def _index(tables: _Tables, topic: str, msg: Any, report: DatasetReport) -> None
 
 def _check_topics(path: Path, tables: _Tables, require_adversarial: bool) -> list[int]:
     """Raise BagError for a foreign bag or missing required topics; return all vehicle ids."""
-    ours = sorted(t for t in tables.topics if is_rccmarl_topic(t))
+    ours = sorted(t for t in tables.topics if wire.is_rccmarl_topic(t))
     if not ours:
         found = ", ".join(sorted(tables.topics)[:8]) or "none"
         raise BagError(f"{path}: not an rccmarl bag: it has no /sim, /vehicle_k or /attacker "
                        f"topics (found: {found})")
     if not tables.step:
-        raise BagError(f"{path}: bag lacks required topics: {TOPIC_STEP_INFO} (no step info, "
+        raise BagError(f"{path}: bag lacks required topics: {wire.TOPIC_STEP_INFO} (no step info, "
                        "so ticks, rewards and risks are unknown)")
     vids = sorted({int(v) for msg in tables.step.values() for v in msg.vehicle_ids})
-    leaves = [LEAF_IMAGE, LEAF_STATE, LEAF_CONTROL]
+    leaves = [wire.LEAF_IMAGE, wire.LEAF_STATE, wire.LEAF_CONTROL]
     if require_adversarial:
-        leaves.append(LEAF_ADV_IMAGE)
-    missing = [vehicle_topic(v, leaf) for v in vids for leaf in leaves
-               if tables.counts[vehicle_topic(v, leaf)] == 0]
+        leaves.append(wire.LEAF_ADV_IMAGE)
+    missing = [wire.vehicle_topic(v, leaf) for v in vids for leaf in leaves
+               if tables.counts[wire.vehicle_topic(v, leaf)] == 0]
     if missing:
         raise BagError(f"{path}: bag lacks required topics: {', '.join(missing)}")
     return vids
@@ -250,26 +231,27 @@ def _row_problems(t: _Tables, ep: int, tick: int, vids: Iterable[int], with_adv:
     problems: list[str] = []
     if (ep, tick + 1) not in t.step:
         problems.append(f"ticks without the next tick's step info, reward unknown "
-                        f"({TOPIC_STEP_INFO})")
+                        f"({wire.TOPIC_STEP_INFO})")
     for vid in vids:
         st = t.state.get((vid, ep, tick))
         if st is None:
             problems.append(f"ticks with step info but no state "
-                            f"({vehicle_topic(vid, LEAF_STATE)})")
+                            f"({wire.vehicle_topic(vid, wire.LEAF_STATE)})")
             continue
         if bool(st.done):
             continue
         stamp = stamp_to_ns(st.header.stamp)
+        image_topic = wire.vehicle_topic(vid, wire.LEAF_IMAGE)
         if (vid, stamp) not in t.image:
-            problems.append(f"ticks with state but no image ({vehicle_topic(vid, LEAF_IMAGE)})")
+            problems.append(f"ticks with state but no image ({image_topic})")
         elif t.image[(vid, stamp)] is None:
-            problems.append(f"ticks with a malformed image ({vehicle_topic(vid, LEAF_IMAGE)})")
+            problems.append(f"ticks with a malformed image ({image_topic})")
         if with_adv and t.adv.get((vid, stamp)) is None:
             problems.append(f"ticks with state but no adversarial image "
-                            f"({vehicle_topic(vid, LEAF_ADV_IMAGE)})")
+                            f"({wire.vehicle_topic(vid, wire.LEAF_ADV_IMAGE)})")
         if (vid, ep, tick) not in t.control:
             problems.append(f"ticks with state but no control "
-                            f"({vehicle_topic(vid, LEAF_CONTROL)})")
+                            f"({wire.vehicle_topic(vid, wire.LEAF_CONTROL)})")
     return problems
 
 
@@ -284,7 +266,7 @@ def _build_episodes(path: Path, t: _Tables, all_vids: list[int], require_adversa
         for vid, ep, tick in table:
             if (ep, tick) not in t.step:
                 report.missing[f"ticks with {name} but no step info "
-                               f"({vehicle_topic(vid, name)})"] += 1
+                               f"({wire.vehicle_topic(vid, name)})"] += 1
     # Episodes with any adversarial frame need one in every alive row.
     adv_episodes = {e for (v, e, _), s in t.state.items()
                     if (v, stamp_to_ns(s.header.stamp)) in t.adv}
@@ -300,7 +282,7 @@ def _build_episodes(path: Path, t: _Tables, all_vids: list[int], require_adversa
         cut_at: int | None = None
         for tick in range(ticks[0], last_tick):
             if (ep, tick) not in t.step:
-                report.missing[f"ticks missing from the step info ({TOPIC_STEP_INFO})"] += 1
+                report.missing[f"ticks missing from the step info ({wire.TOPIC_STEP_INFO})"] += 1
                 cut_at = tick if cut_at is None else cut_at
                 continue
             problems = _row_problems(t, ep, tick, vids, with_adv)
