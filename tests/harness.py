@@ -34,15 +34,8 @@ from typing import Any
 
 import pytest
 
+from rccmarl_common import processes
 from rccmarl_common.node_util import format_param, ros2_run_command  # noqa: F401 (re-exported)
-from rccmarl_common.processes import (
-    DomainClaim,
-    Endpoint,
-    ManagedProcess,
-    ProcessError,
-    ProcessGroup,
-    claim_domain,
-)
 
 # The network rule: this process (the probe) and every child stays on loopback.
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -52,7 +45,7 @@ class HarnessError(AssertionError):
     """A harness expectation (topic, message, log line, process state) was not met."""
 
 
-class NodeProcess(ManagedProcess):
+class NodeProcess(processes.ManagedProcess):
     """One process started by the harness (a :class:`ManagedProcess` with waits that fail the
     test with the process's log)."""
 
@@ -163,12 +156,12 @@ class RosSystem:
     :meth:`shutdown` releases.
     """
 
-    def __init__(self, workdir: Path, domain: DomainClaim | None = None) -> None:
+    def __init__(self, workdir: Path, domain: processes.DomainClaim | None = None) -> None:
         try:
-            self.group = ProcessGroup(
+            self.group = processes.ProcessGroup(
                 workdir, domain, cwd=workdir,
                 env={"RCUTILS_CONSOLE_OUTPUT_FORMAT": "[{severity}] [{name}]: {message}"})
-        except ProcessError as exc:
+        except processes.ProcessError as exc:
             raise HarnessError(f"{exc} (`make test` does)") from None
         self.group.process_class = NodeProcess
         self.workdir = workdir
@@ -245,13 +238,13 @@ class RosSystem:
                 self._probe = None
         return self.problems()
 
-    def wait_ready(self, needs: Sequence[Endpoint], timeout_s: float = 30.0,
+    def wait_ready(self, needs: Sequence[processes.Endpoint], timeout_s: float = 30.0,
                    watch: Sequence[NodeProcess] = ()) -> None:
         """Wait until the graph shows every endpoint of ``needs`` (see
         :mod:`rccmarl_common.processes`); fail with what is missing."""
         try:
             self.group.wait_ready(needs, timeout_s, watch=watch)
-        except ProcessError as exc:
+        except processes.ProcessError as exc:
             raise HarnessError(str(exc)) from None
 
     # --- the probe -----------------------------------------------------------------------
@@ -352,7 +345,7 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
 @pytest.fixture
 def ros_system(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[RosSystem]:
     """A fresh :class:`RosSystem` for one test; everything it started is stopped after it."""
-    with claim_domain() as claim:
+    with processes.claim_domain() as claim:
         system = RosSystem(tmp_path, claim)
         try:
             yield system
