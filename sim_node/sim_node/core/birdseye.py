@@ -25,7 +25,14 @@ from sim_node.core.api import AgentObservation, Status, TrafficData
 # Body colours are the ones the cameras show.
 from sim_node.core.env import AGENT_COLORS, TRAFFIC_COLORS
 from sim_node.core.errors import SimError
-from sim_node.core.layout import KERB_COLOR, Layout, MarkingWidths, Route, ground_polygons
+from sim_node.core.layout import (
+    KERB_COLOR,
+    GroundStyle,
+    Layout,
+    MarkingWidths,
+    Route,
+    ground_polygons,
+)
 
 __all__ = ["BirdseyeConfig", "BirdseyeRenderer", "VehicleMark", "agent_marks",
            "traffic_marks", "draw_text", "AGENT_COLORS", "TRAFFIC_COLORS", "STATUS_LABELS"]
@@ -38,12 +45,11 @@ STATUS_COLORS = {Status.GOAL: (60, 200, 80), Status.COLLISION_VEHICLE: (240, 50,
                  Status.COLLISION_OTHER: (240, 50, 50), Status.OFF_ROUTE: (250, 170, 40),
                  Status.TIME_LIMIT: (200, 200, 200)}
 
-_GRASS = (86, 125, 70)
-_ASPHALT = (70, 70, 74)
-_SHOULDER = (100, 100, 100)
 _WHITE = (240, 240, 240)
-_YELLOW = (225, 195, 40)
-_TOP_MARKINGS = MarkingWidths(edge_m=0.2, centre_m=0.25, stop_m=0.5)
+#: The ground from above; its lines wider than the cameras see them, to survive coarser pixels.
+_GROUND = GroundStyle(grass=(86, 125, 70), shoulder=(100, 100, 100), asphalt=(70, 70, 74),
+                      white=_WHITE, yellow=(225, 195, 40),
+                      widths=MarkingWidths(edge_m=0.2, centre_m=0.25, stop_m=0.5))
 _BUILDING = (150, 135, 120)
 _BUILDING_EDGE = (90, 80, 70)
 _LEGEND_BG = (30, 30, 30)
@@ -154,10 +160,9 @@ class BirdseyeRenderer:
     def _draw_background(self, layout: Layout) -> np.ndarray:
         size = self.config.size_px
         img = np.zeros((size, size, 3), np.uint8)
-        img[:] = _GRASS
-        colors = {"shoulder": _SHOULDER, "asphalt": _ASPHALT, "junction": _ASPHALT,
-                  "edge": _WHITE, "centre": _YELLOW, "stop": _WHITE}
-        for part, quad in ground_polygons(layout, _TOP_MARKINGS, kerb=False):
+        img[:] = _GROUND.grass
+        colors = _GROUND.part_colors()
+        for part, quad in ground_polygons(layout, _GROUND.widths, kerb=False):
             self._fill(img, quad, colors[part])
         for box in layout.boxes:
             hx, hy, _ = box.half_extents

@@ -241,6 +241,31 @@ class MarkingWidths:
     stop_m: float
 
 
+#: An RGB colour (0-255 per channel).
+RGB = tuple[int, int, int]
+
+
+@dataclass(frozen=True)
+class GroundStyle:
+    """How one view paints :func:`ground_polygons`: the grass around the road, the shoulder and
+    asphalt, the white (edge, stop) and yellow (centre) lines, and the lines' widths. The
+    cameras and the top view each have their own; which part takes which colour is said once,
+    in :meth:`part_colors`."""
+
+    grass: RGB
+    shoulder: RGB
+    asphalt: RGB
+    white: RGB
+    yellow: RGB
+    widths: MarkingWidths
+
+    def part_colors(self) -> dict[str, RGB]:
+        """The fill colour of every part :func:`ground_polygons` returns."""
+        return {"kerb": KERB_COLOR, "shoulder": self.shoulder, "asphalt": self.asphalt,
+                "junction": self.asphalt, "edge": self.white, "centre": self.yellow,
+                "stop": self.white}
+
+
 def ground_polygons(layout: Layout, widths: MarkingWidths, kerb: bool
                     ) -> list[tuple[str, np.ndarray]]:
     """The road surface of a layout as world polygons in painting order, each with its part:
@@ -280,7 +305,7 @@ def ground_polygons(layout: Layout, widths: MarkingWidths, kerb: bool
     return out
 
 
-KERB_COLOR = (200, 200, 190)
+KERB_COLOR: RGB = (200, 200, 190)
 BUILDING_COLORS = ((150, 110, 80), (120, 120, 135), (170, 150, 120), (110, 90, 90))
 
 

@@ -22,15 +22,13 @@ import cv2
 import numpy as np
 
 from sim_node.core.config import SimConfig
-from sim_node.core.layout import KERB_COLOR, Layout, MarkingWidths, ground_polygons
+from sim_node.core.layout import GroundStyle, Layout, MarkingWidths, ground_polygons
 
 SKY = (135, 180, 230)
-GRASS = (70, 120, 60)
-ASPHALT = (75, 75, 78)
-SHOULDER = (95, 95, 95)
-WHITE = (235, 235, 235)
-YELLOW = (230, 200, 40)
-CAMERA_MARKINGS = MarkingWidths(edge_m=0.15, centre_m=0.15, stop_m=0.4)
+#: The ground as the cameras see it (its grass also fills what lies beyond the texture).
+CAMERA_GROUND = GroundStyle(grass=(70, 120, 60), shoulder=(95, 95, 95), asphalt=(75, 75, 78),
+                            white=(235, 235, 235), yellow=(230, 200, 40),
+                            widths=MarkingWidths(edge_m=0.15, centre_m=0.15, stop_m=0.4))
 
 # Corner order: (+-x, +-y, +-z) half extents; faces as corner indices with outward normals.
 _SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)],
@@ -180,7 +178,7 @@ class Renderer:
         self._world_to_tex = np.array([[1 / res, 0, -xmin / res], [0, -1 / res, ymax / res],
                                        [0, 0, 1.0]])
         tex = np.zeros((rows, cols, 3), np.uint8)
-        tex[:] = GRASS
+        tex[:] = CAMERA_GROUND.grass
         self._draw_ground(tex, layout)
         self._texture = tex
         boxes = layout.boxes
@@ -202,9 +200,8 @@ class Renderer:
         cv2.fillPoly(tex, [self._px(pts)], color, lineType=cv2.LINE_AA, shift=_SUBPIX)
 
     def _draw_ground(self, tex: np.ndarray, layout: Layout) -> None:
-        colors = {"kerb": KERB_COLOR, "shoulder": SHOULDER, "asphalt": ASPHALT,
-                  "junction": ASPHALT, "edge": WHITE, "centre": YELLOW, "stop": WHITE}
-        for part, quad in ground_polygons(layout, CAMERA_MARKINGS, kerb=True):
+        colors = CAMERA_GROUND.part_colors()
+        for part, quad in ground_polygons(layout, CAMERA_GROUND.widths, kerb=True):
             self._poly(tex, quad, colors[part])
 
     # ----------------------------------------------------------------- per frame
@@ -232,7 +229,7 @@ class Renderer:
         m = self._world_to_tex @ np.linalg.inv(h_ground)
         img = cv2.warpPerspective(self._texture, m, (self._w, self._h),
                                   flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                                  borderMode=cv2.BORDER_CONSTANT, borderValue=GRASS)
+                                  borderMode=cv2.BORDER_CONSTANT, borderValue=CAMERA_GROUND.grass)
         img[: self._sky_rows] = self._sky[: self._sky_rows]
         self._draw_boxes(img, pos, rot, t, vehicles)
         return img
