@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 
 from rccmarl_common.writers import DEFAULT_TRUSTED
+from sim_node.core.config import SimConfig
 from sim_node.core.env import StepInfoData, VehicleCommand
 from sim_node.core.errors import SimError
 
@@ -25,6 +26,9 @@ MODES = ("lockstep", "realtime")
 @dataclass(frozen=True)
 class SimNodeConfig:
     """Parameters of ``ros2 run sim_node sim`` (declared as ROS parameters).
+
+    The world's own fields (scenario, geometry, max_ticks, traffic_count, render_images) take
+    their defaults from the core's :class:`SimConfig`, and :meth:`sim_config` hands them on.
 
     Fields:
         scenario: "S1" or "S2".
@@ -66,9 +70,9 @@ class SimNodeConfig:
             vehicles' control, features and camera topics; any other writer is reported.
     """
 
-    scenario: str = "S1"
+    scenario: str = SimConfig.scenario
     seed: int = 0
-    geometry: int = -1
+    geometry: int = SimConfig.geometry
     mode: str = "lockstep"
     control_timeout_s: float = 2.0
     rate_hz: float = 10.0
@@ -79,9 +83,9 @@ class SimNodeConfig:
     step_info_subscribers: int = 0
     recorders: int = 0
     settle_s: float = 0.3
-    max_ticks: int = 300
-    traffic_count: int = 7
-    render_images: bool = True
+    max_ticks: int = SimConfig.max_ticks
+    traffic_count: int = SimConfig.traffic_count
+    render_images: bool = SimConfig.render_images
     control_miss_limit: int = 3
     authenticate: bool = True
     auth_key_file: str = ""
@@ -108,6 +112,13 @@ class SimNodeConfig:
             raise SimError(f"seed={self.seed} must be >= 0")
         if self.control_miss_limit < 1:
             raise SimError(f"control_miss_limit={self.control_miss_limit} must be >= 1")
+
+    def sim_config(self) -> SimConfig:
+        """The simulator core's config: this node's world fields, the core's defaults for the
+        rest (raises SimError for a bad scenario, geometry or traffic count)."""
+        return SimConfig(scenario=self.scenario, geometry=self.geometry,
+                         max_ticks=self.max_ticks, traffic_count=self.traffic_count,
+                         render_images=self.render_images)
 
 
 @dataclass(frozen=True)

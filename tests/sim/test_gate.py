@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import pytest
+
+from sim_node.core.config import SimConfig
 from sim_node.core.env import VehicleCommand
-from sim_node.gate import BRAKE, ControlGate
+from sim_node.core.errors import SimError
+from sim_node.gate import BRAKE, ControlGate, SimNodeConfig
 
 GO = VehicleCommand(steer=0.0, throttle=0.8)
 LEFT = VehicleCommand(steer=0.5, throttle=0.8)
@@ -79,3 +83,14 @@ def test_unknown_and_stale_controls_are_rejected_with_a_reason():
     assert "for episode 3 tick 8" in gate.offer(1, 3, 8, GO)
     assert "for episode 2 tick 7" in gate.offer(1, 2, 7, GO)
     assert gate.missing() == [1, 2]
+
+
+def test_the_node_config_hands_its_world_fields_to_the_core_with_the_cores_defaults():
+    world = ("scenario", "geometry", "max_ticks", "traffic_count", "render_images")
+    assert [getattr(SimNodeConfig(), f) for f in world] == [getattr(SimConfig(), f) for f in world]
+    core = SimNodeConfig(scenario="S2", geometry=0, max_ticks=50, traffic_count=3,
+                         render_images=False).sim_config()
+    assert [getattr(core, f) for f in world] == ["S2", 0, 50, 3, False]
+    assert core.dt_s == SimConfig().dt_s  # the rest: the core's own
+    with pytest.raises(SimError, match="scenario='S9' is unknown"):
+        SimNodeConfig(scenario="S9").sim_config()
