@@ -50,13 +50,10 @@ from attacker_node.runner import (
 )
 from rccmarl_common import contract as wire
 from rccmarl_common.node_util import ParameterError, declare_config, drain, entry_point
+from rccmarl_common.ros_qos import QOS, READER_QOS, RELAY_QOS  # the sim's and agents' QoS
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
 
-#: the same QoS as the sim and the agents (reliable; depth absorbs bursts)
-QOS = wire.rclpy_qos()
-READER_QOS = wire.rclpy_qos(wire.READER_QOS)
-RELAY_QOS = wire.rclpy_qos(wire.RELAY_QOS)
 NAN = math.nan
 
 

@@ -16,7 +16,7 @@ second claimer gets.
   by pid, moving on with each claim of the process), skipping the shell's own
   ``ROS_DOMAIN_ID``, so a private run never lands where the user's terminals listen.
 
-Processes. :class:`ProcessGroup` starts each command in a session (process group) of its own,
+Processes. :class:`ProcessGroup` starts each command in a process group of its own,
 with stdout and stderr in one log file per process, stdin closed, and the environment of the
 group: its domain, ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` (nothing leaves loopback),
 unbuffered and uncoloured output, and a fresh message-auth key of the group's own (its nodes
@@ -283,7 +283,7 @@ class GraphProbe:
 # --- processes -----------------------------------------------------------------------------
 @dataclass
 class ManagedProcess:
-    """One process of a :class:`ProcessGroup` (the group leader of a session of its own)."""
+    """One process of a :class:`ProcessGroup` (the leader of a process group of its own)."""
 
     name: str
     cmd: list[str]

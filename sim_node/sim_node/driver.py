@@ -17,12 +17,10 @@ from rclpy.node import Node
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import ParameterError, declare_config, entry_point
+from rccmarl_common.ros_qos import QOS, READER_QOS
 from rccmarl_msgs.msg import VehicleControl, VehicleState
 from sim_node.core.autopilot import feature_controller
 from sim_node.core.errors import SimError
-
-QOS = wire.rclpy_qos()
-READER_QOS = wire.rclpy_qos(wire.READER_QOS)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ checkpoint id, the condition, the attack settings and the episode's metrics; one
 under torchrun). ``--resume`` goes on in an existing ``--out``: an episode already recorded there
 for the same checkpoint (by id), condition, episode seed and attack settings is read back
 instead of run, so a long evaluation (5 conditions x 50 episodes per checkpoint) can be split
-over several sessions, stopped at any point and continued, and ``--episodes`` can grow.
+over several runs, stopped at any point and continued, and ``--episodes`` can grow.
 ``--reuse SOURCE ...`` reads episodes back from other folders, record files or the committed
 archives of ``python -m trainer.pack_episodes`` (:mod:`trainer.reporting.records`) as well, and
 copies those it uses into ``<out>/episodes.jsonl``: a 50-episode run can start from a 10-episode
