@@ -49,7 +49,7 @@ from attacker_node.runner import (
     StateInfo,
 )
 from rccmarl_common import contract as wire
-from rccmarl_common.node_util import ParameterError, declare_config, drain, entry_point
+from rccmarl_common.node_util import bad_parameter, declare_config, drain, entry_point
 from rccmarl_common.ros_qos import QOS, READER_QOS, RELAY_QOS  # the sim's and agents' QoS
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
@@ -70,12 +70,8 @@ class AttackerNode(Node):
         self.config = declare_config(self, AttackerConfig, errors=(AttackError,))
         self._warn_throttle = KindThrottle(period_s=1.0)  # each kind of problem told, repeats 1/s
         cfg = self.config
-        try:
+        with bad_parameter(AttackError), bad_parameter(CheckpointError, prefix="checkpoint: "):
             self.engine = AttackEngine(cfg)
-        except CheckpointError as exc:
-            raise ParameterError(f"checkpoint: {exc}") from exc
-        except AttackError as exc:
-            raise ParameterError(str(exc)) from exc
         self.book = AttackBook(cfg)
         self.attack_cfg = cfg.attack_config()
         self.height, self.width = self.engine.image_shape

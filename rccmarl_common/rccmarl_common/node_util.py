@@ -4,8 +4,10 @@ Every node of rccmarl has one frozen dataclass config (fields with units, valida
 ``__post_init__``). :func:`declare_config` declares one ROS parameter per field, with the
 field's default and type, reads the values given with ``--ros-args -p name:=value`` and builds
 the config, so a bad value stops the node at start with the config's own message.
-:func:`run` wraps a node's main: Ctrl-C and SIGTERM shut it down with exit status 0, a bad
-parameter exits with status 2 and a one-line reason.
+:func:`bad_parameter` turns the errors of what the node then builds from its config (a
+checkpoint, a key file, the world) into the same stop. :func:`run` wraps a node's main: Ctrl-C
+and SIGTERM shut it down with exit status 0, a bad parameter exits with status 2 and a
+one-line reason.
 
 Errors are mapped once, here, for every ``ros2 run`` executable: bad ROS arguments (an rcl
 parse error), a :class:`ParameterError` and any exception type the node names as a *user*
@@ -29,7 +31,7 @@ import tempfile
 import threading
 import traceback
 import typing
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from typing import Any, TypeVar
 
 C = TypeVar("C")
@@ -140,6 +142,26 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = (),
         return cls(**values)
     except errors as exc:
         raise ParameterError(str(exc)) from exc
+
+
+@contextlib.contextmanager
+def bad_parameter(*errors: type[Exception], prefix: str = "") -> Iterator[None]:
+    """Within the block, an exception of ``errors`` is a bad parameter: it is raised again as a
+    :class:`ParameterError` with its message after ``prefix``, so :func:`run` ends the node with
+    that one line and status 2.
+
+    For what a node builds from its config once :func:`declare_config` has it (a checkpoint
+    loaded, a key file read, the world built), where the builder's own error names the
+    parameter's bad value; an exception of any other type propagates unchanged::
+
+        self.config = declare_config(self, AgentConfig, errors=(AgentError,))
+        with bad_parameter(CheckpointError, prefix="checkpoint: "):
+            self.runner = PolicyRunner(self.config)
+    """
+    try:
+        yield
+    except errors as exc:
+        raise ParameterError(f"{prefix}{exc}") from exc
 
 
 def message_class(type_name: str) -> Any:

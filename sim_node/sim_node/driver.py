@@ -16,7 +16,7 @@ from rclpy.node import Node
 
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
-from rccmarl_common.node_util import ParameterError, declare_config, entry_point
+from rccmarl_common.node_util import bad_parameter, declare_config, entry_point
 from rccmarl_common.ros_qos import QOS, READER_QOS
 from rccmarl_msgs.msg import VehicleControl, VehicleState
 from sim_node.core.autopilot import feature_controller
@@ -53,11 +53,9 @@ class DriverNode(Node):
     def __init__(self) -> None:
         super().__init__("driver")
         self.config = declare_config(self, DriverConfig)
-        try:
+        with bad_parameter(AuthError):
             self.auth = Authenticator.from_parameters(self.config.authenticate,
                                                       self.config.auth_key_file)
-        except AuthError as exc:
-            raise ParameterError(str(exc)) from exc
         self.pubs = {}
         self.rejected = 0
         for vid in self.config.vehicle_ids:

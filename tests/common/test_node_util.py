@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from rccmarl_common.node_util import drain
+from rccmarl_common.node_util import ParameterError, bad_parameter, drain
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -109,6 +109,24 @@ class _FakeNode:
         if self.backlog:
             self.backlog -= 1
             self.handled += 1
+
+
+def test_bad_parameter_names_the_value_and_lets_other_errors_through():
+    class CheckpointError(Exception):
+        pass
+
+    with pytest.raises(ParameterError, match="^checkpoint: no file x.pt$") as err:
+        with bad_parameter(CheckpointError, prefix="checkpoint: "):
+            raise CheckpointError("no file x.pt")
+    assert isinstance(err.value.__cause__, CheckpointError)
+    with pytest.raises(ParameterError, match="^bad key$"):
+        with bad_parameter(KeyError, ValueError):
+            raise ValueError("bad key")
+    with pytest.raises(KeyError):  # not named: a bug, not a bad parameter
+        with bad_parameter(ValueError):
+            raise KeyError("x")
+    with bad_parameter(ValueError):
+        pass
 
 
 def test_drain_handles_the_backlog_then_stops_once_quiet():
