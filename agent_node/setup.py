@@ -24,7 +24,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "agent = agent_node.agent:main"
+            "agent = agent_node.agent:main",
+            "reload_all = agent_node.reload_all:main",
         ],
     },
 )

@@ -139,11 +139,9 @@ class PolicyRunner:
         self.config = config
         torch.set_num_threads(config.torch_threads)
         self._generator = torch.Generator().manual_seed(config.seed)
-        self.loaded: LoadedCheckpoint = self._load(config.checkpoint)
-
-    @staticmethod
-    def _load(path: str) -> LoadedCheckpoint:
-        return load_checkpoint(path or default_checkpoint_path())
+        #: the file the loaded weights came from ("" in the config: the shipped default)
+        self.path = str(config.checkpoint or default_checkpoint_path())
+        self.loaded: LoadedCheckpoint = load_checkpoint(self.path)
 
     @property
     def checkpoint_id(self) -> str:
@@ -156,8 +154,11 @@ class PolicyRunner:
         return self.loaded.config.feature_dim
 
     def reload(self, path: str) -> str:
-        """Load another checkpoint (same shape or not); keeps the old one if loading fails."""
-        self.loaded = self._load(path)
+        """Load another checkpoint (same shape or not; "" = the shipped default); keeps the
+        old one, and :attr:`path`, if loading fails."""
+        target = str(path or default_checkpoint_path())
+        self.loaded = load_checkpoint(target)
+        self.path = target
         return self.checkpoint_id
 
     def check_image_shape(self, image: npt.NDArray[np.uint8]) -> None:
