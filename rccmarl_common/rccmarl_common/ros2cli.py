@@ -48,15 +48,21 @@ from rccmarl_common.node_util import format_param
 
 __all__ = ["RunRequest", "add_verbs", "Graph"]
 
-#: discovery is taken as complete once the graph has not changed for this long
-QUIET_S = 0.5
+#: discovery is taken as complete once the graph has not changed for this long (and every
+#: node seen is whole, see :meth:`Graph.whole`): a node whose process is busy (a sim
+#: stepping, an agent acting) answers discovery late, in bursts that can be half a second apart
+QUIET_S = 1.0
 #: longest wait for a named node, topic or service to appear in the graph
 FIND_TIMEOUT_S = 5.0
-#: listings wait at least this long for discovery: with no daemon keeping the graph, a
-#: node whose process is busy (an agent acting) can take a second or two to be discovered
-SPIN_TIME_S = 1.5
-#: a listing that has seen no other node goes on waiting this long before it reports none
-EMPTY_WAIT_S = 5.0
+#: listings wait at least this long for discovery (``--spin-time``): one announcement period
+#: of Fast DDS (its default, 3 s). A running participant often answers a new one only with its
+#: next periodic announcement: under load, a fresh participant saw the last of four nodes
+#: 1.6-2.9 s after its start in 5 of 10 tries (gaps between arrivals up to 2 s)
+SPIN_TIME_S = 3.0
+#: a listing waits at most this long for the graph to settle: then it reports what it has
+EMPTY_WAIT_S = 8.0
+#: how graph introspection names an endpoint whose node it has not been told about yet
+UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
 
 
 
@@ -137,15 +143,34 @@ class Graph:
         return {n: list(t) for n, t in self.node.get_service_names_and_types()}
 
     def _snapshot(self) -> tuple[Any, ...]:
-        return (tuple(self.nodes(True)), tuple(sorted(self.topics())),
-                tuple(sorted(self.services())))
+        topics = sorted(self.topics())
+        return (tuple(self.nodes(True)), tuple(sorted(self.services())),
+                tuple((t, self.node.count_publishers(t), self.node.count_subscribers(t))
+                      for t in topics))
+
+    def whole(self) -> bool:
+        """Every node seen has its parameter services listed, and every endpoint its node's
+        name: a participant's nodes, endpoints and services arrive in separate discovery
+        messages, so a graph with half a node in it is still being discovered."""
+        for full in self.nodes():
+            ns, _, name = full.rpartition("/")
+            services = self.node.get_service_names_and_types_by_node(name, ns or "/")
+            if not any(s.endswith("/get_parameters") for s, _ in services):
+                return False
+        for topic in self.topics():
+            infos = [*self.node.get_publishers_info_by_topic(topic),
+                     *self.node.get_subscriptions_info_by_topic(topic)]
+            if any(UNKNOWN_NODE in i.node_name for i in infos):
+                return False
+        return True
 
     def settle(self, ready: Callable[[], bool] | None = None,
                timeout_s: float = FIND_TIMEOUT_S, min_s: float = 0.0,
-               quiet_s: float = QUIET_S) -> bool:
-        """Wait at least ``min_s``, then until ``ready()`` holds and the graph stayed
-        unchanged for ``quiet_s`` (each node's endpoints arrive separately, and a node on a
-        busy CPU answers discovery late).
+               quiet_s: float = QUIET_S, whole: bool = True) -> bool:
+        """Wait at least ``min_s``, then until ``ready()`` holds, every node seen is whole
+        (:meth:`whole`; unless ``whole`` is false: a lookup of one name) and the graph
+        (nodes, services, each topic's endpoint counts) stayed unchanged for ``quiet_s``: no
+        new participant, node or endpoint for that long.
 
         Without ``ready``: until any other node is seen. Returns whether ``ready`` held by
         ``timeout_s`` (or ``min_s`` if longer; discovery may still go on in a busy system).
@@ -161,14 +186,15 @@ class Graph:
             if snap != last:
                 last, since = snap, now
             ok = check()
-            if ok and now - since >= quiet_s and now - start >= min_s:
+            if ok and now - since >= quiet_s and now - start >= min_s and (
+                    not whole or self.whole()):
                 return True
             if now >= deadline:
                 return ok
 
     def topic_type(self, topic: str) -> str:
         """The one type of ``topic`` in the graph, waiting for it to appear."""
-        self.settle(lambda: topic in self.topics(), quiet_s=0.0)
+        self.settle(lambda: topic in self.topics(), quiet_s=0.0, whole=False)
         types = self.topics().get(topic)
         if not types:
             raise CliError(f"Could not determine the type for the passed topic '{topic}': "
@@ -260,7 +286,10 @@ def _endpoint_text(info: Any) -> str:
         "QoS profile:",
         f"  Reliability: {qos.reliability.name}",
         f"  History (Depth): {qos.history.name}"
-        + (f" ({qos.depth})" if qos.history.name == "KEEP_LAST" else ""),
+        + (f" ({qos.depth})" if qos.history.name == "KEEP_LAST" else "")
+        + (" (DDS discovery does not carry a remote endpoint's history and depth; "
+           "rccmarl_common.contract has the project's)" if qos.history.name == "UNKNOWN"
+           else ""),
         f"  Durability: {qos.durability.name}",
         "",
     ])
@@ -369,7 +398,8 @@ def _parameter_client(g: Graph, node_name: str) -> Any:
     from rclpy.parameter_client import AsyncParameterClient
 
     name = _absolute(node_name)
-    if not g.settle(lambda: name in g.nodes(include_hidden=True), quiet_s=0.0):
+    if not g.settle(lambda: name in g.nodes(include_hidden=True), quiet_s=0.0,
+                    whole=False):
         raise CliError(f"Node not found: {name}")
     client = AsyncParameterClient(g.node, name)
     if not client.wait_for_services(timeout_sec=FIND_TIMEOUT_S):
