@@ -371,11 +371,15 @@ class ProcessGroup:
         self.env = node_env(self.domain_id)
         self.env.update(env or {})
         self.key_file: Path | None = None
+        self._key_dir: str | None = None
         if key_file:
             # a message-auth key of the group's own (docs/security.md)
             from rccmarl_common.auth import ENV_KEY_FILE, create_key_file
 
-            self.key_file = create_key_file(self.log_dir / "run.key", overwrite=True)
+            # in a private folder of its own, removed at close: never beside the logs, which
+            # users share
+            self._key_dir = tempfile.mkdtemp(prefix="rccmarl_key_")
+            self.key_file = create_key_file(Path(self._key_dir) / "run.key", overwrite=True)
             self.env[ENV_KEY_FILE] = str(self.key_file)
         self.processes: list[ManagedProcess] = []
         #: the class of the processes it starts (a subclass may add waits, as the harness does)
@@ -398,6 +402,9 @@ class ProcessGroup:
         finally:
             if self._own_claim and not self._closed:
                 self.claim.release()
+            if self._key_dir is not None:
+                shutil.rmtree(self._key_dir, ignore_errors=True)
+                self._key_dir = None
             self._closed = True
         return killed
 

@@ -183,9 +183,13 @@ def test_processes_get_the_groups_domain_and_key(lock_folder: Path, tmp_path: Pa
                                                  require_ros2=False) as group:
         proc = group.start_command([sys.executable, "-c", show], name="show")
         assert group.wait_exit(proc, 30.0) == 0
-    assert proc.log().split() == ["33", "LOCALHOST", str(tmp_path / "logs" / "run.key")]
-    assert (tmp_path / "logs" / "run.key").stat().st_mode & 0o077 == 0
-    assert (tmp_path / "logs" / "show.log").exists()
+        key = group.key_file
+        assert key is not None and key.stat().st_mode & 0o077 == 0
+        assert key.parent.stat().st_mode & 0o077 == 0, "a private folder of its own"
+    assert proc.log().split() == ["33", "LOCALHOST", str(key)]
+    assert tmp_path / "logs" not in key.parents, "the key never lies beside the shared logs"
+    assert not key.exists(), "the key is removed with the group"
+    assert sorted(p.name for p in (tmp_path / "logs").iterdir()) == ["show.log"]
     assert claim.held is False  # the caller's claim ended with its own `with`
 
 
