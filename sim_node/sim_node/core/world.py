@@ -9,6 +9,7 @@ candidate pairs, and ``getClosestPoints(distance=0)`` decides whether the boxes 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import math
 import os
 import sys
@@ -19,23 +20,29 @@ import numpy as np
 from sim_node.core.layout import Box
 
 
+_LIBC = ctypes.CDLL(None)
+
+
 @contextlib.contextmanager
-def _fd2_silenced() -> Iterator[None]:
-    """Drop what C code writes to stderr meanwhile (pybullet's import prints its build time
-    there, which would be the first line of every one-line error of the sim)."""
-    sys.stderr.flush()
-    saved = os.dup(2)
+def _fd_silenced(fd: int) -> Iterator[None]:
+    """Drop what C code writes to file descriptor ``fd`` meanwhile: pybullet's import prints
+    its build time on stderr (it would be the first line of every one-line error of the sim),
+    and its connect with an options string, as BulletClient calls it, prints ``argv[0]=`` on
+    stdout."""
+    (sys.stderr if fd == 2 else sys.stdout).flush()
+    saved = os.dup(fd)
     devnull = os.open(os.devnull, os.O_WRONLY)
     try:
-        os.dup2(devnull, 2)
+        os.dup2(devnull, fd)
         yield
     finally:
-        os.dup2(saved, 2)
+        _LIBC.fflush(None)  # C stdio buffers stdout: what it holds goes to /dev/null too
+        os.dup2(saved, fd)
         os.close(saved)
         os.close(devnull)
 
 
-with _fd2_silenced():
+with _fd_silenced(2):
     import pybullet
     from pybullet_utils.bullet_client import BulletClient
 
@@ -47,7 +54,8 @@ class CollisionWorld:
     """Static obstacles plus kinematic vehicle boxes, with pairwise contact queries."""
 
     def __init__(self) -> None:
-        self._client = BulletClient(connection_mode=pybullet.DIRECT)
+        with _fd_silenced(1):
+            self._client = BulletClient(connection_mode=pybullet.DIRECT)
         self._static_ids: list[int] = []
         self._static_xy = np.zeros((0, 2))
         self._static_radius = np.zeros(0)
