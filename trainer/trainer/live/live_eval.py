@@ -222,12 +222,14 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
             raise NodeStartError(f"the recorder did not close {bag} cleanly (status "
                                  f"{rec.proc.returncode}); log tail:\n{rec.tail()}")
     wall = time.perf_counter() - t0
-    _LOG.info("%s/%s: %d episode(s) in %.1f s (sim running %.1f s), bag %s", label, condition,
-              cfg.evaluation.episodes, wall, sim_s, bag)
     ticks = [int(n) for n in re.findall(r"episode \d+ finished after (\d+) ticks", sim.log())]
     # the episodes' own wall time, from the sim's "ran N ticks at R ticks/s wall time"
     ran = re.findall(r"ran (\d+) ticks at ([0-9.]+) ticks/s wall time", sim.log())
     episodes_s = sum((int(n) - 1) / float(r) for n, r in ran if float(r) > 0) if ran else sim_s
+    # one line, each duration named: the per-episode figure is the one the summary repeats
+    _LOG.info("%s/%s: %d episode(s), %.2f s per episode stepping (%.1f s in all with the "
+              "nodes' start and stop), bag %s", label, condition, cfg.evaluation.episodes,
+              episodes_s / cfg.evaluation.episodes, wall, bag)
     return {"wall_s": wall, "sim_s": sim_s, "episodes_s": episodes_s, "sim_ticks": ticks}
 
 
@@ -327,7 +329,7 @@ def main(argv: list[str] | None = None) -> int:
         _LOG.error("%s", exc)
         return 2
     for key, sec in ser["seconds_per_episode"].items():
-        _LOG.info("%s: %.2f s per episode through ROS", key, sec)
+        _LOG.info("%s: %.2f s per episode stepping through ROS", key, sec)
     return 0
 
 
