@@ -19,7 +19,6 @@ import numpy as np
 
 from sim_node.core.layout import Box
 
-
 _LIBC = ctypes.CDLL(None)
 
 
