@@ -23,6 +23,7 @@ from sim_node.core.env import IntersectionEnv, Status, VehicleCommand
 from sim_node.core.errors import SimError
 
 README = Path(__file__).resolve().parents[2] / "README.md"
+PETTINGZOO_DOC = README.parent / "docs" / "pettingzoo.md"
 AGENTS = ["vehicle_1", "vehicle_2", "vehicle_3"]
 
 
@@ -186,11 +187,11 @@ def test_bad_actions_are_rejected(make) -> None:
         env.step({"vehicle_1": np.array([2.0, 0.5])})
 
 
-def _readme_block(title: str) -> str:
-    """The python code block of README.md that follows the line ``<!-- test: title -->``."""
-    text = README.read_text(encoding="utf8")
+def _readme_block(title: str, doc: Path = README) -> str:
+    """The python code block of ``doc`` (README.md) that follows ``<!-- test: title -->``."""
+    text = doc.read_text(encoding="utf8")
     m = re.search(rf"<!-- test: {re.escape(title)} -->\s*```python\n(.*?)```", text, re.S)
-    assert m, f"README.md has no python block marked <!-- test: {title} -->"
+    assert m, f"{doc.name} has no python block marked <!-- test: {title} -->"
     return m.group(1)
 
 
@@ -205,6 +206,7 @@ def test_readme_random_actions_example_runs() -> None:
 
 
 def test_readme_training_example_runs(capsys) -> None:
-    exec(compile(_readme_block("pettingzoo-train"), "README.md", "exec"), {})
+    exec(compile(_readme_block("pettingzoo-train", PETTINGZOO_DOC), "docs/pettingzoo.md",
+                 "exec"), {})
     out = capsys.readouterr().out
     assert re.findall(r"episode \d: team return -?\d+\.\d", out), out

@@ -29,8 +29,10 @@ load: a subscriber matched on the player's side missed the first 4 of 11 message
 a reader on a loaded machine (in CI, the settle alone lost the first 16 of 35 messages).
 ``/clock`` in the bag is republished like any topic (so nodes with
 ``use_sim_time`` follow the bag's sim time) unless ``clock:=false``. ``topics:=[...]`` selects
-(names or globs); ``remap:=[/from=/to, ...]`` renames topics on the way out (``:=`` works too
-inside YAML quotes: ``-p "remap:=['/from:=/to']"``; unquoted, rcl's YAML parser rejects it).
+(names or globs); ``remap`` renames topics on the way out: one rule as a plain string
+(``-p remap:=/from:=/to``) or several as a list (``-p remap:=[/a=/b,/c=/d]``, or with ``:=``
+inside YAML quotes: ``-p "remap:=['/a:=/b', '/c:=/d']"``; an unquoted ``:=`` inside ``[...]``
+is refused by rcl's YAML parser). ``topics`` likewise takes one name or glob as a string.
 """
 
 from __future__ import annotations
