@@ -19,8 +19,8 @@ agent rejects features encoded by another model.
 
 The shipped default checkpoint (``data/default.pt``, method "rccmarl", id 4f14fe98ce215e3a) is
 S1 R-CCMARL trained for four iterations (stored BIM-20 adversaries) from a distilled policy, the
-iteration picked by a validation rule fixed beforehand (docs/training.md, "R-CCMARL from the
-distilled policy"). It was written from the resumable file with::
+iteration picked by a validation rule fixed beforehand (its card in models/README.md). It was
+written from the resumable file with::
 
     python -m trainer.ship --policy-of models/variants/distilled_ft4/S1/rccmarl/seed0.pt \
         --out agent_node/agent_node/data/default.pt
