@@ -29,8 +29,8 @@ def test_mypy_is_clean_on_the_cores():
 #: the word for one sitting of the team's work, spelled in two parts so this file passes its own
 #: check: history is dated (2026-12-21) or named by commit, never counted in such periods
 WORK_PERIOD = re.compile(r"\b" + "ses" + r"sions?\b", re.IGNORECASE)
-#: technical phrases with that word that may stay, each with its reason (none today: a POSIX
-#: one is written "process group", and ``start_new_session`` does not match the word)
+#: technical phrases with that word that may stay, each with its reason (none: a POSIX one
+#: is written "process group", and ``start_new_session`` does not match the word)
 WORK_PERIOD_ALLOWED: tuple[str, ...] = ()
 #: tracked files that are not text
 BINARY_SUFFIXES = (".pt", ".png", ".jpg", ".gz", ".mcap", ".db3", ".zip", ".npz", ".npy", ".pdf")
