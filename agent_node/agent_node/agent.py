@@ -21,6 +21,7 @@ from typing import Any
 
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
 from agent_node.checkpoint import CheckpointError
@@ -41,15 +42,12 @@ from agent_node.runner import (
 )
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
-from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
-from rccmarl_common.throttle import KindThrottle
+from rccmarl_common.node_util import Throttle, bad_parameter, declare_config, entry_point
+from rccmarl_common.ros_qos import QOS, READER_QOS
+from rccmarl_common.throttle import KindThrottle, RepeatCounter
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
-
-QOS = wire.rclpy_qos()
-READER_QOS = wire.rclpy_qos(wire.READER_QOS)
-
 
 #: period of the timer that checks neighbour and camera timeouts (see AgentNode.__init__)
 TIMEOUT_CHECK_PERIOD_S = 0.02
@@ -61,15 +59,11 @@ class AgentNode(Node):
     def __init__(self) -> None:
         super().__init__("agent")
         self.config = declare_config(self, AgentConfig, errors=(AgentError,))
-        try:
+        with bad_parameter(CheckpointError, prefix="checkpoint: "):
             self.runner = PolicyRunner(self.config)
-        except CheckpointError as exc:
-            raise ParameterError(f"checkpoint: {exc}") from exc
-        try:
+        with bad_parameter(AuthError):
             self.auth = Authenticator.from_parameters(self.config.authenticate,
                                                       self.config.auth_key_file)
-        except AuthError as exc:
-            raise ParameterError(str(exc)) from exc
         self.exchange = TickExchange(self.config.peers, self.config.neighbour_timeout_s)
         self.camera = CameraWatch(self.config.camera_silence_s)
         self.watch = WriterWatch(self.config.trusted_writers)
@@ -78,6 +72,7 @@ class AgentNode(Node):
         self.episode: int | None = None
         self.rejected = 0
         self.log_throttle = Throttle(1.0)
+        self.mismatch = RepeatCounter(10.0)  # neighbours on another checkpoint
         self.ticks_acted = 0
         self.ticks_timed_out = 0
         self.missing_throttle = KindThrottle(2.0)  # "acted without vehicle(s) [...]" lines
@@ -100,6 +95,10 @@ class AgentNode(Node):
                 lambda msg, peer=peer: self.on_neighbour(peer, msg), READER_QOS)
             for peer in self.config.peers}
         self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
+        # the parameter names the file in use (`ros2 param get ... checkpoint`), also when it
+        # was left "" for the shipped default; set before the callback, so nothing reloads
+        self._own_update = False
+        self._show_checkpoint()
         self.add_on_set_parameters_callback(self.on_parameters)
         # timeouts are checked on a timer; arrivals are handled in their callbacks. 20 ms is
         # 2 % of the 1 s neighbour timeout; a 5 ms timer cost each idle agent about 30 % of a
@@ -118,6 +117,23 @@ class AgentNode(Node):
         text = f"rejected {what}: {exc}"
         if self.log_throttle.allow(text, time.monotonic()):
             self.get_logger().warning(f"{text} (rejected so far: {self.rejected})")
+
+    def _reject_other_checkpoint(self, peer: int, their_id: str) -> None:
+        """A neighbour on another checkpoint is rejected every tick: told once, then counted."""
+        self.rejected += 1
+        ours = self.runner.checkpoint_id
+        repeats = self.mismatch.note(f"{peer} {their_id} {ours}", time.monotonic())
+        if repeats == 0:
+            self.get_logger().warning(
+                f"rejected features of vehicle {peer}: checkpoint {their_id!r} is not this "
+                f"agent's {ours!r}; agents share features only on one checkpoint (reload "
+                "every agent together: ros2 run agent_node reload_all PATH); repeats are "
+                "counted")
+        elif repeats is not None:
+            self.get_logger().warning(
+                f"rejected features of vehicle {peer}: checkpoint {their_id!r} again, "
+                f"{repeats} times in {self.mismatch.period_s:g} s (rejected so far: "
+                f"{self.rejected})")
 
     def on_image(self, msg: Image) -> None:
         """Camera frame of a tick: check it, keep it until the state of the tick arrives."""
@@ -199,9 +215,7 @@ class AgentNode(Node):
         elif msg.checkpoint_id != self.runner.checkpoint_id:
             # not used, and not taken as a sign of life: the agent waits for (or times out
             # on) this neighbour as if nothing came, and its control says so
-            self._reject(f"features of vehicle {peer}", ConversionError(
-                f"checkpoint {msg.checkpoint_id!r} is not this agent's "
-                f"{self.runner.checkpoint_id!r}"))
+            self._reject_other_checkpoint(peer, msg.checkpoint_id)
             return
         else:
             try:
@@ -337,23 +351,38 @@ class AgentNode(Node):
                        and self.auth.enabled else ""))
 
     # --- reload --------------------------------------------------------------------------
+    def _show_checkpoint(self) -> None:
+        """Make the ``checkpoint`` parameter name the file the weights were loaded from."""
+        if self.get_parameter("checkpoint").value == self.runner.path:
+            return
+        self._own_update = True
+        try:
+            self.set_parameters([Parameter("checkpoint", value=self.runner.path)])
+        finally:
+            self._own_update = False
+
     def _reload(self, path: str) -> tuple[bool, str]:
         try:
-            new_id = self.runner.reload(path or self.config.checkpoint)
+            new_id = self.runner.reload(path or self.runner.path)
         except CheckpointError as exc:
             self.get_logger().error(f"reload failed, keeping {self.runner.checkpoint_id}: {exc}")
             return False, str(exc)
-        self.get_logger().info(f"loaded checkpoint {new_id} from {path or 'default'}")
+        self.get_logger().info(f"loaded checkpoint {new_id} from {self.runner.path}")
         return True, f"loaded {new_id}"
 
     def on_reload(self, request: Any, response: Any) -> Any:
-        """Service ``reload_checkpoint``: load ``request.path`` ("" = the current one)."""
+        """Service ``reload_checkpoint``: load ``request.path`` ("" = the file in use again).
+        The ``checkpoint`` parameter then names the file loaded."""
         response.success, response.message = self._reload(request.path)
         response.checkpoint_id = self.runner.checkpoint_id
+        if response.success:
+            self._show_checkpoint()
         return response
 
     def on_parameters(self, params: list[Any]) -> SetParametersResult:
         """Setting ``checkpoint`` at run time reloads it; other parameters are fixed."""
+        if self._own_update:
+            return SetParametersResult(successful=True)
         for p in params:
             if p.name != "checkpoint":
                 return SetParametersResult(

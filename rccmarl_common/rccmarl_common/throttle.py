@@ -46,3 +46,29 @@ class KindThrottle:
             del self._last[min(self._last, key=self._last.__getitem__)]
         self._last[kind] = now_s
         return True
+
+
+class RepeatCounter:
+    """A problem that repeats every tick (a neighbour on another checkpoint): the first one of a
+    kind is told in full, the repeats only as a count, at most once per ``period_s``.
+
+    ``note(kind, now_s)`` returns None (stay quiet), 0 (the first of this kind: tell it) or the
+    number of repeats since the kind was last told.
+    """
+
+    def __init__(self, period_s: float = 10.0) -> None:
+        if not period_s >= 0.0:
+            raise ValueError(f"period_s must be >= 0, got {period_s!r}")
+        self.period_s = period_s
+        self._told: dict[str, float] = {}
+        self._since: dict[str, int] = {}
+
+    def note(self, kind: str, now_s: float) -> int | None:
+        if kind not in self._told:
+            self._told[kind], self._since[kind] = now_s, 0
+            return 0
+        self._since[kind] += 1
+        if now_s - self._told[kind] < self.period_s:
+            return None
+        count, self._since[kind], self._told[kind] = self._since[kind], 0, now_s
+        return count

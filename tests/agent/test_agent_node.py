@@ -6,6 +6,7 @@ import math
 import re
 import time
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -83,7 +84,12 @@ def _lose_neighbour_3(ros_system, lose):
     """S1, 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, the step infos."""
     feats, ctls, infos = collect_all(ros_system)
     sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=0.5)
-    agents = start_agents(ros_system, neighbour_timeout_s=0.1)
+    # started without start_agents' waits: the sim ticks as soon as the agents are up, and on
+    # a quiet machine (66 ticks/s) its 0.5 s settle alone let vehicle 3 reach its goal first
+    agents = {k: ros_system.start("agent_node", "agent", name=f"agent{k}",
+                                  namespace=f"/vehicle_{k}",
+                                  params={"vehicle_id": k, "neighbour_timeout_s": 0.1})
+              for k in (1, 2, 3)}
     # on the sim's own tick, not on the probe's count of agent 1's controls: that reader can
     # match late, and on a quiet machine the 100 ticks were over before it counted 8 (CI)
     infos.wait_for(1, where=lambda m: m.tick >= 8, timeout_s=60)
@@ -182,12 +188,29 @@ def test_reload_checkpoint_service(ros_system, tmp_path):
         return ros_system.call(ReloadCheckpoint, "/vehicle_1/reload_checkpoint",
                                ReloadCheckpoint.Request(path=path))
 
+    def checkpoint_param():
+        return _get_param(ros_system, "/vehicle_1/agent", "checkpoint")
+
+    from agent_node.checkpoint import default_checkpoint_path
+    shown = Path(checkpoint_param())  # the agent's installed copy of the shipped default
+    assert shown.name == "default.pt" and shown.read_bytes() == \
+        default_checkpoint_path().read_bytes(), "left unset, the parameter names the default"
     resp = call(str(other))
     assert resp.success and resp.checkpoint_id == other_id
+    assert checkpoint_param() == str(other), "after a reload the parameter names the new file"
     resp = call(str(tmp_path / "missing.pt"))
     assert not resp.success and "missing.pt" in resp.message
     assert resp.checkpoint_id == other_id, "a failed reload keeps the loaded policy"
+    assert checkpoint_param() == str(other)
     assert agent.is_running()
+
+
+def _get_param(ros_system, node, name):
+    from rclpy.parameter_client import AsyncParameterClient
+
+    client = AsyncParameterClient(ros_system.probe.node, node)
+    assert client.wait_for_services(timeout_sec=30)
+    return ros_system.wait_future(client.get_parameters([name])).values[0].string_value
 
 
 def test_bad_parameters_stop_the_agent(ros_system, tmp_path):

@@ -34,3 +34,16 @@ def test_memory_is_bounded_and_bad_period_refused():
     assert len(t._last) == 3 and t.allow("problem a", 4.0)  # the oldest kind was forgotten
     with pytest.raises(ValueError, match="period_s"):
         KindThrottle(period_s=-1.0)
+
+
+def test_repeats_are_told_as_a_count():
+    from rccmarl_common.throttle import RepeatCounter
+
+    c = RepeatCounter(period_s=10.0)
+    assert c.note("vehicle 2 checkpoint x", 0.0) == 0  # the first: told in full
+    assert [c.note("vehicle 2 checkpoint x", t) for t in (0.1, 0.2, 9.9)] == [None] * 3
+    assert c.note("vehicle 2 checkpoint x", 10.0) == 4  # four repeats since
+    assert c.note("vehicle 3 checkpoint x", 10.1) == 0  # another kind is told at once
+    assert c.note("vehicle 2 checkpoint x", 12.0) is None
+    with pytest.raises(ValueError, match="period_s"):
+        RepeatCounter(period_s=-1.0)
