@@ -31,7 +31,8 @@ from sensor_msgs.msg import Image
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.graph import controller_nodes, node_keys
-from rccmarl_common.node_util import ParameterError, Throttle, declare_config, entry_point
+from rccmarl_common.node_util import Throttle, bad_parameter, declare_config, entry_point
+from rccmarl_common.ros_qos import QOS, READER_QOS
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ResetEpisode
@@ -43,14 +44,10 @@ from sim_node.convert import (
     step_info_msg,
     traffic_msg,
 )
-from sim_node.core.config import SCENARIOS, SimConfig
+from sim_node.core.config import SCENARIOS
 from sim_node.core.env import IntersectionEnv, Status
 from sim_node.core.errors import SimError
 from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcome
-
-QOS = wire.rclpy_qos()
-READER_QOS = wire.rclpy_qos(wire.READER_QOS)
-
 
 #: ticks between camera frames of a vehicle the sim marked unresponsive (see publish_tick)
 UNRESPONSIVE_FRAME_EVERY = 20
@@ -68,16 +65,10 @@ class SimNode(Node):
         self.config = declare_config(self, SimNodeConfig)
         cfg = self.config
         # the key first: a missing key file is refused before the world is built
-        try:
+        with bad_parameter(AuthError):
             self.auth = Authenticator.from_parameters(cfg.authenticate, cfg.auth_key_file)
-        except AuthError as exc:
-            raise ParameterError(str(exc)) from exc
-        try:
-            self.env = IntersectionEnv(SimConfig(
-                scenario=cfg.scenario, geometry=cfg.geometry, max_ticks=cfg.max_ticks,
-                traffic_count=cfg.traffic_count, render_images=cfg.render_images))
-        except SimError as exc:
-            raise ParameterError(str(exc)) from exc
+        with bad_parameter(SimError):
+            self.env = IntersectionEnv(cfg.sim_config())
         self.agent_ids = tuple(self.env.agent_ids)
         self.gate = ControlGate(self.agent_ids, cfg.control_miss_limit)
         self.watch = WriterWatch(cfg.trusted_writers)
