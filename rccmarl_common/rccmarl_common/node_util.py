@@ -89,10 +89,11 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = (),
     """Declare one parameter per field of ``cls`` on ``node``; return the validated config.
 
     List fields (``tuple[int, ...]`` etc.) with an empty default are declared with their
-    element type so ``-p targets:=[2]`` is accepted. Raises :class:`ParameterError` (with the
-    config's own message) when the config rejects a value with one of ``errors`` (the types
-    its validation raises: the package's config error); any other exception propagates as
-    the bug it is.
+    element type so ``-p targets:=[2]`` is accepted; a list of strings also takes one string
+    (``-p topics:=/sim/step_info`` is ``["/sim/step_info"]``). Raises :class:`ParameterError`
+    (with the config's own message) when the config rejects a value with one of ``errors``
+    (the types its validation raises: the package's config error); any other exception
+    propagates as the bug it is.
     """
     from rcl_interfaces.msg import ParameterDescriptor
     from rclpy.exceptions import (
@@ -120,7 +121,12 @@ def declare_config(node: Any, cls: type[C], *, exclude: tuple[str, ...] = (),
         if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
             default = f.default_factory()  # type: ignore[misc,operator]
         try:
-            if typing.get_origin(kind) is tuple:
+            if typing.get_origin(kind) is tuple and str in typing.get_args(kind):
+                # dynamic typing: a single string is a list of one (-p remap:=/a:=/b)
+                raw = node.declare_parameter(f.name, list(default) or None,
+                                             ParameterDescriptor(dynamic_typing=True)).value
+                raw = [] if raw is None else [raw] if isinstance(raw, str) else raw
+            elif typing.get_origin(kind) is tuple:
                 (item,) = {a for a in typing.get_args(kind) if a is not Ellipsis}
                 param = node.declare_parameter(
                     f.name, Parameter.Type.from_parameter_value(list(default))
@@ -307,8 +313,11 @@ def drain(spin_once: Callable[[], None], progress: Callable[[], int], limit_s: f
 
 
 #: How long :func:`run` waits in all, after ``close()``, for readers to acknowledge the node's
-#: last messages before the node and its writers are destroyed.
-FLUSH_BUDGET_S = 1.0
+#: last messages before the node and its writers are destroyed. A Fast DDS reader acknowledges
+#: small samples (a state, a control) only when the writer's periodic heartbeat asks for it,
+#: every 3 s by default (large ones piggyback a heartbeat): the sim's last states took 2.0 s at
+#: a normal stop, so a 1 s budget warned at every stop. Waiting ends as soon as all have acked.
+FLUSH_BUDGET_S = 3.5
 
 
 def flush_publishers(publishers: Iterable[Any], budget_s: float,

@@ -29,6 +29,7 @@ PROGRAM = textwrap.dedent("""
     @dataclass(frozen=True)
     class Config:
         speed_mps: float = 1.0
+        names: tuple[str, ...] = ()
 
         def __post_init__(self):
             if self.speed_mps < 0:
@@ -48,7 +49,7 @@ PROGRAM = textwrap.dedent("""
         from rclpy.node import Node
 
         node = Node("node_util_probe")
-        declare_config(node, Config)
+        print("names", declare_config(node, Config).names)
         return node
 
 
@@ -87,6 +88,22 @@ def test_bugs_keep_their_traceback_and_say_so(tmp_path, argv, error):
     assert res.returncode == 1, res.stderr
     assert "Traceback" in res.stderr and error in res.stderr, res.stderr
     assert "this is a bug" in res.stderr and "bad parameter" not in res.stderr, res.stderr
+
+
+@pytest.mark.parametrize("value, names", [
+    ("/a:=/b", "('/a:=/b',)"),  # one string is a list of one
+    ("['/a:=/b', '/c=/d']", "('/a:=/b', '/c=/d')"),
+    ("[]", "()"),
+])
+def test_a_string_list_parameter_takes_one_string_or_a_list(tmp_path, value, names):
+    res = _run(tmp_path, ["config", "--ros-args", "-p", f"names:={value}"])
+    assert res.returncode == 0, res.stderr
+    assert f"names {names}" in res.stdout
+
+
+def test_a_string_list_parameter_refuses_numbers(tmp_path):
+    res = _run(tmp_path, ["config", "--ros-args", "-p", "names:=[1, 2]"])
+    assert res.returncode == 2 and "parameter 'names' must be a string, got 1" in res.stderr
 
 
 def _run(tmp_path: Path, argv: list[str]) -> subprocess.CompletedProcess[str]:
