@@ -1,0 +1,147 @@
+"""README.md's by-hand sections, run in order as a new user types them.
+
+The five commands of "A full episode by hand" (with the sim line the README gives to keep the
+graph up, ``-p episodes:=0``), then every command of "Looking at the running graph", top to
+bottom, each in a shell on the graph's private domain. Paths the README names relative to the
+checkout (``models/...``, ``agent_node/...``) are the checkout's; the bags it writes go to the
+test's folder. Commands the README says to stop with Ctrl-C (``topic hz``, ``bag record``) get
+a SIGINT after a few seconds.
+
+Besides each command's exit status it checks what a newcomer tripped over (issue 34): the
+graph listings see every node, ``param get ... checkpoint`` names the file in use (the shipped
+default, then each reload's), ``reload_all`` moves every agent at once, a neighbour on another
+checkpoint is told once and then counted (not a warning per tick), no node prints pybullet's
+``argv[0]=`` line, and the sim stops without a "not acknowledged" warning.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+import signal
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from harness import RosSystem
+from rccmarl_common.processes import publisher
+
+pytestmark = [pytest.mark.system, pytest.mark.slow]
+
+REPO = Path(__file__).resolve().parents[2]
+README = (REPO / "README.md").read_text(encoding="utf8")
+#: commands the README says to stop with Ctrl-C: how long they run here first
+INTERRUPTED_AFTER_S = {("topic", "hz"): 6.0, ("bag", "record"): 6.0}
+
+
+def section_blocks(title: str) -> list[list[str]]:
+    """The bash blocks of README section ``## title``, each as its command lines (comments
+    dropped)."""
+    body = README.split(f"## {title}\n", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```bash\n(.*?)```", body, re.S)
+    return [[line for line in (_strip_comment(raw) for raw in block.splitlines()) if line]
+            for block in blocks]
+
+
+def _strip_comment(line: str) -> str:
+    words = shlex.split(line, comments=True)
+    return shlex.join(words) if words else ""
+
+
+def localise(command: str, bags: Path) -> list[str]:
+    """The command's words with checkout-relative paths made absolute and ``bags/`` moved to
+    the test's folder."""
+    out = []
+    for word in shlex.split(command):
+        if word.startswith("output:=bags/"):
+            word = "output:=" + str(bags / word.split("bags/", 1)[1])
+        elif word.startswith("bags/"):
+            word = str(bags / word[len("bags/"):])
+        elif "/" in word and (REPO / word).exists():
+            word = str(REPO / word)
+        out.append(word)
+    return out
+
+
+def test_the_readme_by_hand_sections_in_order(tmp_path):
+    episode, keep_up = section_blocks("A full episode by hand")[:2]
+    assert len(episode) == 5 and "episodes:=0" in keep_up[0], "the README's by-hand commands"
+    starts = [episode[0], keep_up[0], *episode[2:]]  # the sim kept up, as the README offers
+    walk = section_blocks("Looking at the running graph")[0]
+    bags = tmp_path / "bags"
+    system = RosSystem(tmp_path / "graph")
+    problems: list[str] = []
+    try:
+        names = ["recorder", "sim", "agent1", "agent2", "agent3"]
+        procs = {n: system.start_command(localise(c, bags), name=n)
+                 for n, c in zip(names, starts)}
+        from rccmarl_msgs.msg import StepInfo
+
+        ticks = system.collect("/sim/step_info", StepInfo)
+        system.wait_ready([publisher("/sim/step_info", node="/sim")], timeout_s=120.0,
+                          watch=list(procs.values()))
+        ticks.wait_for(1, timeout_s=120)  # every agent is up: the episodes run
+        outputs = [_run(system, localise(c, bags)) for c in walk]
+        for command, out in zip(walk, outputs):
+            assert out.returncode in (0, 130) and "Traceback" not in out.stderr, (
+                f"{command}: exit {out.returncode}\n{out.stdout[-2000:]}\n{out.stderr[-2000:]}")
+        by_command = dict(zip(walk, outputs))
+
+        nodes = by_command["ros2 node list"].stdout.split()
+        assert {"/sim", "/recorder", "/vehicle_1/agent", "/vehicle_2/agent",
+                "/vehicle_3/agent"} <= set(nodes), nodes
+        checkpoint = by_command["ros2 param get /vehicle_1/agent checkpoint"].stdout
+        assert re.fullmatch(r"String value is: \S+/agent_node/data/default\.pt\n", checkpoint), \
+            checkpoint
+        reloads = [out.stdout for c, out in by_command.items() if "reload_all" in c]
+        assert len(reloads) == 2
+        for text in reloads:
+            assert sorted(re.findall(r"^(/vehicle_\d)/reload_checkpoint: loaded [0-9a-f]{16}$",
+                                     text, re.M)) == ["/vehicle_1", "/vehicle_2", "/vehicle_3"]
+        after = _run(system, ["ros2", "param", "get", "/vehicle_2/agent", "checkpoint"])
+        assert after.stdout.strip().endswith("data/default.pt"), after.stdout
+        echo = by_command["ros2 topic echo /sim/step_info --once"].stdout
+        assert "tick:" in echo and echo.endswith("---\n"), echo
+        assert "success=True" in next(o.stdout for c, o in by_command.items()
+                                      if "reset_episode" in c)
+        assert "average rate:" in by_command["ros2 topic hz /sim/step_info"].stdout
+        info = next(o.stdout for c, o in by_command.items() if c.startswith("ros2 bag info"))
+        assert "/sim/step_info" in info, info
+
+        sim = procs["sim"]
+        system.stop(sim)
+        for n, proc in procs.items():
+            if n != "sim":
+                system.stop(proc)
+        assert "not acknowledged" not in sim.log(), sim.log()[-3000:]
+        for n, proc in procs.items():
+            assert "argv[0]=" not in proc.log(), f"{n} printed pybullet's argv[0]= line"
+        # vehicle 1 alone was set to default.pt between the two reload_all: its neighbours ran
+        # another checkpoint for a while, every tick; told once per neighbour, then counted
+        for k in (2, 3):
+            told = re.findall(r"rejected features of vehicle 1: checkpoint '\w+' is not",
+                              procs[f"agent{k}"].log())
+            assert len(told) <= 1, procs[f"agent{k}"].log()[-3000:]
+    finally:
+        problems = system.shutdown()
+    assert not problems, problems
+
+
+def _run(system: RosSystem, words: list[str], timeout_s: float = 120.0
+         ) -> subprocess.CompletedProcess[str]:
+    """One README command in the graph's environment; the Ctrl-C ones get their SIGINT."""
+    proc = subprocess.Popen(words, env=system.env, cwd=system.workdir, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    wait = INTERRUPTED_AFTER_S.get(tuple(words[1:3]))
+    if wait is not None:
+        time.sleep(wait)
+        proc.send_signal(signal.SIGINT)
+    try:
+        stdout, stderr = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        stdout, stderr = proc.communicate()
+        return subprocess.CompletedProcess(words, -9, stdout, stderr + "\n(timed out)")
+    return subprocess.CompletedProcess(words, proc.returncode, stdout, stderr)
