@@ -3,9 +3,9 @@
 Agents share encoded features only between equal checkpoints (a neighbour's features carry its
 checkpoint id, and an agent rejects those of another model), so reloading one agent alone
 cuts it off from its neighbours until they load the same file. This command finds every
-``/vehicle_k/reload_checkpoint`` service in the graph (waiting until discovery settles, and
-for ``--vehicles`` if given), calls them all at once and prints each agent's answer. PATH is
-made absolute against the caller's folder when it exists there (agents resolve a relative
+``/vehicle_k/reload_checkpoint`` service in the graph (waiting until discovery settles, or
+for every agent of ``--vehicles`` when given), calls them all at once and prints each agent's
+answer. PATH is made absolute against the caller's folder when it exists there (agents resolve a relative
 path against their own). Exit status 0 when every agent loaded it and all now run the same
 checkpoint id, 1 when one refused (it keeps its old policy) or did not answer, 2 for a usage
 error (no agent found, bad arguments).
@@ -48,16 +48,17 @@ def main(argv: list[str] | None = None) -> int:
         print("reload_all: --timeout-s must be > 0", file=sys.stderr)
         return 2
     path = os.path.abspath(args.path) if os.path.exists(args.path) else args.path
-    from rccmarl_common.ros2cli import Graph
+    from rccmarl_common.ros2cli import SPIN_TIME_S, Graph
     from rccmarl_msgs.srv import ReloadCheckpoint
 
     graph = Graph()
     try:
         want = ({wire.vehicle_namespace(k) + "/" + wire.SERVICE_RELOAD_CHECKPOINT
                  for k in args.vehicles} if args.vehicles else None)
+        # as a listing waits: an agent's services can be discovered seconds after another's
         graph.settle(lambda: (set(_reload_services(graph.services())) >= want) if want
                      else bool(_reload_services(graph.services())),
-                     timeout_s=args.timeout_s)
+                     timeout_s=args.timeout_s, min_s=0.0 if want else SPIN_TIME_S)
         names = _reload_services(graph.services())
         if want:
             missing = sorted(want - set(names))
