@@ -4,11 +4,11 @@ Agents share encoded features only between equal checkpoints (a neighbour's feat
 checkpoint id, and an agent rejects those of another model), so reloading one agent alone
 cuts it off from its neighbours until they load the same file. This command finds every
 ``/vehicle_k/reload_checkpoint`` service in the graph (waiting until discovery settles, or
-for every agent of ``--vehicles`` when given), calls them all at once and prints each agent's
-answer. PATH is made absolute against the caller's folder when it exists there (agents resolve a relative
-path against their own). Exit status 0 when every agent loaded it and all now run the same
-checkpoint id, 1 when one refused (it keeps its old policy) or did not answer, 2 for a usage
-error (no agent found, bad arguments).
+for every agent of ``--vehicles`` when given), calls them all at once and prints each
+agent's answer. PATH is made absolute against the caller's folder when it exists there
+(agents resolve a relative path against their own). Exit status 0 when every agent loaded
+it and all now run the same checkpoint id, 1 when one refused (it keeps its old policy) or
+did not answer, 2 for a usage error (no agent found, bad arguments).
 """
 
 from __future__ import annotations
