@@ -20,15 +20,11 @@ import time
 
 from rccmarl_common import contract as wire
 
-RELOAD_TYPE = "rccmarl_msgs/srv/ReloadCheckpoint"
-
 
 def _reload_services(services: dict[str, list[str]]) -> list[str]:
-    """The agents' reload services among ``services`` (name -> types), by name."""
+    """The agents' reload services among ``services`` (the graph's names), sorted."""
     suffix = "/" + wire.SERVICE_RELOAD_CHECKPOINT
-    return sorted(name for name, types in services.items()
-                  if name.startswith("/vehicle_") and name.endswith(suffix)
-                  and RELOAD_TYPE in types)
+    return sorted(n for n in services if n.startswith("/vehicle_") and n.endswith(suffix))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -53,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     graph = Graph()
     try:
-        want = ({wire.vehicle_namespace(k) + "/" + wire.SERVICE_RELOAD_CHECKPOINT
+        want = ({wire.vehicle_topic(k, wire.SERVICE_RELOAD_CHECKPOINT)
                  for k in args.vehicles} if args.vehicles else None)
         # as a listing waits: an agent's services can be discovered seconds after another's
         graph.settle(lambda: (set(_reload_services(graph.services())) >= want) if want

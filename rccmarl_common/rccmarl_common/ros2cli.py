@@ -45,6 +45,7 @@ from rccmarl_common.cli_core import (
     to_yaml,
 )
 from rccmarl_common.node_util import format_param
+from rccmarl_common.writers import UNKNOWN_NODE
 
 __all__ = ["RunRequest", "add_verbs", "Graph"]
 
@@ -61,8 +62,6 @@ FIND_TIMEOUT_S = 5.0
 SPIN_TIME_S = 3.0
 #: a listing waits at most this long for the graph to settle: then it reports what it has
 EMPTY_WAIT_S = 8.0
-#: how graph introspection names an endpoint whose node it has not been told about yet
-UNKNOWN_NODE = "_NODE_NAME_UNKNOWN_"
 
 
 
