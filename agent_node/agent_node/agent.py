@@ -44,7 +44,7 @@ from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.node_util import Throttle, bad_parameter, declare_config, entry_point
 from rccmarl_common.ros_qos import QOS, READER_QOS
-from rccmarl_common.throttle import KindThrottle, RepeatCounter
+from rccmarl_common.throttle import KindThrottle
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
@@ -72,7 +72,7 @@ class AgentNode(Node):
         self.episode: int | None = None
         self.rejected = 0
         self.log_throttle = Throttle(1.0)
-        self.mismatch = RepeatCounter(10.0)  # neighbours on another checkpoint
+        self.mismatch = KindThrottle(10.0)  # neighbours on another checkpoint, counted
         self.ticks_acted = 0
         self.ticks_timed_out = 0
         self.missing_throttle = KindThrottle(2.0)  # "acted without vehicle(s) [...]" lines
@@ -121,18 +121,16 @@ class AgentNode(Node):
     def _reject_other_checkpoint(self, peer: int, their_id: str) -> None:
         """A neighbour on another checkpoint is rejected every tick: told once, then counted."""
         self.rejected += 1
-        ours = self.runner.checkpoint_id
-        repeats = self.mismatch.note(f"{peer} {their_id} {ours}", time.monotonic())
-        if repeats == 0:
+        text = (f"rejected features of vehicle {peer}: checkpoint {their_id!r} is not this "
+                f"agent's {self.runner.checkpoint_id!r}")
+        held = self.mismatch.let_through(text, time.monotonic())
+        if held == 0:
             self.get_logger().warning(
-                f"rejected features of vehicle {peer}: checkpoint {their_id!r} is not this "
-                f"agent's {ours!r}; agents share features only on one checkpoint (reload "
-                "every agent together: ros2 run agent_node reload_all PATH); repeats are "
-                "counted")
-        elif repeats is not None:
+                f"{text}; agents share features only on one checkpoint (reload every agent "
+                "together: ros2 run agent_node reload_all PATH); repeats are counted")
+        elif held is not None:
             self.get_logger().warning(
-                f"rejected features of vehicle {peer}: checkpoint {their_id!r} again, "
-                f"{repeats} times in {self.mismatch.period_s:g} s (rejected so far: "
+                f"{text}: {held} more since the last such line (rejected so far: "
                 f"{self.rejected})")
 
     def on_image(self, msg: Image) -> None:

@@ -27,7 +27,8 @@ def warning_kind(text: str) -> str:
 
 
 class KindThrottle:
-    """``allow(text, now_s)``: True for a new kind, or a kind last allowed >= period_s ago."""
+    """``allow(text, now_s)``: True for a new kind, or a kind last allowed >= period_s ago;
+    ``let_through`` also says how many repeats were held back meanwhile."""
 
     def __init__(self, period_s: float = 1.0, max_kinds: int = 256) -> None:
         if not period_s >= 0.0:
@@ -35,40 +36,26 @@ class KindThrottle:
         self.period_s = period_s
         self.max_kinds = max_kinds
         self._last: dict[str, float] = {}
+        self._held: dict[str, int] = {}  # per kind: repeats held back since it was let through
 
     def allow(self, text: str, now_s: float) -> bool:
+        """True when ``text`` may be logged now (see :meth:`let_through`)."""
+        return self.let_through(text, now_s) is not None
+
+    def let_through(self, text: str, now_s: float) -> int | None:
+        """None while ``text``'s kind was let through less than ``period_s`` ago (the call is
+        counted as held back); otherwise the number of its repeats held back since it was
+        last let through (0 for a new kind), so a problem that repeats every tick can be told
+        once and then as a count."""
         kind = warning_kind(text)
         last = self._last.get(kind)
         if last is not None and now_s - last < self.period_s:
-            return False
+            self._held[kind] = self._held.get(kind, 0) + 1
+            return None
         if last is None and len(self._last) >= self.max_kinds:
             # bounded memory: forget the kind allowed longest ago
-            del self._last[min(self._last, key=self._last.__getitem__)]
+            oldest = min(self._last, key=self._last.__getitem__)
+            del self._last[oldest]
+            self._held.pop(oldest, None)
         self._last[kind] = now_s
-        return True
-
-
-class RepeatCounter:
-    """A problem that repeats every tick (a neighbour on another checkpoint): the first one of a
-    kind is told in full, the repeats only as a count, at most once per ``period_s``.
-
-    ``note(kind, now_s)`` returns None (stay quiet), 0 (the first of this kind: tell it) or the
-    number of repeats since the kind was last told.
-    """
-
-    def __init__(self, period_s: float = 10.0) -> None:
-        if not period_s >= 0.0:
-            raise ValueError(f"period_s must be >= 0, got {period_s!r}")
-        self.period_s = period_s
-        self._told: dict[str, float] = {}
-        self._since: dict[str, int] = {}
-
-    def note(self, kind: str, now_s: float) -> int | None:
-        if kind not in self._told:
-            self._told[kind], self._since[kind] = now_s, 0
-            return 0
-        self._since[kind] += 1
-        if now_s - self._told[kind] < self.period_s:
-            return None
-        count, self._since[kind], self._told[kind] = self._since[kind], 0, now_s
-        return count
+        return self._held.pop(kind, 0)

@@ -36,14 +36,13 @@ def test_memory_is_bounded_and_bad_period_refused():
         KindThrottle(period_s=-1.0)
 
 
-def test_repeats_are_told_as_a_count():
-    from rccmarl_common.throttle import RepeatCounter
 
-    c = RepeatCounter(period_s=10.0)
-    assert c.note("vehicle 2 checkpoint x", 0.0) == 0  # the first: told in full
-    assert [c.note("vehicle 2 checkpoint x", t) for t in (0.1, 0.2, 9.9)] == [None] * 3
-    assert c.note("vehicle 2 checkpoint x", 10.0) == 4  # four repeats since
-    assert c.note("vehicle 3 checkpoint x", 10.1) == 0  # another kind is told at once
-    assert c.note("vehicle 2 checkpoint x", 12.0) is None
-    with pytest.raises(ValueError, match="period_s"):
-        RepeatCounter(period_s=-1.0)
+def test_repeats_are_told_as_a_count():
+    t = KindThrottle(period_s=10.0)
+    text = "features of vehicle 2: checkpoint 'x' is not this agent's 'y'"
+    assert t.let_through(text, 0.0) == 0  # a new kind: told in full
+    assert [t.let_through(text, now) for now in (0.1, 0.2, 9.9)] == [None] * 3
+    assert t.let_through(text, 10.0) == 3  # three repeats held back since
+    assert t.let_through(text.replace("vehicle 2", "vehicle 3"), 10.1) == 0  # another kind
+    assert t.let_through(text, 12.0) is None
+    assert t.let_through(text, 20.0) == 1

@@ -121,9 +121,9 @@ def test_the_readme_by_hand_sections_in_order(tmp_path):
         # vehicle 1 alone was set to default.pt between the two reload_all: its neighbours ran
         # another checkpoint for a while, every tick; told once per neighbour, then counted
         for k in (2, 3):
-            told = re.findall(r"rejected features of vehicle 1: checkpoint '\w+' is not",
+            told = re.findall(r"rejected features of vehicle 1: .*agents share features only",
                               procs[f"agent{k}"].log())
-            assert len(told) <= 1, procs[f"agent{k}"].log()[-3000:]
+            assert len(told) == 1, procs[f"agent{k}"].log()[-3000:]
     finally:
         problems = system.shutdown()
     assert not problems, problems
