@@ -205,11 +205,17 @@ def test_reload_checkpoint_service(ros_system, tmp_path):
     assert agent.is_running()
 
 
-def _get_param(ros_system, node, name):
+def _parameter_client(ros_system, node):
+    """The probe's parameter client of ``node``, its services matched."""
     from rclpy.parameter_client import AsyncParameterClient
 
     client = AsyncParameterClient(ros_system.probe.node, node)
     assert client.wait_for_services(timeout_sec=30)
+    return client
+
+
+def _get_param(ros_system, node, name):
+    client = _parameter_client(ros_system, node)
     return ros_system.wait_future(client.get_parameters([name])).values[0].string_value
 
 
@@ -227,15 +233,13 @@ def test_bad_parameters_stop_the_agent(ros_system, tmp_path):
 
 def test_setting_the_checkpoint_parameter_reloads(ros_system, tmp_path):
     from rclpy.parameter import Parameter
-    from rclpy.parameter_client import AsyncParameterClient
 
     from agent_node.checkpoint import make_default_checkpoint
 
     other = tmp_path / "other.pt"
     other_id = make_default_checkpoint(other, seed=9)
     agent = start_agents(ros_system, ids=(1,))[1]
-    client = AsyncParameterClient(ros_system.probe.node, "/vehicle_1/agent")
-    assert client.wait_for_services(timeout_sec=30)
+    client = _parameter_client(ros_system, "/vehicle_1/agent")
 
     def set_param(name, value):
         fut = client.set_parameters([Parameter(name, value=value)])

@@ -187,7 +187,7 @@ def test_service_list_and_the_readme_reset_call(live):
                          "rccmarl_msgs/srv/ResetEpisode", "{seed: abc}"))
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert "/sim/reset_episode [rccmarl_msgs/srv/ResetEpisode]" in lines
+    assert "/sim/reset_episode [rccmarl_msgs/srv/ResetEpisode]" in lines, out.stdout
     assert "/vehicle_1/reload_checkpoint [rccmarl_msgs/srv/ReloadCheckpoint]" in lines
     assert "/vehicle_1/agent/set_parameters [rcl_interfaces/srv/SetParameters]" in lines
     assert not any("_ros2cli" in line for line in lines)
