@@ -2,9 +2,11 @@
 
 System tests start real ROS processes on a 2-core machine; DDS discovery and scheduling then
 vary from run to run (a reader discovered a second late, a tick that waits out a timeout
-under load). Each test marked ``system`` is rerun up to twice after a failure
-(pytest-rerunfailures, pinned in ros_ws/requirements.txt): a real fault fails all three
-runs, and the report lists every rerun ("R"), so a flaky test stays visible.
+under load). A test must pass whatever that timing is: none is retried. A test that fails
+only sometimes is a bug to fix at its cause (readiness from the graph and acknowledgements,
+never a sleep). ``RCCMARL_SYSTEM_RERUNS=N`` reruns each system test up to N times
+(pytest-rerunfailures, pinned in ros_ws/requirements.txt) to study such a test locally; the
+report then lists every rerun ("R") with the first line of its failure.
 
 A suite started as a background job of a non-interactive shell (``make test &`` in a script)
 inherits SIGINT ignored, and so would every node it starts: the nodes would then be stopped
@@ -22,13 +24,15 @@ if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
 
 from harness import pytest_runtest_makereport, ros_system  # noqa: F401  (fixtures/hooks)
 
-#: ``RCCMARL_SYSTEM_RERUNS=0`` shows a flaky system test's first failure
-SYSTEM_RERUNS = int(os.environ.get("RCCMARL_SYSTEM_RERUNS", "2"))
+#: reruns of a failed system test: none unless ``RCCMARL_SYSTEM_RERUNS`` asks (a diagnosis)
+SYSTEM_RERUNS = int(os.environ.get("RCCMARL_SYSTEM_RERUNS", "0"))
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """Give every system test its reruns (explicit ``flaky`` markers win)."""
+    """Give every system test the reruns asked for (explicit ``flaky`` markers win)."""
     del config
+    if SYSTEM_RERUNS <= 0:
+        return
     for item in items:
         if item.get_closest_marker("system") and not item.get_closest_marker("flaky"):
             item.add_marker(pytest.mark.flaky(reruns=SYSTEM_RERUNS, reruns_delay=2))
