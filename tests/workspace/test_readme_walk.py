@@ -119,9 +119,14 @@ def test_the_readme_by_hand_sections_in_order(tmp_path):
         for n, proc in procs.items():
             assert "argv[0]=" not in proc.log(), f"{n} printed pybullet's argv[0]= line"
         # vehicle 1 alone was set to default.pt between the two reload_all: its neighbours ran
-        # another checkpoint for a while, every tick; told once per neighbour, then counted
+        # the clone for a while, every tick; told once per neighbour, then counted. (A
+        # reload_all reaches the agents one after another, so a neighbour may also see the
+        # other pair of checkpoints for a tick or two: another kind, told once on its own.)
+        clone_id, default_id = (re.search(r"loaded ([0-9a-f]{16})$", text, re.M).group(1)
+                                for text in reloads)
         for k in (2, 3):
-            told = re.findall(r"rejected features of vehicle 1: .*agents share features only",
+            told = re.findall(rf"rejected features of vehicle 1: checkpoint '{default_id}' is "
+                              rf"not this agent's '{clone_id}'; .*agents share features only",
                               procs[f"agent{k}"].log())
             assert len(told) == 1, procs[f"agent{k}"].log()[-3000:]
     finally:

@@ -3,8 +3,10 @@
 One sim (realtime, no cameras rendered) and one agent run for the whole module; each test runs
 `ros2 <verb> ...` as a subprocess on their domain and checks ros2cli's output and the effect.
 Where a check needs the whole graph (every node discovered), the command gets a longer
-``--spin-time``: with no daemon, a fresh process on a loaded 2-core machine can take a few
-seconds to discover a busy node.
+``--spin-time``: with no daemon, a fresh process hears of a running node only with that node's
+next participant announcement (every 3 s in Fast DDS) when it missed the first exchange; with
+a CPU hog beside the graph, 24 fresh processes saw the agent after 0.3-3.3 s. The spin time
+covers two announcement periods, and no listing is asked twice.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ from rccmarl_common.processes import publisher
 
 pytestmark = [pytest.mark.system]
 
-WHOLE_GRAPH = ("--spin-time", "3")
+WHOLE_GRAPH = ("--spin-time", "6")
 
 SIM = {"mode": "realtime", "rate_hz": 5.0, "start_timeout_s": 0.0, "wait_for_cameras": False,
        "render_images": False, "episodes": 0, "max_ticks": 100000, "scenario": "S1"}
@@ -89,46 +91,28 @@ def test_topic_list(live):
     want = {"/sim/step_info [rccmarl_msgs/msg/StepInfo]",
             "/vehicle_1/control [rccmarl_msgs/msg/VehicleControl]",
             "/vehicle_2/state [rccmarl_msgs/msg/VehicleState]"}
-    for _ in range(3):
-        # a fresh CLI process discovers the graph on its own: on a loaded machine a writer
-        # may still be unknown to it after the spin time; ask again rather than flake
-        out = ros2(live, "topic", "list", "-t", *WHOLE_GRAPH)
-        assert out.returncode == 0, out.stderr
-        if want <= set(out.stdout.splitlines()):
-            break
+    out = ros2(live, "topic", "list", "-t", *WHOLE_GRAPH)
+    assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()
-    assert "/sim/step_info [rccmarl_msgs/msg/StepInfo]" in lines
-    assert "/vehicle_1/control [rccmarl_msgs/msg/VehicleControl]" in lines
-    assert "/vehicle_2/state [rccmarl_msgs/msg/VehicleState]" in lines
+    assert want <= set(lines), out.stdout
     assert lines == sorted(lines)
 
 
 def test_topic_info(live):
     out, verbose, unknown = ros2_all(
         live, ("topic", "info", "/vehicle_1/control", *WHOLE_GRAPH),
-        ("topic", "info", "sim/step_info", "--verbose"),  # a relative name
+        ("topic", "info", "sim/step_info", "--verbose", *WHOLE_GRAPH),  # a relative name
         ("topic", "info", "/nope", "--spin-time", "0.5"))
     assert out.returncode == 0, out.stderr
     subs = live.probe.node.count_subscribers("/vehicle_1/control")
     assert subs >= 1, "the sim subscribes to every vehicle's control"
     want = ["Type: rccmarl_msgs/msg/VehicleControl", "Publisher count: 1",
             f"Subscription count: {subs}"]
-    for _ in range(3):
-        # A fresh CLI process discovers the graph on its own: on a loaded machine a node's
-        # endpoints may still be unknown to it after the spin time (the agent's writer was
-        # missed once); ask again rather than flake.
-        if out.stdout.splitlines() == want:
-            break
-        out = ros2(live, "topic", "info", "/vehicle_1/control", *WHOLE_GRAPH)
-    assert out.stdout.splitlines() == want
+    assert out.stdout.splitlines() == want, out.stdout
     verbose_head = ("Type: rccmarl_msgs/msg/StepInfo\nPublisher count: 1\n\n"
                     "Node name: sim\nNode namespace: /\nTopic type: "
                     "rccmarl_msgs/msg/StepInfo\nEndpoint type: PUBLISHER\n"
                     "QoS profile:\n  Reliability: RELIABLE\n")
-    for _ in range(3):  # the same late discovery as above, for the default spin time
-        if verbose.stdout.startswith(verbose_head):
-            break
-        verbose = ros2(live, "topic", "info", "sim/step_info", "--verbose", *WHOLE_GRAPH)
     assert verbose.stdout.startswith(verbose_head), verbose.stdout
     assert one_line_error(unknown) == "Unknown topic '/nope'"
 
