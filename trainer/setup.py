@@ -31,6 +31,7 @@ setup(
             "pack_episodes = trainer.reporting.records:main",
             "breakdown = trainer.reporting.breakdown:main",
             "bag_repair = trainer.bags.repair:main",
+            "bag_compare = trainer.bags.compare:main",
             "live_eval = trainer.live.live_eval:main",
             "action_deviation = trainer.live.action_deviation:main",
             "render_episode = trainer.reporting.render_episode:main",

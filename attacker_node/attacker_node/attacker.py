@@ -188,6 +188,13 @@ class AttackerNode(Node):
         jobs, emits = self.book.poll(time.monotonic())
         self.execute(emits)
         for job in jobs:
+            if job.missing:
+                text = (f"attacking vehicle(s) {list(job.targets)} without the input of "
+                        f"vehicle(s) {list(job.missing)} after gather_s={self.config.gather_s:g}"
+                        " s (masked as neighbours): not the lockstep attack")
+                if self._warn_throttle.allow(text, time.monotonic()):
+                    self.get_logger().warning(
+                        f"{text} ({self.book.counters['incomplete']} such attacks so far)")
             self.jobs.put(job)
 
     def _work(self) -> None:
@@ -197,7 +204,7 @@ class AttackerNode(Node):
                 return
             start = time.perf_counter()
             try:
-                results = self.engine.attack_tick(list(job.targets), job.vehicles)
+                results = self.engine.attack_tick(list(job.targets), job.vehicles, job.key)
                 error = ""
             except Exception as exc:  # a bug must not stop the relay: pass the frames clean
                 results, error = [], f"{type(exc).__name__}: {exc}"
@@ -299,7 +306,8 @@ class AttackerNode(Node):
             f"stopping: {self._counts()}; {c['late']} past the deadline, "
             f"{c['discarded_results']} attack results discarded, {c['duplicates']} duplicate "
             f"frames or states, {c['bad_states']} bad states, {c['attack_errors']} failed "
-            f"attacks, {self.reports} reports, "
+            f"attacks, {c['incomplete']} attacked without every input of the tick, "
+            f"{self.reports} reports, "
             f"{len(self.foreign_ids)} foreign checkpoint ids seen")
 
 

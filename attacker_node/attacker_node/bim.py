@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import torch
@@ -261,6 +261,19 @@ def _evaluate(
     return model.heads_from_context(model.encode(images, numeric), context)
 
 
+def _start_noise(clean: torch.Tensor, seed: int, row_seeds: Sequence[int] | None
+                 ) -> torch.Tensor:
+    """Uniform [0, 1) noise shaped like ``clean``: per row from its own seed, or one draw."""
+    if row_seeds is None:
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        return torch.rand(clean.shape, generator=gen, dtype=clean.dtype)
+    if len(row_seeds) != clean.shape[0]:
+        raise AttackError(f"row_seeds: {len(row_seeds)} seeds for a batch of {clean.shape[0]}")
+    return torch.stack([
+        torch.rand(clean.shape[1:], generator=torch.Generator(device="cpu").manual_seed(int(s)),
+                   dtype=clean.dtype) for s in row_seeds])
+
+
 def bim_attack(
     model: UniversalPolicy,
     images: torch.Tensor,
@@ -269,6 +282,7 @@ def bim_attack(
     mask: torch.Tensor,
     cfg: AttackConfig | None = None,
     loss_fn: AttackLoss | None = None,
+    row_seeds: Sequence[int] | None = None,
 ) -> AttackResult:
     """Run FGSM/BIM on a batch of B agents' images; see the module docstring.
 
@@ -279,6 +293,9 @@ def bim_attack(
             mask: (B, K) bool. Only ``images`` is perturbed.
         cfg: attack settings (default :class:`AttackConfig`).
         loss_fn: custom loss ``(out_adv, out_clean) -> (B,)``, overrides ``cfg.loss``.
+        row_seeds: one seed per agent for the random start, so an agent's start (and so its
+            attack) does not depend on which other agents share the batch; None: one
+            generator seeded with ``cfg.seed`` draws the whole batch's start.
     """
     cfg = cfg if cfg is not None else AttackConfig()
     _check_inputs(model, images, numeric, neigh, mask)
@@ -301,8 +318,7 @@ def bim_attack(
         adv = clean.clone()
         start = cfg.resolved_random_start() if iterations > 0 else 0.0
         if start > 0:
-            gen = torch.Generator(device="cpu").manual_seed(cfg.seed)
-            noise = torch.rand(clean.shape, generator=gen, dtype=clean.dtype)
+            noise = _start_noise(clean, cfg.seed, row_seeds)
             adv = _clip(adv + (2.0 * noise.to(clean.device) - 1.0) * start, clean, cfg)
 
         for _ in range(iterations):

@@ -29,6 +29,16 @@ Neighbour features
     checkpoint's ``gamma1`` is 0, e.g. the shipped initial checkpoint). Neighbours without a
     usable frame/state within ``gather_s`` are masked, as an agent masks a neighbour that
     timed out; done neighbours are left out, as agents drop them.
+
+Reproducibility
+    In lockstep the attacked frame depends only on the tick's frames and states, the
+    checkpoint and the attack settings: a tick is attacked once every vehicle's input of the
+    tick is there, and the bits do not depend on which targets share the batch or on the
+    torch thread count (measured 2026-12-22: the same frame alone, in a batch of two or of
+    three, and with 1 or 2 threads gave identical float results). ``gather_s`` is the one
+    timing input: a guard for an input that never comes (a dead camera). An attack launched
+    by it, with a neighbour masked, is counted (``incomplete``) and logged, since such an
+    episode is not the lockstep one.
 """
 
 from __future__ import annotations
@@ -113,7 +123,11 @@ class AttackerConfig:
             on (PASSED_LATE) and a later attack result is discarded.
         gather_s: how long after a tick's first frame the attacker waits for the other
             vehicles' frames and states (neighbour features, batching) before it attacks
-            with what it has (missing neighbours masked).
+            with what it has (missing neighbours masked, counted as ``incomplete``). A guard
+            for an input that never comes: keep it above the lag the machine's load can
+            cause (then lockstep episodes are reproducible) and below the agents'
+            ``neighbour_timeout_s``. Under 0.02 s, the default until 2026-12-22, a loaded
+            machine split a tick's inputs.
         seed: seed of the random start of the ``kl`` loss.
         torch_threads: intra-op threads of this process (it shares the CPU with the agents).
         output_wait_s: the attacker subscribes to the raw camera topics only once each
@@ -138,7 +152,7 @@ class AttackerConfig:
     shadow: bool = False
     deadline_s: float = 0.08
     late_policy: str = "delay"
-    gather_s: float = 0.02
+    gather_s: float = 0.5
     seed: int = 0
     torch_threads: int = 1
     output_wait_s: float = 30.0
@@ -250,6 +264,14 @@ class FrameAttack:
     step_size: float
 
 
+def frame_seed(seed: int, vehicle_id: int, key: int) -> int:
+    """The random-start seed of one frame: from the attack's ``seed``, the vehicle and the
+    frame's stamp, so it depends neither on the other frames of the batch nor on how many
+    attacks ran before."""
+    words = [w & 0xFFFF_FFFF_FFFF_FFFF for w in (seed, vehicle_id, key)]  # non-negative
+    return int(np.random.SeedSequence(words).generate_state(1)[0])
+
+
 class AttackEngine:
     """The white-box attacker: the agents' checkpoint and the batched BIM of one tick."""
 
@@ -297,12 +319,13 @@ class AttackEngine:
         feats = self.model.encode(images, numeric).numpy()
         return {v.vehicle_id: feats[i].copy() for i, v in enumerate(inputs)}
 
-    def attack_tick(self, targets: list[int], vehicles: dict[int, VehicleInput]
-                    ) -> list[FrameAttack]:
+    def attack_tick(self, targets: list[int], vehicles: dict[int, VehicleInput],
+                    key: int = 0) -> list[FrameAttack]:
         """Attack the frames of ``targets`` (each with image and numeric) in one batch.
 
         ``vehicles`` holds every vehicle's clean input of the tick; the targets' neighbours'
-        features are encoded from it (see the module docstring).
+        features are encoded from it (see the module docstring). ``key``, the frames' stamp,
+        seeds each frame's random start with :func:`frame_seed`.
         """
         cfg = self.loaded.config
         for t in targets:
@@ -327,7 +350,8 @@ class AttackEngine:
         numeric = torch.as_tensor(np.stack([vehicles[t].numeric for t in targets]))  # type: ignore
         neigh_t = torch.as_tensor(np.stack(neighs))
         mask_t = torch.as_tensor(np.stack(masks))
-        res = bim_attack(self.model, images, numeric, neigh_t, mask_t, self.attack_cfg)
+        res = bim_attack(self.model, images, numeric, neigh_t, mask_t, self.attack_cfg,
+                         row_seeds=[frame_seed(self.attack_cfg.seed, t, key) for t in targets])
         bound = self.attack_cfg.eps if self.attack_cfg.variant == "projected" else None
         adv_u8 = quantize_to_uint8(res.adv_images, images, bound)  # (B, H, W, 3)
         adv_np = adv_u8.numpy()
@@ -419,6 +443,9 @@ class AttackJob:
     key: int
     targets: tuple[int, ...]
     vehicles: dict[int, VehicleInput]
+    #: vehicles whose frame or state of the tick had not come when ``gather_s`` launched the
+    #: attack (masked as neighbours; a target without its state waits for a later job)
+    missing: tuple[int, ...] = ()
 
 
 class _Status(enum.Enum):
@@ -446,7 +473,7 @@ class _Tick:
 
 COUNTERS = ("frames", "passed_untargeted", "attacked", "delayed", "passed_late",
             "passed_malformed", "passed_done", "late", "discarded_results", "duplicates",
-            "attack_errors", "bad_states")
+            "attack_errors", "bad_states", "incomplete")
 
 
 #: Frames without any state stamped farther than this from the newest tick with a state are
@@ -670,8 +697,17 @@ class AttackBook:
         gathered = now_s - tick.first_s >= self.config.gather_s
         if not have_state or not (all_ready or gathered):
             return None
+        missing: tuple[int, ...] = ()
+        if not all_ready:
+            self.counters["incomplete"] += 1
+            missing = tuple(vid for vid in self.config.vehicle_ids
+                            if vid not in tick.states or (
+                                not tick.states[vid].done
+                                and tick.states[vid].numeric is not None
+                                and vid not in tick.frames))
         job = AttackJob(self._next_job, key, tuple(have_state),
-                        {vid: self._input(tick, vid) for vid in self.config.vehicle_ids})
+                        {vid: self._input(tick, vid) for vid in self.config.vehicle_ids},
+                        missing)
         self._next_job += 1
         self._jobs[job.job_id] = job
         for vid in have_state:

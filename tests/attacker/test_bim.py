@@ -9,6 +9,7 @@ from torch import nn
 from agent_node.model import ModelConfig, PolicyOutput, UniversalPolicy
 from attacker_node.bim import (
     AttackConfig,
+    _start_noise,
     bim_attack,
     fgsm_attack,
     quantize_to_uint8,
@@ -114,6 +115,24 @@ def test_batched_equals_per_image(model: UniversalPolicy, batch: tuple) -> None:
         differ = (alone.adv_images[0] - together.adv_images[i]).abs() > 1e-6
         assert differ.float().mean() < 1e-3
         assert torch.allclose(alone.adv_command[0], together.adv_command[i], atol=1e-4)
+
+
+def test_a_rows_random_start_comes_from_its_own_seed(model: UniversalPolicy, batch: tuple
+                                                      ) -> None:
+    """With row seeds a frame's start is the same alone or in a batch; with one batch seed it
+    depends on its place in the batch."""
+    images = batch[0]
+    together = _start_noise(images, 0, [11, 12, 13, 14][:B])
+    for i in range(B):
+        assert torch.equal(_start_noise(images[i : i + 1], 0, [11 + i]), together[i : i + 1])
+    one_draw = _start_noise(images, 0, None)
+    assert not torch.equal(_start_noise(images[1:2], 0, None)[0], one_draw[1])
+    cfg = AttackConfig(eps=0.02, iterations=2, variant="projected", loss="kl")
+    a = bim_attack(model, *batch, cfg, row_seeds=list(range(B)))
+    b = bim_attack(model, *batch, cfg, row_seeds=list(range(B)))
+    assert torch.equal(a.adv_images, b.adv_images)
+    with pytest.raises(AttackError, match="row_seeds: 1 seeds for a batch of"):
+        bim_attack(model, *batch, cfg, row_seeds=[0])
 
 
 def test_inputs_other_than_images_untouched(model: UniversalPolicy, batch: tuple) -> None:

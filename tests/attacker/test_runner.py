@@ -20,6 +20,7 @@ from attacker_node.runner import (
     Outcome,
     StateInfo,
     VehicleInput,
+    frame_seed,
 )
 
 H, W = 80, 160
@@ -205,6 +206,30 @@ def test_attack_waits_for_neighbours_up_to_gather_s() -> None:
     assert book.poll(0.01) == ([], [])
     jobs, _ = book.poll(0.02)
     assert len(jobs) == 1 and jobs[0].vehicles[3].numeric is None
+    assert jobs[0].missing == (3,) and book.counters["incomplete"] == 1
+
+
+def test_a_complete_tick_is_attacked_at_once_and_not_counted_incomplete() -> None:
+    book = AttackBook(cfg())
+    feed_tick(book, 100, 0.0)
+    (job,), _ = book.poll(0.0)
+    assert job.missing == () and book.counters["incomplete"] == 0
+
+
+def test_the_default_gather_s_outlasts_a_loaded_machine_s_lag() -> None:
+    """Frames of one tick 0.1 s apart (a loaded machine) are still attacked together."""
+    book = AttackBook(AttackerConfig(targets=(2,)))
+    feed_tick(book, 100, 0.0, states=(1, 2))
+    assert book.poll(0.1) == ([], [])
+    book.add_state(3, 100, state(3), 0.1)
+    (job,), _ = book.poll(0.1)
+    assert job.missing == () and book.counters["incomplete"] == 0
+
+
+def test_frame_seed_depends_on_the_seed_the_vehicle_and_the_stamp_only() -> None:
+    seeds = {frame_seed(s, v, k) for s in (0, 1) for v in (1, 2) for k in (0, 10**11)}
+    assert len(seeds) == 8 and frame_seed(0, 2, 5) == frame_seed(0, 2, 5)
+    assert 0 <= frame_seed(-1, 1, 0) < 2**32
 
 
 def test_late_pass_policy_passes_clean_and_discards_the_result() -> None:
