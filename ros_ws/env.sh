@@ -65,10 +65,11 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   ROS_DOMAIN_ID=$(( $(printf '%s' "$RCCMARL_REPO" | cksum | cut -d' ' -f1) % 100 + 1 ))
   export ROS_DOMAIN_ID
 fi
-# Fast DDS runs with its defaults (shared memory + UDP on loopback). No profile is set: the one
-# kept until 2026-12-16 was never loaded (Fast DDS 2.14 reads FASTRTPS_DEFAULT_PROFILES_FILE, not
-# FASTDDS_...), and loading one with a larger shared-memory segment or UDP only changed timing
-# enough to break the live attack and `ros2 topic hz` tests in CI (docs/architecture.md).
+# Fast DDS runs with its defaults (shared memory + UDP on loopback) but for the writers'
+# heartbeat: each node writes its own profile at start (rccmarl_common/fastdds.py) unless
+# FASTRTPS_DEFAULT_PROFILES_FILE (the variable Fast DDS 2.14 reads) names one, which is then used
+# unchanged. Profiles that changed the shared-memory segment or used UDP only were tried on
+# 2026-12-16 and broke the live attack and `ros2 topic hz` tests in CI (docs/architecture.md).
 # Message authentication (docs/security.md): the run's key file, made once per checkout unless
 # RCCMARL_AUTH_KEY_FILE names another; `ros2 run sim_node keygen --overwrite` makes a new one.
 export RCCMARL_AUTH_KEY_FILE="${RCCMARL_AUTH_KEY_FILE:-$RCCMARL_WS/auth/run.key}"

@@ -314,9 +314,10 @@ def drain(spin_once: Callable[[], None], progress: Callable[[], int], limit_s: f
 
 #: How long :func:`run` waits in all, after ``close()``, for readers to acknowledge the node's
 #: last messages before the node and its writers are destroyed. A Fast DDS reader acknowledges
-#: small samples (a state, a control) only when the writer's periodic heartbeat asks for it,
-#: every 3 s by default (large ones piggyback a heartbeat): the sim's last states took 2.0 s at
-#: a normal stop, so a 1 s budget warned at every stop. Waiting ends as soon as all have acked.
+#: small samples (a state, a control) only when the writer's periodic heartbeat asks for it:
+#: every 0.1 s with the nodes' profile (:mod:`rccmarl_common.fastdds`), every 3 s by default,
+#: which a user's own profile may keep (then the sim's last states took 2.0 s at a normal stop).
+#: Waiting ends as soon as all have acked.
 FLUSH_BUDGET_S = 3.5
 
 
@@ -370,6 +371,27 @@ def run(make_node: Callable[[], Any], *,
         args: list[str] | None = None,
         user_errors: tuple[type[BaseException], ...] = (),
         soft_stop: bool = False) -> int:
+    """Init rclpy, build the node, spin until Ctrl-C / SIGTERM; return the exit status.
+
+    The process runs with the project's Fast DDS profile (:mod:`rccmarl_common.fastdds`,
+    unless the environment names one). ``spin``, ``soft_stop``, ``user_errors``: see
+    :func:`_run`.
+    """
+    from rccmarl_common import fastdds
+
+    profile = fastdds.use_profile()
+    try:
+        return _run(make_node, spin=spin, args=args, user_errors=user_errors,
+                    soft_stop=soft_stop)
+    finally:
+        fastdds.release(profile)
+
+
+def _run(make_node: Callable[[], Any], *,
+         spin: Callable[[Any, threading.Event], int | None] | None,
+         args: list[str] | None,
+         user_errors: tuple[type[BaseException], ...],
+         soft_stop: bool) -> int:
     """Init rclpy, build the node, spin until Ctrl-C / SIGTERM; return the exit status.
 
     ``spin(node, stop)`` replaces the default loop and may return an exit status. With

@@ -10,7 +10,7 @@ depth ``qos_depth`` (100: the design card measured no loss at the lockstep rate)
 only where a publisher of the topic offers no more (a reliable reader would not match it);
 volatile durability matches transient-local publishers too. With ``qos_depth`` 0 (keep all) a
 reader has no depth, but Fast DDS still caps it at 5000 samples; the recorder raises that cap for
-its own process (:func:`reader_limits_profile`).
+its own process (:func:`reader_limits_profile`, which also sets the nodes' writer heartbeat).
 
 Log time of a message = the DDS *received* timestamp from the message info (system clock, ns),
 falling back to the recorder's system clock when the middleware gives none; sim time is in the
@@ -34,12 +34,9 @@ without its metadata.yaml (see :mod:`trainer.bags.bagio`). SIGINT / SIGTERM, ``d
 
 from __future__ import annotations
 
-import contextlib
 import fnmatch
-import os
 import re
 import sys
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -47,6 +44,7 @@ from pathlib import Path
 from typing import Any
 
 from rccmarl_common import contract as wire
+from rccmarl_common import fastdds
 from rccmarl_common.graph import controller_nodes
 from rccmarl_common.node_util import declare_config, drain, message_class, run
 from trainer.bags.bagio import BagWriter, deserialize, typestore
@@ -396,37 +394,12 @@ def _record(node: Any, stop: threading.Event) -> int:
 #: 20 s); under the fuzz flood the recorder lost genuine controls that way.
 KEEP_ALL_MAX_SAMPLES = 1_000_000
 
-_READER_LIMITS_XML = """<?xml version="1.0" encoding="UTF-8" ?>
-<profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
-  <data_reader profile_name="rccmarl_recorder_reader" is_default_profile="true">
-    <topic>
-      <resourceLimitsQos>
-        <max_samples>{n}</max_samples>
-        <max_instances>1</max_instances>
-        <max_samples_per_instance>{n}</max_samples_per_instance>
-        <allocated_samples>100</allocated_samples>
-      </resourceLimitsQos>
-    </topic>
-  </data_reader>
-</profiles>
-"""
-
-#: the environment variable Fast DDS 2.14 (Jazzy) reads its XML profiles from
-PROFILES_ENV = "FASTRTPS_DEFAULT_PROFILES_FILE"
-
-
 def reader_limits_profile(directory: str | None = None) -> str | None:
-    """Write the recorder's Fast DDS profile (only the data readers' resource limits, see
-    :data:`KEEP_ALL_MAX_SAMPLES`; transports and every other setting stay the defaults) and
-    point this process's :data:`PROFILES_ENV` at it; returns its path, or None (nothing
-    changed) when the user's environment names a profile file already."""
-    if os.environ.get(PROFILES_ENV):
-        return None
-    fd, path = tempfile.mkstemp(prefix="rccmarl_recorder_", suffix=".xml", dir=directory)
-    with os.fdopen(fd, "w") as f:
-        f.write(_READER_LIMITS_XML.format(n=KEEP_ALL_MAX_SAMPLES))
-    os.environ[PROFILES_ENV] = path
-    return path
+    """Write the recorder's Fast DDS profile (:mod:`rccmarl_common.fastdds`: the nodes' one,
+    plus the data readers' resource limits, see :data:`KEEP_ALL_MAX_SAMPLES`) and point this
+    process's profile variable at it; returns its path, or None (nothing changed) when the
+    user's environment names a profile file already."""
+    return fastdds.use_profile(reader_max_samples=KEEP_ALL_MAX_SAMPLES, directory=directory)
 
 
 def main(args: list[str] | None = None) -> int:
@@ -437,10 +410,7 @@ def main(args: list[str] | None = None) -> int:
         return run(_make_node, spin=_record, args=args, soft_stop=True,
                    user_errors=(TrainerError, OSError))
     finally:
-        if profile is not None:
-            os.environ.pop(PROFILES_ENV, None)
-            with contextlib.suppress(OSError):
-                os.unlink(profile)
+        fastdds.release(profile)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,54 @@
+"""rccmarl_common.fastdds: the nodes' Fast DDS profile file and its environment variable.
+
+That Fast DDS loads the file is shown by tests/trainer/test_record_reader_limits.py (the
+recorder's reader limits are in the same file: an invalid file would be rejected whole) and
+measured by benchmarks/bench_node_stop.py (the heartbeat's effect on a node's stop).
+"""
+
+from __future__ import annotations
+
+import os
+import xml.etree.ElementTree as ET
+
+import pytest
+
+from rccmarl_common import fastdds
+
+NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+
+
+def test_the_profile_sets_the_writer_heartbeat_and_optionally_the_reader_limits():
+    root = ET.fromstring(fastdds.profile_xml())
+    (writer,) = root.findall("p:data_writer", NS)
+    assert writer.get("is_default_profile") == "true"
+    period = writer.find("p:times/p:heartbeatPeriod", NS)
+    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
+        "0", "100000000")
+    assert root.findall("p:data_reader", NS) == []
+    root = ET.fromstring(fastdds.profile_xml(reader_max_samples=7, heartbeat_period_s=2.5))
+    assert root.find("p:data_reader/p:topic/p:resourceLimitsQos/p:max_samples", NS).text == "7"
+    period = root.find("p:data_writer/p:times/p:heartbeatPeriod", NS)
+    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
+        "2", "500000000")
+    with pytest.raises(ValueError, match="heartbeat_period_s must be > 0"):
+        fastdds.profile_xml(heartbeat_period_s=0)
+
+
+def test_use_profile_points_the_variable_at_its_file_and_release_undoes_it(
+        tmp_path, monkeypatch):
+    monkeypatch.delenv(fastdds.PROFILES_ENV, raising=False)
+    path = fastdds.use_profile(directory=str(tmp_path))
+    assert path is not None and os.environ[fastdds.PROFILES_ENV] == path
+    assert "heartbeatPeriod" in open(path).read()
+    fastdds.release(path)
+    assert fastdds.PROFILES_ENV not in os.environ and not os.path.exists(path)
+
+
+def test_a_profile_named_by_the_user_is_left_alone(tmp_path, monkeypatch):
+    theirs = tmp_path / "theirs.xml"
+    theirs.write_text("<profiles/>")
+    monkeypatch.setenv(fastdds.PROFILES_ENV, str(theirs))
+    assert fastdds.use_profile(directory=str(tmp_path)) is None
+    fastdds.release(None)
+    assert os.environ[fastdds.PROFILES_ENV] == str(theirs) and theirs.exists()
+    assert list(tmp_path.iterdir()) == [theirs]
