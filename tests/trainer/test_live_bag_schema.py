@@ -10,6 +10,8 @@ import dataclasses
 import numpy as np
 import pytest
 
+from harness import RosSystem
+
 pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 TICKS = 15
@@ -30,17 +32,33 @@ def record_live_episode(ros_system, bag, seed=4):
     assert "messages" in rec.log()
 
 
-def test_live_and_collector_bags_give_the_same_schema(ros_system, tmp_path):
-    from trainer.bags.dataset import load_episodes
-    from trainer.bags.schema import EpisodeData
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    """(collected bag, live bag) of one episode seed: the collector's episode, then the live
+    system's of the seed the collector's step info names. The tests only read them."""
+    from rccmarl_common import contract as wire
     from trainer.rollout.collector import main as collect_main
 
-    live_bag = tmp_path / "live"
-    record_live_episode(ros_system, live_bag)
-    sim_bag = tmp_path / "collected"
+    tmp = tmp_path_factory.mktemp("live_bag_schema")
+    sim_bag = tmp / "collected"
     assert collect_main(["--episodes", "1", "--max-ticks", str(TICKS), "--seed", "4",
                          "--out", str(sim_bag), "--threads", "1"]) == 0
+    seed = int(_messages_by_tick(sim_bag)[0][wire.TOPIC_STEP_INFO][0].seed)
+    system = RosSystem(tmp / "graph")  # a private domain of its own
+    try:
+        record_live_episode(system, tmp / "live", seed=seed)
+    finally:
+        problems = system.shutdown()
+    logs = "\n".join(f"--- {p.name}\n{p.log()[-2000:]}" for p in system.processes)
+    assert not problems, "; ".join(problems) + "\n" + logs
+    return sim_bag, tmp / "live"
 
+
+def test_live_and_collector_bags_give_the_same_schema(bags):
+    from trainer.bags.dataset import load_episodes
+    from trainer.bags.schema import EpisodeData
+
+    sim_bag, live_bag = bags
     live = load_episodes([live_bag])
     collected = load_episodes([sim_bag])
     assert len(live.episodes) == len(collected.episodes) == 1
@@ -79,20 +97,14 @@ def _messages_by_tick(bag):
     return by_tick, types, t0
 
 
-def test_collector_and_live_bags_carry_the_same_wire_contract(ros_system, tmp_path):
+def test_collector_and_live_bags_carry_the_same_wire_contract(bags):
     """Field by field, for the fields the contract governs, and tick 0's observations (they
     precede any action, so the policies' samples do not matter) for the same episode seed."""
     from rccmarl_common import contract as wire
     from trainer.bags.bagio import stamp_to_ns
-    from trainer.rollout.collector import main as collect_main
 
-    sim_bag = tmp_path / "collected"
-    assert collect_main(["--episodes", "1", "--max-ticks", str(TICKS), "--seed", "4",
-                         "--out", str(sim_bag), "--threads", "1"]) == 0
+    sim_bag, live_bag = bags
     collected, c_types, c_t0 = _messages_by_tick(sim_bag)
-    seed = int(collected[wire.TOPIC_STEP_INFO][0].seed)
-    live_bag = tmp_path / "live"
-    record_live_episode(ros_system, live_bag, seed=seed)
     live, l_types, l_t0 = _messages_by_tick(live_bag)
 
     # the same topics with the same types, all of them the contract's
@@ -143,13 +155,11 @@ def test_collector_and_live_bags_carry_the_same_wire_contract(ros_system, tmp_pa
         assert c_st.status == l_st.status == wire.Status.ACTIVE and not c_st.done
 
 
-def test_trainer_learns_from_a_live_bag(ros_system, tmp_path):
+def test_trainer_learns_from_a_live_bag(bags, tmp_path):
     from trainer.learning.train import main as train_main
 
-    bag = tmp_path / "live"
-    record_live_episode(ros_system, bag)
     out = tmp_path / "run"
-    assert train_main(["--method", "mappo", "--data", str(bag), "--iterations", "1",
+    assert train_main(["--method", "mappo", "--data", str(bags[1]), "--iterations", "1",
                        "--out", str(out), "--no-progress", "--threads", "1"]) == 0
     assert (out / "ckpt_last.pt").is_file()
 
