@@ -35,9 +35,11 @@ EMPTY_PROFILE = ('<?xml version="1.0" encoding="UTF-8" ?>\n<profiles xmlns='
 
 def one_stop(case: str, workdir: Path, tick_s: float) -> dict[str, float]:
     """Start the graph, let it tick, SIGINT every node at once; seconds to exit per node."""
+    from rccmarl_common import contract as wire
     from rccmarl_common import fastdds
     from rccmarl_common.node_util import ros2_run_command
     from rccmarl_common.processes import ProcessGroup, publisher
+    from trainer.live.live_eval import agent_ready
 
     env: dict[str, str] = {}
     if case == "default":
@@ -51,12 +53,11 @@ def one_stop(case: str, workdir: Path, tick_s: float) -> dict[str, float]:
             "mode": "lockstep", "episodes": 0, "max_ticks": 100000}), name="sim", env=env)}
         for k in (1, 2, 3):
             procs[f"agent{k}"] = group.start_command(ros2_run_command(
-                "agent_node", "agent", params={"vehicle_id": k}, namespace=f"/vehicle_{k}"),
-                name=f"agent{k}", env=env)
-        group.wait_ready([publisher("/sim/step_info", node="/sim")], 120.0,
+                "agent_node", "agent", params={"vehicle_id": k},
+                namespace=wire.vehicle_namespace(k)), name=f"agent{k}", env=env)
+        group.wait_ready([publisher(wire.TOPIC_STEP_INFO, node="/sim"),
+                          *(agent_ready(k) for k in (1, 2, 3))], 120.0,
                          watch=list(procs.values()))
-        group.wait_ready([publisher(f"/vehicle_{k}/control", node=f"/vehicle_{k}/agent")
-                          for k in (1, 2, 3)], 120.0, watch=list(procs.values()))
         time.sleep(tick_s)
         start = time.monotonic()
         for p in procs.values():

@@ -613,16 +613,18 @@ class AttackBook:
         return emits
 
     # --- decisions ---------------------------------------------------------------------
+    @staticmethod
+    def _input_missing(tick: _Tick, vid: int) -> bool:
+        """Vehicle ``vid``'s input of the tick has not come: no state yet, or a live, usable
+        state without its frame."""
+        state = tick.states.get(vid)
+        if state is None:
+            return True
+        return not state.done and state.numeric is not None and vid not in tick.frames
+
     def _neighbours_complete(self, tick: _Tick, target: int) -> bool:
-        for vid in self.config.vehicle_ids:
-            if vid == target:
-                continue
-            state = tick.states.get(vid)
-            if state is None:
-                return False
-            if not state.done and state.numeric is not None and vid not in tick.frames:
-                return False
-        return True
+        return not any(self._input_missing(tick, vid)
+                       for vid in self.config.vehicle_ids if vid != target)
 
     def _input(self, tick: _Tick, vid: int) -> VehicleInput:
         frame, state = tick.frames.get(vid), tick.states.get(vid)
@@ -701,10 +703,7 @@ class AttackBook:
         if not all_ready:
             self.counters["incomplete"] += 1
             missing = tuple(vid for vid in self.config.vehicle_ids
-                            if vid not in tick.states or (
-                                not tick.states[vid].done
-                                and tick.states[vid].numeric is not None
-                                and vid not in tick.frames))
+                            if self._input_missing(tick, vid))
         job = AttackJob(self._next_job, key, tuple(have_state),
                         {vid: self._input(tick, vid) for vid in self.config.vehicle_ids},
                         missing)

@@ -5,7 +5,7 @@ One sim (realtime, no cameras rendered) and one agent run for the whole module; 
 Where a check needs the whole graph (every node discovered), the command gets a longer
 ``--spin-time``: with no daemon, a fresh process hears of a running node only with that node's
 next participant announcement (every 3 s in Fast DDS) when it missed the first exchange; with
-a CPU hog beside the graph, 24 fresh processes saw the agent after 0.3-3.3 s. The spin time
+a CPU hog beside the graph, 24 fresh processes saw the agent after 0.27-3.04 s. The spin time
 covers two announcement periods, and no listing is asked twice.
 """
 
