@@ -35,6 +35,7 @@ setup(
             "live_eval = trainer.live.live_eval:main",
             "action_deviation = trainer.live.action_deviation:main",
             "render_episode = trainer.reporting.render_episode:main",
+            "feature_spread = trainer.reporting.feature_spread:main",
         ],
     },
 )

@@ -83,6 +83,13 @@ def test_live_eval_and_action_deviation_refuse_missing_inputs(tmp_path):
     ckpt.write_bytes(b"x")
     one_line_error(run("trainer.live_eval", "--checkpoint", str(ckpt), "--episodes", "0",
                        "--out", str(tmp_path / "o")), "must be >= 1")
+    one_line_error(run("trainer.live_eval", "--checkpoint", str(ckpt), "--conditions",
+                       "none,v2v_all", "--out", str(tmp_path / "o")),
+                   "conditions ['v2v_all'] attack the V2V channel")
+    one_line_error(run("trainer.feature_spread", "--checkpoint", "nope.pt", "--out",
+                       str(tmp_path / "s.json")), "nope.pt: no such file")
+    one_line_error(run("trainer.feature_spread", "--checkpoint", str(ckpt), "--out",
+                       str(tmp_path / "s.json")), "cannot load checkpoint")
     one_line_error(run("trainer.action_deviation", "--bag", str(tmp_path / "nobag"),
                        "--checkpoint", str(ckpt), "--out", str(tmp_path / "o")),
                    "no such bag")

@@ -14,7 +14,8 @@ from test_ppo import TINY_MODEL
 
 from agent_node.checkpoint import save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
-from trainer.reporting.evaluate import CONDITIONS, main
+from trainer.reporting.evaluate import PAPER_CONDITIONS as CONDITIONS
+from trainer.reporting.evaluate import main
 
 pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
@@ -235,3 +236,39 @@ def test_reuse_reads_other_folders_and_packed_archives(ckpts: list[str], full_ru
     assert re.search(r"episode archive .*bad.jsonl.gz is damaged", capsys.readouterr().err)
     assert pack_main([str(first), "--out", str(tmp_path / "a.zip")]) == 2
     assert "must end in .jsonl.gz" in capsys.readouterr().err
+
+
+def test_v2v_conditions_attack_the_channel_and_key_their_records(tmp_path: Path) -> None:
+    torch.manual_seed(3)
+    model = UniversalPolicy(TINY_MODEL)
+    with torch.no_grad():  # a policy that listens to its neighbours (gamma1 starts at 0)
+        model.attention1.gamma.fill_(1.0)
+    ck = tmp_path / "listens.pt"
+    save_checkpoint(ck, model, method="init", extra={"seed": 3})
+    out = tmp_path / "v2v"
+    base = ["--checkpoints", str(ck), "--labels", "M", *_FAST[2:], "--episodes", "1",
+            "--spread-episodes", "1", "--out", str(out)]
+    conds = "none,v2v1,v2v_all,camera_v2v_all"
+    assert main([*base, "--conditions", conds]) == 0
+    res = json.loads((out / "results.json").read_text())
+    m = res["methods"]["M"]
+    assert m["v2v_spread"]["episodes"] == 1 and m["v2v_spread"]["seed"] == 40000
+    assert len(m["v2v_spread"]["spread"]) == TINY_MODEL.feature_dim
+    for c in ("v2v_all", "camera_v2v_all"):
+        dev = m["conditions"][c]["episodes"][0]["deviation"]
+        assert any(x is not None and x > 0 for t in dev for a in t for x in a), c
+    assert "deviation" not in m["conditions"]["v2v1"]["episodes"][0]
+    assert "V2V attack on all features" in (out / "table_team.md").read_text()
+    # another V2V budget: the V2V episodes run again, the camera-only one is read back
+    assert main([*base, "--conditions", conds, "--resume", "--v2v-eps", "0.25"]) == 0
+    assert json.loads((out / "results.json").read_text())["reused_episodes"] == 1
+    assert main([*base, "--conditions", conds, "--resume", "--v2v-eps", "0.25"]) == 0
+    assert json.loads((out / "results.json").read_text())["reused_episodes"] == 4
+
+
+def test_bad_v2v_settings_stop_at_start(ckpts: list[str], tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    args = ["--checkpoints", ckpts[0], *_FAST, "--conditions", "v2v1", "--out",
+            str(tmp_path / "x")]
+    assert main([*args, "--v2v-eps", "-1"]) == 2
+    assert "bad V2V attack settings: v2v eps must be" in capsys.readouterr().err

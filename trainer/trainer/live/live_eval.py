@@ -51,6 +51,7 @@ from trainer.cli import existing_file, guarded, prepare_output, unique_labels
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import (
     CONDITIONS,
+    V2V_SENDERS,
     EvalConfig,
     add_eval_arguments,
     eval_config_from_args,
@@ -128,8 +129,8 @@ class LiveEvalConfig:
     checkpoints: tuple[str, ...]
     labels: tuple[str, ...]
     out: str
-    #: scenario, episodes and their seeds, the attack, the conditions (all five by default),
-    #: max_ticks: the in-process evaluation's own settings, so both read the same
+    #: scenario, episodes and their seeds, the attack, the conditions (the paper's five by
+    #: default), max_ticks: the in-process evaluation's own settings, so both read the same
     evaluation: EvalConfig = field(default_factory=lambda: EvalConfig(episodes=3))
     domain_id: int | None = None  # first domain; condition k claims domain_id + k exactly
     start_timeout_s: float = 120.0  # for every node to show its ready endpoints
@@ -154,6 +155,11 @@ class LiveEvalConfig:
         for path in self.checkpoints:
             if not Path(path).is_file():
                 raise TrainerError(f"checkpoint {path} does not exist")
+        v2v = [c for c in self.evaluation.conditions if c in V2V_SENDERS]
+        if v2v:
+            raise TrainerError(f"conditions {v2v} attack the V2V channel: the live evaluation "
+                               "runs the camera conditions only; run them in-process with "
+                               "python -m trainer.evaluate")
 
     def bag_path(self, label: str, condition: str) -> Path:
         """Where the bag of one method and condition is recorded."""

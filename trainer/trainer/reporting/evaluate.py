@@ -9,13 +9,18 @@ in-process simulator. The agents act deterministically with the Beta mean. A tar
 camera image is replaced each tick by its BIM-attacked image: the attack uses the agent's own
 numeric features and its neighbours' (clean) features of the same tick, batched over the targets;
 the agent then acts on its attacked features, and its neighbours fuse those attacked features
-too, which is how the attack spreads through the communication.
+too, which is how the attack spreads through the communication. The conditions ``v2v1``,
+``v2v2``, ``v2v3``, ``v2v_all`` and ``camera_v2v_all`` (not run by default) attack the V2V
+channel instead or as well: what the chosen agents broadcast is changed by PGD within
+``--v2v-eps`` units of each feature dimension's clean spread (:mod:`attacker_node.v2v`,
+docs/attacks.md), measured once per checkpoint on ``--spread-episodes`` clean episodes.
 
 Metrics (docs/architecture.md conventions): per agent the success rate (final status GOAL),
 the return (sum of rewards) and the risk (``-sum P_tot`` over the agent's live ticks); per team
 the reward (sum of the agents' returns) and the risk (``-sum P_tot_system`` over the ticks). In
-the ``all`` condition the per-tick action deviation ``|a_attacked - a_clean|`` (steer, throttle;
-the clean action computed on the clean observation at the same state) is kept for Fig. 8.
+the ``all``, ``v2v_all`` and ``camera_v2v_all`` conditions the per-tick action deviation
+``|a_attacked - a_clean|`` (steer, throttle; the clean action computed on the clean observation
+at the same state) is kept for Fig. 8.
 
 Outputs under ``--out``: ``table_normal.{md,csv}`` (Tables 3/4), ``table_attacks.{md,csv}``
 (Tables 2/5), ``table_team.{md,csv}`` (team reward / risk per method x condition),
@@ -58,6 +63,8 @@ import numpy.typing as npt
 import torch
 
 from attacker_node.bim import DEFAULT_VARIANT
+from attacker_node.errors import AttackError
+from attacker_node.v2v import DEFAULT_V2V_EPS, FeatureSpread, V2VAttackConfig, v2v_attack
 from rccmarl_common.contract import Status
 from trainer.bags.schema import pre_action_risk
 from trainer.cli import (
@@ -81,6 +88,8 @@ from trainer.rollout.step import (
 
 __all__ = [
     "CONDITIONS",
+    "PAPER_CONDITIONS",
+    "V2V_SENDERS",
     "EvalConfig",
     "EpisodeMetrics",
     "EpisodeRecord",
@@ -93,21 +102,46 @@ __all__ = [
 
 _LOG = logging.getLogger(__name__)
 
-#: Condition name -> targeted agent indices (agents in vehicle-id order 1, 2, 3).
+#: Condition name -> agents (indices in vehicle-id order 1, 2, 3) whose camera is attacked.
 CONDITIONS: dict[str, tuple[int, ...]] = {
     "none": (),
     "agent1": (0,),
     "agent2": (1,),
     "agent3": (2,),
     "all": (0, 1, 2),
+    "v2v1": (),
+    "v2v2": (),
+    "v2v3": (),
+    "v2v_all": (),
+    "camera_v2v_all": (0, 1, 2),
 }
+#: Condition name -> agents whose outgoing V2V features are attacked (attacker_node.v2v)
+V2V_SENDERS: dict[str, tuple[int, ...]] = {
+    "v2v1": (0,),
+    "v2v2": (1,),
+    "v2v3": (2,),
+    "v2v_all": (0, 1, 2),
+    "camera_v2v_all": (0, 1, 2),
+}
+#: the paper's five conditions: the default of ``--conditions``
+PAPER_CONDITIONS: tuple[str, ...] = ("none", "agent1", "agent2", "agent3", "all")
+#: conditions whose per-tick action deviation is kept (Fig. 8)
+DEVIATION_CONDITIONS: tuple[str, ...] = ("all", "v2v_all", "camera_v2v_all")
 _CONDITION_TITLES = {
     "none": "No attack",
     "agent1": "Attack on Agent 1",
     "agent2": "Attack on Agent 2",
     "agent3": "Attack on Agent 3",
     "all": "Attack on all",
+    "v2v1": "V2V attack on Agent 1's features",
+    "v2v2": "V2V attack on Agent 2's features",
+    "v2v3": "V2V attack on Agent 3's features",
+    "v2v_all": "V2V attack on all features",
+    "camera_v2v_all": "Camera and V2V attack on all",
 }
+#: the EvalConfig fields of the V2V attack: part of an episode's settings only where the
+#: condition attacks the channel, so the camera conditions' records stay as they were
+_V2V_FIELDS = ("v2v_eps", "v2v_iterations", "v2v_loss", "spread_episodes", "spread_seed")
 _N_AGENTS = 3
 
 
@@ -122,8 +156,15 @@ class EvalConfig:
     iterations: int = 20
     variant: str = DEFAULT_VARIANT
     loss: str = "intent"
-    conditions: tuple[str, ...] = tuple(CONDITIONS)
+    conditions: tuple[str, ...] = PAPER_CONDITIONS
     max_ticks: int | None = None
+    #: the V2V feature attack (attacker_node.v2v), for the ``v2v*`` conditions
+    v2v_eps: float = DEFAULT_V2V_EPS
+    v2v_iterations: int = 10
+    v2v_loss: str = "intent"
+    #: the clean episodes measuring each checkpoint's feature spread (the V2V budget's unit)
+    spread_episodes: int = 5
+    spread_seed: int = 40000
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.conditions if c not in CONDITIONS]
@@ -138,6 +179,17 @@ class EvalConfig:
             raise TrainerError(f"--episodes must be >= 1, got {self.episodes}")
         if self.max_ticks is not None and self.max_ticks < 1:
             raise TrainerError(f"--max-ticks must be >= 1, got {self.max_ticks}")
+        if self.spread_episodes < 1:
+            raise TrainerError(f"--spread-episodes must be >= 1, got {self.spread_episodes}")
+        try:
+            self.v2v_attack()
+        except AttackError as exc:
+            raise TrainerError(f"bad V2V attack settings: {exc}") from None
+
+    def v2v_attack(self) -> V2VAttackConfig:
+        """The :class:`attacker_node.v2v.V2VAttackConfig` of the ``v2v*`` conditions."""
+        return V2VAttackConfig(eps=self.v2v_eps, iterations=self.v2v_iterations,
+                               loss=self.v2v_loss, seed=self.seed)
 
     def episode_seeds(self) -> list[int]:
         """Env seed of each episode: ``seed + i`` (the same for every method and condition)."""
@@ -229,6 +281,7 @@ class EpisodeRecord:
                  reuse: tuple[str | os.PathLike[str], ...] = ()) -> None:
         self.folder = Path(folder)
         self.settings = self._settings(cfg)
+        self.v2v_settings = {k: getattr(cfg, k) for k in _V2V_FIELDS}
         self.entries: dict[tuple[str, str, int], EpisodeMetrics] = {}
         self.foreign: set[tuple[str, str, int]] = set()
         self.reused = 0
@@ -243,14 +296,20 @@ class EpisodeRecord:
     @staticmethod
     def _settings(cfg: EvalConfig) -> dict[str, Any]:
         d = _config_dict(cfg)
-        for k in ("episodes", "seed", "conditions"):
+        for k in ("episodes", "seed", "conditions", *_V2V_FIELDS):
             d.pop(k)
         return d
+
+    def _settings_of(self, condition: str) -> dict[str, Any]:
+        """What an episode of ``condition`` depends on: the V2V attack too where it is on."""
+        if condition in V2V_SENDERS:
+            return {**self.settings, "v2v": self.v2v_settings}
+        return self.settings
 
     def _load(self, path: Path, truncate: bool, foreign: bool) -> None:
         record = RecordFile(path)
         for number, entry in enumerate(record.entries, 1):
-            if entry["settings"] != self.settings:
+            if entry["settings"] != self._settings_of(str(entry["condition"])):
                 continue
             key = (str(entry["checkpoint_id"]), str(entry["condition"]),
                    int(entry["episode"]["seed"]))
@@ -284,7 +343,7 @@ class EpisodeRecord:
         """Append one finished episode (flushed and synced: a kill loses nothing before it)."""
         self.folder.mkdir(parents=True, exist_ok=True)
         line = json.dumps({"checkpoint_id": checkpoint_id, "label": label,
-                           "condition": condition, "settings": self.settings,
+                           "condition": condition, "settings": self._settings_of(condition),
                            "episode": episode_to_json(e)}, allow_nan=False)
         with open(self.path, "a") as fh:
             fh.write(line + "\n")
@@ -314,7 +373,18 @@ class _Runner:
                                        variant=cfg.variant, loss=cfg.loss, seed=cfg.seed)
         except AttackError as exc:
             raise TrainerError(f"bad attack settings: {exc}") from exc
+        self.v2v = cfg.v2v_attack()
+        self.spread: FeatureSpread | None = None
         self.attack_s = 0.0
+
+    def feature_spread(self, checkpoint_id: str) -> FeatureSpread:
+        """The V2V budget's unit for this model: measured on its first use, then kept."""
+        if self.spread is None:
+            from trainer.reporting.feature_spread import measure_spread
+
+            self.spread = measure_spread(self.env, self.model, checkpoint_id,
+                                         self.cfg.spread_episodes, self.cfg.spread_seed)
+        return self.spread
 
     def close(self) -> None:
         """Release the simulator."""
@@ -322,9 +392,14 @@ class _Runner:
 
     @torch.no_grad()
     def episode(self, seed: int, targets: tuple[int, ...], deviation: bool,
-                video: Path | None = None, video_label: str = "") -> EpisodeMetrics:
-        """Run one episode with ``targets`` (agent indices) attacked every tick; with ``video``
+                video: Path | None = None, video_label: str = "",
+                senders: tuple[int, ...] = (),
+                spread: FeatureSpread | None = None) -> EpisodeMetrics:
+        """Run one episode with ``targets`` (agent indices) camera-attacked and ``senders``'
+        outgoing features V2V-attacked (within ``spread`` units) every tick; with ``video``
         also write its video there (trainer.reporting.video)."""
+        if senders and spread is None:
+            raise TrainerError("a V2V attack needs the checkpoint's feature spread")
         from agent_node.model import raw_to_command
 
         model = self.model
@@ -359,8 +434,19 @@ class _Runner:
                 attacked[sel] = adv_u8.numpy()
                 return feats
 
+            sending = [i for i in senders if i < n and alive[i]]
+
+            def channel(feats: Any, idx: Any, mask: Any) -> Any:
+                """PGD on what the senders broadcast; each still acts on its own features."""
+                assert spread is not None  # checked at the episode's start
+                start = time.perf_counter()
+                res = v2v_attack(model, feats, feats, idx, mask, sending, spread, self.v2v)
+                self.attack_s += time.perf_counter() - start
+                return res.shared
+
             on = bool(sel) and self.attack.iterations > 0 and self.attack.eps > 0
-            step = policy_step(model, tick, attack if on else None)
+            v2v_on = bool(sending) and self.v2v.active
+            step = policy_step(model, tick, attack if on else None, channel if v2v_on else None)
             out = step.out
             steer, throttle = raw_to_command(out.mean())
             if deviation:
@@ -484,9 +570,11 @@ def evaluate_checkpoints(
                         if done is None:
                             video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
                                      if i < videos and video_dir is not None else None)
+                            senders = V2V_SENDERS.get(cond, ())
                             done = runner.episode(
-                                seed, CONDITIONS[cond], cond == "all", video,
-                                f"{label}: {_CONDITION_TITLES[cond]}")
+                                seed, CONDITIONS[cond], cond in DEVIATION_CONDITIONS, video,
+                                f"{label}: {_CONDITION_TITLES[cond]}", senders,
+                                runner.feature_spread(ck.checkpoint_id) if senders else None)
                             ran += 1
                             if record is not None:
                                 record.put(ck.checkpoint_id, label, cond, done)
@@ -505,6 +593,8 @@ def evaluate_checkpoints(
                 runner.close()
             methods[label] = {"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,
                               "method": ck.method, "conditions": per_cond}
+            if runner.spread is not None:
+                methods[label]["v2v_spread"] = runner.spread.to_json()
     finally:
         bar.close()
     reused = 0 if record is None else record.reused
@@ -811,17 +901,34 @@ def add_eval_arguments(parser: argparse.ArgumentParser, episodes: int) -> None:
     parser.add_argument("--episodes", type=positive_int, default=episodes)
     parser.add_argument("--seed", type=int, default=0,
                         help="episode i of every method and condition uses seed + i")
-    parser.add_argument("--conditions", default=",".join(CONDITIONS),
-                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: all)")
+    parser.add_argument("--conditions", default=",".join(PAPER_CONDITIONS),
+                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: the "
+                        f"paper's {','.join(PAPER_CONDITIONS)})")
     parser.add_argument("--max-ticks", type=positive_int, default=None)
     add_attack_arguments(parser)
+    parser.add_argument("--v2v-eps", type=float, default=DEFAULT_V2V_EPS,
+                        help="V2V feature attack's L-inf budget in units of each feature "
+                        f"dimension's clean spread (default {DEFAULT_V2V_EPS:g})")
+    parser.add_argument("--v2v-iterations", type=int, default=EvalConfig.v2v_iterations,
+                        help="V2V PGD steps (default %(default)s)")
+    parser.add_argument("--v2v-loss", default="intent",
+                        help="V2V attack objective (default intent; also kl, eq7)")
+    parser.add_argument("--spread-episodes", type=positive_int,
+                        default=EvalConfig.spread_episodes,
+                        help="clean episodes measuring each checkpoint's feature spread, the "
+                        "V2V budget's unit (default %(default)s)")
+    parser.add_argument("--spread-seed", type=int, default=EvalConfig.spread_seed,
+                        help="env seed of the first of them (default %(default)s; seeds "
+                        "40000-40009 are reserved for it, docs/protocol.md)")
 
 
 def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of options added by :func:`add_eval_arguments`."""
     return EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
                       eps=args.eps, iterations=args.iterations, variant=args.variant,
-                      loss=args.loss, max_ticks=args.max_ticks,
+                      loss=args.loss, max_ticks=args.max_ticks, v2v_eps=args.v2v_eps,
+                      v2v_iterations=args.v2v_iterations, v2v_loss=args.v2v_loss,
+                      spread_episodes=args.spread_episodes, spread_seed=args.spread_seed,
                       conditions=tuple(c.strip() for c in args.conditions.split(",")
                                        if c.strip()))
 

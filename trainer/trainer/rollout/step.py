@@ -25,8 +25,8 @@ import torch
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
 from trainer.learning.ppo import neighbour_slots
 
-__all__ = ["PolicyStep", "TickView", "attacked_features", "commands", "in_vehicle_order",
-           "observe", "policy_step", "vehicle_order"]
+__all__ = ["FeaturesHook", "PolicyStep", "SharedHook", "TickView", "attacked_features",
+           "commands", "in_vehicle_order", "observe", "policy_step", "vehicle_order"]
 
 
 @dataclass(frozen=True)
@@ -65,25 +65,38 @@ class PolicyStep:
     features: torch.Tensor  # (N, F) as used: clean, or what the ``features`` hook made
     idx: torch.Tensor  # (N, K) neighbour slots (nearest live first)
     mask: torch.Tensor  # (N, K) True = a live neighbour in the slot
+    #: (N, F) what the neighbours heard of each agent's features: ``features``, or what the
+    #: ``shared`` hook made of them (a V2V attack on the channel); None means ``features``
+    shared: torch.Tensor | None = None
+
+    @property
+    def heard(self) -> torch.Tensor:
+        """(N, F) each agent's features as its neighbours heard them."""
+        return self.features if self.shared is None else self.shared
 
     @property
     def neighbours(self) -> torch.Tensor:
         """(N, K, F) the neighbours' features each agent's heads saw."""
-        return self.features[self.idx]
+        return self.heard[self.idx]
 
 
 #: ``features(x, numeric, clean_features, idx, mask) -> features``: e.g. an attack that
 #: replaces some agents' features with those of their attacked images
 FeaturesHook = Callable[[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
                         torch.Tensor]
+#: ``shared(features, idx, mask) -> heard``: what the neighbours hear of each agent's
+#: features (an attack on the V2V channel; each agent itself still acts on ``features``)
+SharedHook = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 
 
 def policy_step(model: UniversalPolicy, tick: TickView,
-                features: FeaturesHook | None = None) -> PolicyStep:
+                features: FeaturesHook | None = None,
+                shared: SharedHook | None = None) -> PolicyStep:
     """Encode every agent, give each its nearest live neighbours' features, run the heads.
 
     ``features`` may change the encoded features before they are shared (an attack: the
     attacked agent both acts on and broadcasts the features of its attacked image).
+    ``shared`` may then change what the neighbours hear of them (an attack on the channel).
     """
     with torch.no_grad():
         x = images_to_tensor(tick.images)
@@ -93,9 +106,10 @@ def policy_step(model: UniversalPolicy, tick: TickView,
                                     model.config.max_neighbours)
         idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
     used = clean if features is None else features(x, num, clean, idx_t, mask_t)
+    heard = None if shared is None else shared(used, idx_t, mask_t)
     with torch.no_grad():
-        out = model.heads(used, used[idx_t], mask_t)
-    return PolicyStep(out, x, num, clean, used, idx_t, mask_t)
+        out = model.heads(used, (used if heard is None else heard)[idx_t], mask_t)
+    return PolicyStep(out, x, num, clean, used, idx_t, mask_t, heard)
 
 
 def attacked_features(model: UniversalPolicy, attack: Any, sel: Sequence[int], x: torch.Tensor,
