@@ -13,13 +13,21 @@ install:
 demo: install
 	source ros_ws/env.sh && DEMO_BAGS='$(DEMO_BAGS)' bash scripts/demo.sh
 
-# --durations: the slowest tests are listed, to keep the suite inside its 20 minutes
+# Two pytest workers (pytest-xdist), one test file at a time each: most system tests wait on
+# DDS discovery and the lockstep, so two files share the 2 cores; a file's tests stay on one
+# worker, so its module fixtures (one live graph, one built checkpoint) are made once. Every
+# test has a ROS domain of its own (tests/harness.py), so the workers never meet.
+# --durations: the slowest tests are listed, to keep the suite inside its 15 minutes.
+# PYTEST_WORKERS=0 runs everything in this process (a debugger, pdb).
+PYTEST_WORKERS ?= 2
+XDIST = $(if $(filter 0,$(PYTEST_WORKERS)),-p no:xdist,-n $(PYTEST_WORKERS) --dist loadfile)
+
 test: install
-	source ros_ws/env.sh && python -m pytest --durations=25 $(PYTEST_ARGS)
+	source ros_ws/env.sh && python -m pytest $(XDIST) --durations=25 $(PYTEST_ARGS)
 
 # everything except the slow end-to-end and training runs, for quick iterations
 test-fast: install
-	source ros_ws/env.sh && python -m pytest -m "not slow" $(PYTEST_ARGS)
+	source ros_ws/env.sh && python -m pytest $(XDIST) -m "not slow" $(PYTEST_ARGS)
 
 bench: install
 	source ros_ws/env.sh && for b in benchmarks/bench_*.py; do echo "== $$b"; python "$$b" || exit 1; done

@@ -431,7 +431,7 @@ def test_usage_notation_reads_as_a_reader_would():
 def test_live_eval_runs_the_five_conditions_by_default(monkeypatch):
     """The README: live_eval does what evaluate does (its five conditions) through ROS."""
     from trainer.live.live_eval import LiveEvalConfig
-    from trainer.reporting.evaluate import CONDITIONS
+    from trainer.reporting.evaluate import PAPER_CONDITIONS as CONDITIONS
 
     args = dry_parse(module_main("trainer.live_eval", monkeypatch),
                      ["--checkpoint", "a.pt", "--out", "x"], "live_eval", monkeypatch)
