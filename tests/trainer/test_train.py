@@ -87,6 +87,46 @@ def test_resume_into_another_folder_keeps_the_whole_curve(
     assert own._resumed_curve("old.pt", None) == first[1:3]
 
 
+def test_every_checkpoint_says_how_it_was_made(tmp_path: Path) -> None:
+    """init_checkpoint_id and lineage: the start's steps, then this run's, kept on resume."""
+    first = _offline(tmp_path / "a", "mappo", iterations=2)
+    first.train()
+    a = load_checkpoint(tmp_path / "a" / "ckpt_last.pt")
+    assert a.meta["init_checkpoint_id"] is None
+    assert a.meta["lineage"] == [{"method": "mappo", "iterations": 2, "init": "random (seed 0)",
+                                  "attack": "none", "scenario": "S1", "seed": 0,
+                                  "data": "recorded episodes", "episodes_per_iter": 1}]
+    cfg = tiny_config("rccmarl", iterations=2, episodes_per_iter=1)
+    eps = [fake_episode(s, ticks=4) for s in range(3)]
+    part = Trainer(cfg, tmp_path / "b", episodes=eps, progress=False,
+                   init_checkpoint=tmp_path / "a" / "ckpt_last.pt")
+    part.train(stop_after=1)
+    rest = Trainer(cfg, tmp_path / "b", episodes=eps, progress=False)  # no init given again
+    rest.resume(tmp_path / "b" / "ckpt_last.pt")
+    rest.train()
+    b = load_checkpoint(tmp_path / "b" / "ckpt_last.pt")
+    assert b.meta["init_checkpoint_id"] == a.checkpoint_id
+    steps = b.meta["lineage"]
+    assert steps[0] == a.meta["lineage"][0] and len(steps) == 2
+    assert steps[1]["method"] == "rccmarl" and steps[1]["iterations"] == 2
+    assert steps[1]["init"] == a.checkpoint_id
+    assert steps[1]["attack"].startswith("fresh PGD-") and "eps 0.1" in steps[1]["attack"]
+
+
+def test_a_start_without_lineage_gets_a_reconstructed_step(tmp_path: Path) -> None:
+    path = tmp_path / "old.pt"
+    save_checkpoint(path, UniversalPolicy(tiny_config("mappo").model), method="bc",
+                    extra={"dagger_rounds": 4, "adv_eps": 0.1})
+    eps = [fake_episode(s, ticks=4) for s in range(3)]
+    trainer = Trainer(tiny_config("ernie", iterations=1, episodes_per_iter=1), tmp_path / "r",
+                      episodes=eps, progress=False, init_checkpoint=path)
+    trainer.train()
+    steps = load_checkpoint(tmp_path / "r" / "ckpt_last.pt").meta["lineage"]
+    assert steps[0]["reconstructed"] is True and steps[0]["method"] == "bc"
+    assert steps[0]["iterations"] == 4 and "eps 0.1" in steps[0]["attack"]
+    assert steps[1]["method"] == "ernie" and steps[1]["attack"].startswith("ERNIE")
+
+
 def test_checkpoint_of_another_shape_is_a_clear_error(tmp_path: Path) -> None:
     other = UniversalPolicy(ModelConfig(feature_dim=8, conv_channels=(2, 2, 2, 2),
                                         cnn_hidden=8, neighbour_hidden=8, head_hidden=8))
@@ -199,6 +239,11 @@ def test_behaviour_clone_tiny(tmp_path: Path) -> None:
     assert np.isfinite(result["nll"])
     ckpt = load_checkpoint(tmp_path / "bc.pt")
     assert ckpt.method == "bc" and ckpt.meta["final_nll"] == result["nll"]
+    assert ckpt.meta["init_checkpoint_id"] is None
+    assert ckpt.meta["lineage"] == [{
+        "method": "bc", "iterations": 1, "init": "random (seed 0)",
+        "attack": "none (clean frames only)", "teacher": "sim_node.core.autopilot",
+        "scenario": "S1", "seed": 0}]
     # 3 agents x 3 ticks = 9 samples: each round's episode reaches its time limit
     assert result["goal_rate_round0"] == 0.0 and result["goal_rate_round1"] == 0.0
     scalars = _tb_scalars(tmp_path / "tb")

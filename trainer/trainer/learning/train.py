@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from agent_node.checkpoint import load_checkpoint, save_checkpoint
+from agent_node.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, PolicyOutput, UniversalPolicy, images_to_tensor
 from rccmarl_common.contract import Status, command_to_raw, raw_to_command
@@ -50,6 +50,8 @@ from trainer.learning.config import (
     TrainConfig,
 )
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
+from trainer.learning.lineage import lineage_of, ppo_attack
+from trainer.learning.lineage import step as lineage_step
 from trainer.learning.methods import get_method, pgd_images
 from trainer.learning.ppo import (
     Multipliers,
@@ -127,8 +129,14 @@ class Trainer:
         # Rank 0 keeps the single-process streams; every other rank gets its own.
         rank_seeds = seeds if world.rank == 0 else np.random.SeedSequence(
             [cfg.seed, world.rank]).spawn(3)
+        #: provenance (trainer.learning.lineage): the start's id and its lineage
+        self.init_id: str | None = None
+        self.parent_lineage: list[dict[str, Any]] = []
         if init_checkpoint is not None:
-            self.model = self._load_weights(init_checkpoint)
+            start = self._load(init_checkpoint)
+            self.model = start.model
+            self.init_id = start.checkpoint_id
+            self.parent_lineage = lineage_of(start.checkpoint_id, start.method, start.meta)
         else:
             self.model = _seeded_model(cfg.model, int(seeds[0].generate_state(1)[0]))
         world.broadcast_module_(self.model)
@@ -167,15 +175,14 @@ class Trainer:
         self.curve_rows: list[str] = []
 
     # ------------------------------------------------------------------ checkpoints
-    def _load_weights(self, path: str | Path) -> UniversalPolicy:
+    def _load(self, path: str | Path) -> LoadedCheckpoint:
         try:
-            loaded = load_checkpoint(path, expect_config=self.cfg.model)
+            return load_checkpoint(path, expect_config=self.cfg.model)
         except CheckpointError as exc:
             raise TrainerError(
                 f"cannot start from {path}: {exc}. The network shape of the run (TrainConfig."
                 "model) must equal the checkpoint's; start a fresh run or pass a matching one"
             ) from exc
-        return loaded.model
 
     def _rank_state(self) -> dict[str, Any]:
         return {
@@ -194,6 +201,8 @@ class Trainer:
             "alpha": self.multipliers.alpha,
             "beta": self.multipliers.beta,
             "curve": {"header": self._curve_header(), "rows": list(self.curve_rows)},
+            "init_checkpoint_id": self.init_id,
+            "parent_lineage": list(self.parent_lineage),
             **self._rank_state(),
         }
         if self.world.active:
@@ -206,17 +215,28 @@ class Trainer:
 
         Every rank must call it (the ranks' states are gathered); rank 0 writes the file.
         """
-        extra = {"iteration": self.iteration, "trainer_state": self.state_extra()}
+        extra = {"iteration": self.iteration, "trainer_state": self.state_extra(),
+                 **self.provenance()}
         ckpt_id = ""
         if self.world.is_main:
             ckpt_id = save_checkpoint(path, self.model, method=self.cfg.method, extra=extra)
         self.world.barrier()
         return ckpt_id
 
+    def provenance(self) -> dict[str, Any]:
+        """``init_checkpoint_id`` and ``lineage`` (trainer.learning.lineage) of this run now."""
+        cfg = self.cfg
+        init = self.init_id if self.init_id is not None else f"random (seed {cfg.seed})"
+        data = "recorded episodes" if self.collector is None else "in-process episodes"
+        own = lineage_step(cfg.method, self.iteration, init, ppo_attack(cfg),
+                           scenario=cfg.scenario, seed=cfg.seed, data=data,
+                           episodes_per_iter=cfg.episodes_per_iter)
+        return {"init_checkpoint_id": self.init_id, "lineage": [*self.parent_lineage, own]}
+
     def resume(self, path: str | Path) -> None:
         """Restore weights and trainer state from a checkpoint written by :meth:`save`."""
-        model = self._load_weights(path)
-        meta = load_checkpoint(path).meta
+        loaded = self._load(path)
+        model, meta = loaded.model, loaded.meta
         state = meta.get("trainer_state")
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise TrainerError(
@@ -250,6 +270,9 @@ class Trainer:
         self.offline_cursor = int(own["offline_cursor"])
         self.iteration = int(state["iteration"])
         self.curve_rows = self._resumed_curve(path, state.get("curve"))
+        if "parent_lineage" in state:  # written since lineage exists (2026-12-23)
+            self.init_id = state["init_checkpoint_id"]
+            self.parent_lineage = list(state["parent_lineage"])
         _LOG.info("resumed %s at iteration %d", path, self.iteration)
 
     def _resumed_curve(self, path: str | Path, saved: Any) -> list[str]:
@@ -572,6 +595,21 @@ def _clone_fit(
     return nll, mae
 
 
+def _clone_provenance(rounds: int, seed: int, scenario: str, adv_eps: float, adv_steps: int,
+                      drive_attack_steps: int, teacher_id: str, init_id: str | None,
+                      init_lineage: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """``init_checkpoint_id`` and ``lineage`` of a behaviour clone (trainer.learning.lineage)."""
+    attack = "none (clean frames only)"
+    if adv_eps > 0:
+        attack = f"adversarial frames: PGD-{adv_steps} eps {adv_eps:g}"
+        if drive_attack_steps:
+            attack += f"; the student drives under BIM-{drive_attack_steps} at eps {adv_eps:g}"
+    own = lineage_step("bc", rounds, init_id or f"random (seed {seed})", attack,
+                       teacher=teacher_id or "sim_node.core.autopilot", scenario=scenario,
+                       seed=seed)
+    return {"init_checkpoint_id": init_id, "lineage": [*(init_lineage or []), own]}
+
+
 def behaviour_clone(
     out_path: str | Path,
     samples: int = 2000,
@@ -593,6 +631,8 @@ def behaviour_clone(
     teacher: UniversalPolicy | None = None,
     teacher_id: str = "",
     drive_attack_steps: int = 0,
+    init_id: str | None = None,
+    init_lineage: list[dict[str, Any]] | None = None,
 ) -> dict[str, float]:
     """Clone an expert into the Beta policy with DAgger; save with method "bc".
 
@@ -695,7 +735,9 @@ def behaviour_clone(
                "note": "behaviour clone (DAgger) of "
                        + ("sim_node.core.autopilot" if teacher is None
                           else f"the policy {teacher_id}")
-                       + (f", adversarially trained at eps {adv_eps}" if adv_eps > 0 else "")},
+                       + (f", adversarially trained at eps {adv_eps}" if adv_eps > 0 else ""),
+               **_clone_provenance(dagger_rounds, seed, scenario, adv_eps, adv_steps,
+                                   drive_attack_steps, teacher_id, init_id, init_lineage)},
     )
     _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
     return result
@@ -827,8 +869,8 @@ def main(argv: list[str] | None = None) -> int:
                                                   and args.bc_adv_eps <= 0.0):
                 raise TrainerError("--bc-drive-attack-steps must be >= 0, and > 0 only with "
                                    "--bc-adv-eps > 0 (the attack's budget)")
-            init = (load_checkpoint(args.init_checkpoint).model
-                    if args.init_checkpoint is not None else None)
+            start = (load_checkpoint(args.init_checkpoint)
+                     if args.init_checkpoint is not None else None)
             teacher = load_checkpoint(args.bc_teacher) if args.bc_teacher is not None else None
             behaviour_clone(
                 Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
@@ -836,7 +878,11 @@ def main(argv: list[str] | None = None) -> int:
                 scenario=args.scenario,
                 max_ticks=args.max_ticks, num_threads=args.threads,
                 tb_dir=Path(args.out) / "tb", adv_eps=args.bc_adv_eps,
-                adv_steps=args.bc_adv_steps, init_model=init,
+                adv_steps=args.bc_adv_steps,
+                init_model=None if start is None else start.model,
+                init_id=None if start is None else start.checkpoint_id,
+                init_lineage=(None if start is None else
+                              lineage_of(start.checkpoint_id, start.method, start.meta)),
                 teacher=None if teacher is None else teacher.model,
                 teacher_id=("" if teacher is None
                             else f"{args.bc_teacher} (id {teacher.checkpoint_id})"),
