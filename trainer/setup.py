@@ -36,6 +36,7 @@ setup(
             "action_deviation = trainer.live.action_deviation:main",
             "render_episode = trainer.reporting.render_episode:main",
             "feature_spread = trainer.reporting.feature_spread:main",
+            "verdicts = trainer.reporting.verdicts:main",
         ],
     },
 )

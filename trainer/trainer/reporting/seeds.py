@@ -42,7 +42,7 @@ from trainer.reporting.evaluate import (
     write_result_tables,
 )
 
-__all__ = ["aggregate", "load_results", "write_seed_outputs", "main"]
+__all__ = ["aggregate", "load_results", "shared_conditions", "write_seed_outputs", "main"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -77,8 +77,8 @@ def _mean_sd(values: list[Any]) -> tuple[Any, Any]:
     return arr.mean(axis=0), sd
 
 
-def aggregate(results: list[dict[str, Any]], names: list[str]) -> dict[str, Any]:
-    """Mean and sd over the folders of every method (label) and condition."""
+def shared_conditions(results: list[dict[str, Any]], names: list[str]) -> list[str]:
+    """The conditions every folder ran, after checking they share the evaluation protocol."""
     if not results:
         raise TrainerError("no --results given")
     first = results[0]["config"]
@@ -94,6 +94,13 @@ def aggregate(results: list[dict[str, Any]], names: list[str]) -> dict[str, Any]
                   if all(c in d["config"]["conditions"] for d in results)]
     if not conditions:
         raise TrainerError("the --results folders share no condition")
+    return conditions
+
+
+def aggregate(results: list[dict[str, Any]], names: list[str]) -> dict[str, Any]:
+    """Mean and sd over the folders of every method (label) and condition."""
+    conditions = shared_conditions(results, names)
+    first = results[0]["config"]
     labels: list[str] = []
     for data in results:
         labels += [lb for lb in data["methods"] if lb not in labels]

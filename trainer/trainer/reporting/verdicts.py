@@ -1,0 +1,162 @@
+"""The protocol's comparison rule applied to evaluations: "A beats B", with its interval.
+
+``python -m trainer.verdicts --results results/S1_seed0 results/S1_seed1 results/S1_seed2
+--pairs R-CCMARL:MAPPO R-CCMARL:ERNIE --out results/S1_verdicts``
+(also ``ros2 run trainer verdicts ...``)
+
+Each ``--results`` folder is one ``trainer.evaluate`` output holding one training seed of every
+method (the folders of ``trainer.aggregate``), in the same seed order for every method: folder
+k is training seed k of A and of B. For each pair ``A:B``, each condition the folders share and
+each metric, the per-episode values of A and B are arranged as (training seeds, test
+episodes), paired by episode seed, and :func:`trainer.reporting.bootstrap.paired_bootstrap`
+gives the 95 % interval of mean(A) - mean(B) and its verdict (docs/protocol.md, "Comparison
+rule"): ``A ahead``, ``B ahead`` or ``not distinguishable``. Metrics: ``team_reward``,
+``team_risk`` (higher is safer: risks are negative sums), ``success`` (the share of the
+episode's agents that reached their goal).
+
+Outputs under ``--out``: ``table_verdicts.{md,csv}`` and ``verdicts.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from trainer.cli import guarded, prepare_output
+from trainer.errors import TrainerError
+from trainer.reporting.bootstrap import paired_bootstrap
+from trainer.reporting.evaluate import _CONDITION_TITLES
+from trainer.reporting.seeds import load_results, shared_conditions
+
+__all__ = ["METRICS", "episode_matrix", "verdicts", "write_verdicts", "main"]
+
+_LOG = logging.getLogger(__name__)
+
+#: metric name -> its value in one stored episode
+METRICS: dict[str, Any] = {
+    "team_reward": lambda e: float(e["team_reward"]),
+    "team_risk": lambda e: float(e["team_risk"]),
+    "success": lambda e: float(np.mean([bool(s) for s in e["success"]])),
+}
+
+
+def episode_matrix(results: list[dict[str, Any]], names: list[str], label: str,
+                   condition: str, metric: str) -> tuple[np.ndarray, list[int]]:
+    """(training seeds, episodes) values of ``metric`` for ``label`` under ``condition``, the
+    columns in episode-seed order, and those episode seeds."""
+    rows, seeds = [], None
+    for data, name in zip(results, names):
+        method = data["methods"].get(label)
+        if method is None:
+            raise TrainerError(f"{name} has no method {label!r} (its labels: "
+                               f"{sorted(data['methods'])})")
+        episodes = sorted(method["conditions"][condition]["episodes"], key=lambda e: e["seed"])
+        these = [int(e["seed"]) for e in episodes]
+        if seeds is None:
+            seeds = these
+        elif these != seeds:
+            raise TrainerError(f"{name}: {label}/{condition} has other episode seeds than "
+                               f"{names[0]}; evaluate every seed on the same episodes")
+        rows.append([METRICS[metric](e) for e in episodes])
+    return np.asarray(rows, np.float64), seeds or []
+
+
+def verdicts(results: list[dict[str, Any]], names: list[str], pairs: list[tuple[str, str]],
+             metrics: list[str], conditions: list[str] | None = None) -> dict[str, Any]:
+    """Every pair x condition x metric: the paired bootstrap interval and its verdict."""
+    shared = shared_conditions(results, names)
+    conds = shared if conditions is None else conditions
+    missing = [c for c in conds if c not in shared]
+    if missing:
+        raise TrainerError(f"conditions {missing} are not in every --results folder (shared: "
+                           f"{shared})")
+    unknown = [m for m in metrics if m not in METRICS]
+    if unknown:
+        raise TrainerError(f"unknown metric(s) {unknown}; use some of {list(METRICS)}")
+    rows = []
+    for a, b in pairs:
+        for cond in conds:
+            for metric in metrics:
+                va, seeds = episode_matrix(results, names, a, cond, metric)
+                vb, seeds_b = episode_matrix(results, names, b, cond, metric)
+                if seeds != seeds_b:
+                    raise TrainerError(f"{a} and {b} ran other episodes under {cond}; the "
+                                       "comparison pairs them by episode seed")
+                c = paired_bootstrap(va, vb)
+                rows.append({"a": a, "b": b, "condition": cond, "metric": metric,
+                             "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
+                             "difference": c.mean, "low": c.low, "high": c.high,
+                             "verdict": c.verdict.replace("A", a).replace("B", b)
+                             if c.verdict != "not distinguishable" else c.verdict,
+                             "seeds": int(va.shape[0]), "episodes": int(va.shape[1])})
+    return {"folders": names, "level": 0.95, "rows": rows}
+
+
+def write_verdicts(out: str | Path, result: dict[str, Any]) -> None:
+    """``table_verdicts.{md,csv}`` and ``verdicts.json`` under ``out``."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    header = ["A", "B", "Condition", "Metric", "A mean", "B mean", "A - B", "95 % interval",
+              "Verdict", "Seeds x episodes"]
+    table = []
+    for r in result["rows"]:
+        table.append([r["a"], r["b"], _CONDITION_TITLES.get(r["condition"], r["condition"]),
+                      r["metric"], f"{r['a_mean']:.3f}", f"{r['b_mean']:.3f}",
+                      f"{r['difference']:+.3f}", f"[{r['low']:+.3f}, {r['high']:+.3f}]",
+                      r["verdict"], f"{r['seeds']} x {r['episodes']}"])
+    with open(out / "table_verdicts.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows([header, *table])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in table]
+    (out / "table_verdicts.md").write_text("\n".join(lines) + "\n")
+    (out / "verdicts.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
+def _pair(text: str) -> tuple[str, str]:
+    a, sep, b = text.partition(":")
+    if not sep or not a or not b or a == b:
+        raise argparse.ArgumentTypeError(f"{text!r}: a pair is A:B of two different labels")
+    return a, b
+
+
+@guarded("python -m trainer.verdicts")
+def main(argv: list[str] | None = None) -> int:
+    """CLI entry point; see the module docstring."""
+    parser = argparse.ArgumentParser(
+        prog="python -m trainer.verdicts",
+        description="Apply the protocol's comparison rule (paired bootstrap over training seeds "
+        "and test episodes) to trainer.evaluate folders, one per training seed.")
+    parser.add_argument("--results", nargs="+", required=True,
+                        help="evaluation folders, one per training seed, the same order for "
+                        "every method")
+    parser.add_argument("--pairs", nargs="+", type=_pair, required=True, metavar="A:B")
+    parser.add_argument("--metrics", default=",".join(METRICS),
+                        help=f"comma-separated subset of {','.join(METRICS)} (default: all)")
+    parser.add_argument("--conditions", default=None,
+                        help="comma-separated conditions (default: every shared one)")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    prepare_output(args.out, overwrite=args.overwrite)
+    results = [load_results(f) for f in args.results]
+    conds = ([c.strip() for c in args.conditions.split(",") if c.strip()]
+             if args.conditions else None)
+    result = verdicts(results, list(args.results), args.pairs,
+                      [m.strip() for m in args.metrics.split(",") if m.strip()], conds)
+    write_verdicts(args.out, result)
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    for r in result["rows"]:
+        _LOG.info("%s vs %s, %s, %s: %+.3f [%+.3f, %+.3f] -> %s", r["a"], r["b"],
+                  r["condition"], r["metric"], r["difference"], r["low"], r["high"],
+                  r["verdict"])
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
