@@ -272,3 +272,21 @@ def test_bad_v2v_settings_stop_at_start(ckpts: list[str], tmp_path: Path,
             str(tmp_path / "x")]
     assert main([*args, "--v2v-eps", "-1"]) == 2
     assert "bad V2V attack settings: v2v eps must be" in capsys.readouterr().err
+
+
+def test_the_random_start_is_settable_and_keys_the_records(ckpts: list[str],
+                                                           tmp_path: Path) -> None:
+    out = tmp_path / "rs"
+    base = ["--checkpoints", ckpts[0], "--labels", "M", *_FAST[2:], "--episodes", "1",
+            "--conditions", "none,all", "--loss", "kl", "--out", str(out)]
+    assert main(base) == 0
+    record = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert all("random_start" not in r["settings"] for r in record)  # the loss's default
+    assert main([*base, "--resume", "--random-start", "0.1"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["config"]["random_start"] == 0.1 and res["reused_episodes"] == 0
+    wide = res["methods"]["M"]["conditions"]["all"]["episodes"][0]
+    assert main([*base[:-2], "--out", str(tmp_path / "rs2"), "--random-start", "0.1"]) == 0
+    again = json.loads((tmp_path / "rs2" / "results.json").read_text())
+    assert again["methods"]["M"]["conditions"]["all"]["episodes"][0] == wide  # seeded
+    assert main([*base[:-2], "--out", str(tmp_path / "rs3"), "--random-start", "-1"]) == 2

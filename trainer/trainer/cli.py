@@ -84,8 +84,8 @@ def nonnegative_int(text: str) -> int:
 
 
 def add_attack_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--eps --iterations --variant --loss``: the evaluation attack (BIM), as the attacker
-    node's parameters of the same names."""
+    """``--eps --iterations --variant --loss --random-start``: the evaluation attack (BIM), as
+    the attacker node's parameters of the same names."""
     from attacker_node.bim import DEFAULT_VARIANT, VARIANTS  # torch: only where it is used
 
     parser.add_argument("--eps", type=float, default=0.1, help="L-inf budget (default 0.1)")
@@ -93,6 +93,9 @@ def add_attack_arguments(parser: argparse.ArgumentParser) -> None:
                         help="BIM iterations (default 20; 0: no attack)")
     parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=list(VARIANTS))
     parser.add_argument("--loss", default="intent", help="attack objective (default intent)")
+    parser.add_argument("--random-start", type=float, default=None, metavar="WIDTH",
+                        help="half-width of the attack's uniform random start in pixel units "
+                        "(default: the loss's, 1e-3 for kl and 0 otherwise)")
 
 
 def existing_file(text: str) -> str:

@@ -79,6 +79,7 @@ class DeviationConfig:
     variant: str = DEFAULT_VARIANT
     loss: str = "intent"
     seed: int = 0
+    random_start: float | None = None  # the attack's random start; None: the loss's default
     seconds_per_tick: float = 1.0  # replay pace (wall seconds per recorded tick)
     rate: float | None = None  # the player's rate factor; overrides seconds_per_tick
     episode: int | None = None  # episode plotted; None = the bag's first
@@ -207,7 +208,7 @@ def run_replay(cfg: DeviationConfig, clean: _CleanBag) -> Path:
         att = group.start("attacker", "attacker_node", "attacker",
                           params=attacker_params(AGENT_IDS, cfg.checkpoint, cfg.eps,
                                                  cfg.iterations, cfg.variant, cfg.loss,
-                                                 cfg.seed))
+                                                 cfg.seed, cfg.random_start))
         # the bag's states were signed with the recording run's key (or not at all): the
         # agents of this replay act on them unverified (docs/security.md)
         agents = agent_nodes(group, cfg.checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s,
@@ -355,7 +356,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         cfg = DeviationConfig(bag=args.bag, checkpoint=args.checkpoint, out=args.out,
                               eps=args.eps, iterations=args.iterations, variant=args.variant,
-                              loss=args.loss, seed=args.seed,
+                              loss=args.loss, seed=args.seed, random_start=args.random_start,
                               seconds_per_tick=args.seconds_per_tick, rate=args.rate,
                               episode=args.episode, domain_id=args.domain_id,
                               start_timeout_s=args.start_timeout_s)

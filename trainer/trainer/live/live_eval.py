@@ -116,10 +116,13 @@ def agent_nodes(group: ProcessGroup, checkpoint: str, prefix: str = "agent",
 
 
 def attacker_params(targets: Sequence[int], checkpoint: str, eps: float, iterations: int,
-                    variant: str, loss: str, seed: int) -> dict[str, Any]:
-    """Parameters of the attacker node for one condition."""
+                    variant: str, loss: str, seed: int,
+                    random_start: float | None = None) -> dict[str, Any]:
+    """Parameters of the attacker node for one condition (``random_start`` None: the
+    loss's default)."""
     return {"targets": list(targets), "eps": float(eps), "iterations": int(iterations),
-            "variant": variant, "loss": loss, "checkpoint": checkpoint, "seed": int(seed)}
+            "variant": variant, "loss": loss, "checkpoint": checkpoint, "seed": int(seed),
+            "random_start": -1.0 if random_start is None else float(random_start)}
 
 
 @dataclass(frozen=True)
@@ -184,7 +187,8 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         ev = cfg.evaluation
         att = group.start("attacker", "attacker_node", "attacker",
                           params=attacker_params(targets, checkpoint, ev.eps, ev.iterations,
-                                                 ev.variant, ev.loss, ev.seed))
+                                                 ev.variant, ev.loss, ev.seed,
+                                                 ev.random_start))
         sim_params: dict[str, Any] = {"scenario": ev.scenario, "seed": ev.seed,
                                       "episodes": ev.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,

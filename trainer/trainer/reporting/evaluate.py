@@ -156,6 +156,8 @@ class EvalConfig:
     iterations: int = 20
     variant: str = DEFAULT_VARIANT
     loss: str = "intent"
+    #: half-width of the attack's uniform random start (pixels); None: the loss's default
+    random_start: float | None = None
     conditions: tuple[str, ...] = PAPER_CONDITIONS
     max_ticks: int | None = None
     #: the V2V feature attack (attacker_node.v2v), for the ``v2v*`` conditions
@@ -185,6 +187,10 @@ class EvalConfig:
             self.v2v_attack()
         except AttackError as exc:
             raise TrainerError(f"bad V2V attack settings: {exc}") from None
+        if self.random_start is not None and not (math.isfinite(self.random_start)
+                                                  and self.random_start >= 0):
+            raise TrainerError(f"--random-start must be a finite number >= 0, got "
+                               f"{self.random_start}")
 
     def v2v_attack(self) -> V2VAttackConfig:
         """The :class:`attacker_node.v2v.V2VAttackConfig` of the ``v2v*`` conditions."""
@@ -298,6 +304,8 @@ class EpisodeRecord:
         d = _config_dict(cfg)
         for k in ("episodes", "seed", "conditions", *_V2V_FIELDS):
             d.pop(k)
+        if d["random_start"] is None:  # the loss's default: as recorded before it was settable
+            d.pop("random_start")
         return d
 
     def _settings_of(self, condition: str) -> dict[str, Any]:
@@ -370,7 +378,8 @@ class _Runner:
 
         try:
             self.attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations,
-                                       variant=cfg.variant, loss=cfg.loss, seed=cfg.seed)
+                                       variant=cfg.variant, loss=cfg.loss, seed=cfg.seed,
+                                       random_start=cfg.random_start)
         except AttackError as exc:
             raise TrainerError(f"bad attack settings: {exc}") from exc
         self.v2v = cfg.v2v_attack()
@@ -926,7 +935,8 @@ def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of options added by :func:`add_eval_arguments`."""
     return EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
                       eps=args.eps, iterations=args.iterations, variant=args.variant,
-                      loss=args.loss, max_ticks=args.max_ticks, v2v_eps=args.v2v_eps,
+                      loss=args.loss, random_start=args.random_start,
+                      max_ticks=args.max_ticks, v2v_eps=args.v2v_eps,
                       v2v_iterations=args.v2v_iterations, v2v_loss=args.v2v_loss,
                       spread_episodes=args.spread_episodes, spread_seed=args.spread_seed,
                       conditions=tuple(c.strip() for c in args.conditions.split(",")

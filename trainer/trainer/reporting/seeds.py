@@ -48,7 +48,7 @@ _LOG = logging.getLogger(__name__)
 
 #: results.json config keys that must agree between the folders (the evaluation protocol).
 _PROTOCOL = ("scenario", "episodes", "seed", "eps", "iterations", "variant", "loss",
-             "max_ticks")
+             "random_start", "max_ticks", "v2v_eps", "v2v_iterations", "v2v_loss")
 
 
 def load_results(folder: str | Path) -> dict[str, Any]:
