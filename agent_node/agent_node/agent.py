@@ -91,7 +91,7 @@ class AgentNode(Node):
         self.match_timer = self.create_timer(0.05, self.publishers_matched)
         self.peer_subs = {
             peer: self.create_subscription(
-                EncodedFeatures, wire.vehicle_topic(peer, wire.LEAF_FEATURES),
+                EncodedFeatures, wire.vehicle_topic(peer, self.config.peer_features),
                 lambda msg, peer=peer: self.on_neighbour(peer, msg), READER_QOS)
             for peer in self.config.peers}
         self.create_service(ReloadCheckpoint, wire.SERVICE_RELOAD_CHECKPOINT, self.on_reload)
@@ -190,7 +190,7 @@ class AgentNode(Node):
 
     def on_neighbour(self, peer: int, msg: EncodedFeatures) -> None:
         """A neighbour's features: usable if authentic, same model, right length, finite."""
-        where = f"features on {wire.vehicle_topic(peer, wire.LEAF_FEATURES)}"
+        where = f"features on {wire.vehicle_topic(peer, self.config.peer_features)}"
         if msg.vehicle_id != peer:
             self._reject(where, ConversionError(f"they name vehicle {msg.vehicle_id}"))
             return
@@ -294,8 +294,11 @@ class AgentNode(Node):
         # the camera reader must have matched its writer (the sim's, or the attacker's in
         # front of it), else the first frames can be lost
         no_camera = self.image_sub.get_publisher_count() < 1
+        # the peers read this agent's features where they are carried to them: its own topic,
+        # or the attacker's features_attacked in front of it
+        carried = wire.vehicle_topic(self.config.vehicle_id, self.config.peer_features)
         readers = {info.node_namespace for info in
-                   self.get_subscriptions_info_by_topic(self.features_pub.topic_name)}
+                   self.get_subscriptions_info_by_topic(carried)}
         unlinked = peers_not_linked(
             self.config.peers, readers,
             {peer: sub.get_publisher_count() for peer, sub in self.peer_subs.items()})
@@ -339,7 +342,8 @@ class AgentNode(Node):
             return
         self.last_checked_key = key
         topics = [(self.camera_topic, self.config.vehicle_id)]
-        topics += [(wire.vehicle_topic(p, wire.LEAF_FEATURES), p) for p in self.config.peers]
+        topics += [(wire.vehicle_topic(p, self.config.peer_features), p)
+                   for p in self.config.peers]
         for topic, vid in topics:
             for w in new_strangers(self, self.watch, topic, vid):
                 self.get_logger().error(

@@ -60,6 +60,11 @@ class AgentConfig:
         auth_key_file: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE).
         trusted_writers: node names (globs, {k} = the topic's vehicle) allowed to publish the
             camera and neighbours' features topics; any other writer is logged.
+        peer_features: the topic below ``/vehicle_j/`` this agent reads neighbour j's features
+            from: ``features`` (the neighbour's own), or ``features_attacked`` (the output of
+            the attacker's features channel, docs/attacks.md). Its own features always go to
+            ``features``; the link check before tick 0 looks for the peers' readers on
+            ``/vehicle_<own id>/<peer_features>``.
     """
 
     vehicle_id: int = 1
@@ -76,6 +81,7 @@ class AgentConfig:
     verify_states: bool = True
     auth_key_file: str = ""
     trusted_writers: tuple[str, ...] = DEFAULT_TRUSTED
+    peer_features: str = wire.LEAF_FEATURES
 
     def __post_init__(self) -> None:
         if self.num_agents < 1:
@@ -98,6 +104,10 @@ class AgentConfig:
                 raise AgentError(f"{name} must be a finite number >= 0, got {value}")
         if self.torch_threads < 1:
             raise AgentError(f"torch_threads must be >= 1, got {self.torch_threads}")
+        channels = (wire.LEAF_FEATURES, wire.LEAF_ATTACKED_FEATURES)
+        if self.peer_features not in channels:
+            raise AgentError(f"peer_features {self.peer_features!r} is unknown; use one of "
+                             f"{list(channels)}")
 
     @property
     def peers(self) -> tuple[int, ...]:

@@ -16,7 +16,8 @@ and can pass a frame on clean at its deadline (``late_policy:=pass``). With ``sh
 adversarial frames go to ``/vehicle_k/camera/image_adversarial`` only (for training: agents
 keep the clean topic). One ``rccmarl_msgs/AttackReport`` per targeted frame goes to
 ``/attacker/report``. The decisions are made by :class:`attacker_node.runner.AttackBook`;
-this file only moves messages and runs the worker.
+this file only moves messages and runs the worker. With ``-p channel:=features`` the node
+sits in the middle of the agents' V2V features instead (:mod:`attacker_node.feature_relay`).
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from agent_node.convert import (
     stamp_key,
 )
 from attacker_node.errors import AttackError
+from attacker_node.feature_relay import FeatureRelay
 from attacker_node.runner import (
     AttackBook,
     AttackEngine,
@@ -73,10 +75,17 @@ class AttackerNode(Node):
         with bad_parameter(AttackError), bad_parameter(CheckpointError, prefix="checkpoint: "):
             self.engine = AttackEngine(cfg)
         self.book = AttackBook(cfg)
+        self.features: FeatureRelay | None = None
+        self.worker: threading.Thread | None = None
+        self.reports = 0
+        if cfg.channel == "features":  # the V2V channel: attacker_node.feature_relay
+            with bad_parameter(AttackError):
+                self.features = FeatureRelay(self, cfg, self.engine.model,
+                                             self.engine.checkpoint_id)
+            return
         self.attack_cfg = cfg.attack_config()
         self.height, self.width = self.engine.image_shape
         self.foreign_ids: set[tuple[int, str]] = set()
-        self.reports = 0
 
         # the checkpoint is loaded and the attack warmed up before any output publisher exists:
         # the graph showing them means ready (rccmarl_common.processes, "Readiness")
@@ -106,7 +115,6 @@ class AttackerNode(Node):
         self.jobs: queue.Queue[AttackJob | None] = queue.Queue()
         self.results: queue.Queue[tuple[int, list[Any], float, str]] = queue.Queue()
         self.result_guard = self.create_guard_condition(self.on_results)
-        self.worker: threading.Thread | None = None
         if cfg.targets:
             self.worker = threading.Thread(target=self._work, name="bim", daemon=True)
             self.worker.start()
@@ -284,8 +292,11 @@ class AttackerNode(Node):
         """After a stop request: relay and attack what already arrived (``drain_s``)."""
         import rclpy
 
-        handled = drain(lambda: rclpy.spin_once(self, timeout_sec=0.05),
-                        lambda: self.book.counters["frames"] + self.reports, self.config.drain_s)
+        features = self.features
+        progress = ((lambda: self.book.counters["frames"] + self.reports) if features is None
+                    else features.messages)
+        handled = drain(lambda: rclpy.spin_once(self, timeout_sec=0.05), progress,
+                        self.config.drain_s)
         if handled:
             self.get_logger().info(f"handled {handled} frames and results that had arrived "
                                    "before the stop")
@@ -293,6 +304,9 @@ class AttackerNode(Node):
 
     def close(self) -> None:
         """Stop the worker, pass on what is still pending, log the counters."""
+        if self.features is not None:
+            self.get_logger().info(f"stopping: {self.features.close()}")
+            return
         if self.worker is not None:
             self.jobs.put(None)
             self.worker.join(timeout=5.0)

@@ -81,6 +81,8 @@ __all__ = [
 
 #: what to do with a targeted frame that is not attacked by its deadline
 LATE_POLICIES: tuple[str, ...] = ("pass", "delay")
+#: what the attacker sits in the middle of: camera frames, or the V2V features
+CHANNELS: tuple[str, ...] = ("camera", "features")
 
 
 class Outcome(enum.IntEnum):
@@ -137,6 +139,18 @@ class AttackerConfig:
         drain_s: after SIGINT / SIGTERM, go on relaying and attacking what the readers already
             hold until nothing new came or finished for 0.3 s, at most this long (0: stop at
             once; what is still undecided then is passed on clean).
+        channel: ``camera`` (the camera frames, above) or ``features``: the V2V channel, a
+            man in the middle of ``/vehicle_k/features`` publishing
+            ``/vehicle_k/features_attacked`` (attacker_node.feature_channel, docs/attacks.md);
+            there ``eps``, ``variant`` and ``step_size`` are not used, ``loss``,
+            ``gather_s`` and ``random_start`` (< 0: the loss's default, in spread units) are.
+        v2v_eps: features channel: the L-inf budget in units of each feature dimension's
+            clean spread (attacker_node.v2v).
+        v2v_iterations: features channel: PGD steps.
+        spread_file: features channel: the checkpoint's feature spread
+            (``ros2 run trainer feature_spread``); needed when targets are given.
+        auth_key_file: features channel: the run's key file ("" = $RCCMARL_AUTH_KEY_FILE),
+            to sign the changed messages as an insider does; authenticate: sign them at all.
     """
 
     targets: tuple[int, ...] = ()
@@ -157,6 +171,12 @@ class AttackerConfig:
     torch_threads: int = 1
     output_wait_s: float = 30.0
     drain_s: float = 5.0
+    channel: str = "camera"
+    v2v_eps: float = 0.5
+    v2v_iterations: int = 10
+    spread_file: str = ""
+    authenticate: bool = True
+    auth_key_file: str = ""
 
     def __post_init__(self) -> None:
         self.validate()
@@ -194,6 +214,14 @@ class AttackerConfig:
                 f"{self.random_start}")
         if not (math.isfinite(self.deadline_s) and self.deadline_s > 0):
             raise AttackError(f"deadline_s must be a finite number > 0, got {self.deadline_s}")
+        if self.channel not in CHANNELS:
+            raise AttackError(f"channel {self.channel!r} is unknown; use one of {list(CHANNELS)}")
+        if self.channel == "features" and self.targets and not self.spread_file:
+            raise AttackError("channel features needs spread_file:=PATH (the checkpoint's "
+                              "feature spread: ros2 run trainer feature_spread --checkpoint "
+                              "CKPT --out PATH)")
+        if self.channel == "features" and self.shadow:
+            raise AttackError("shadow mode is for camera frames; use channel:=camera")
         if self.late_policy not in LATE_POLICIES:
             raise AttackError(
                 f"late_policy {self.late_policy!r} is unknown; use one of {list(LATE_POLICIES)}")

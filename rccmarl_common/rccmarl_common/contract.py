@@ -61,6 +61,8 @@ LEAF_ADV_IMAGE = "camera/image_adversarial"  # the attacker's shadow frames (not
 LEAF_ATTACKED_IMAGE = "camera/image_attacked"  # the attacker's output the agents act on
 LEAF_STATE = "state"
 LEAF_FEATURES = "features"
+#: the attacker's V2V output (channel:=features) the agents read with peer_features:=
+LEAF_ATTACKED_FEATURES = "features_attacked"
 LEAF_CONTROL = "control"
 SERVICE_RELOAD_CHECKPOINT = "reload_checkpoint"  # an agent's, in its namespace
 
@@ -71,6 +73,7 @@ VEHICLE_LEAF_TYPES: dict[str, str] = {
     LEAF_ATTACKED_IMAGE: T_IMAGE,
     LEAF_STATE: T_STATE,
     LEAF_FEATURES: T_FEATURES,
+    LEAF_ATTACKED_FEATURES: T_FEATURES,
     LEAF_CONTROL: T_CONTROL,
 }
 #: Type of every system-wide topic.

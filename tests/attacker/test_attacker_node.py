@@ -232,6 +232,10 @@ def test_late_pass_policy_passes_clean_frames(ros_system):
     ({"targets": [2], "variant": "pgd"}, "variant"),
     ({"targets": [2], "checkpoint": "/nonexistent/policy.pt"}, "checkpoint"),
     ({"expect_checkpoint_id": "0123456789abcdef"}, "expect_checkpoint_id"),
+    ({"channel": "radio"}, "channel"),
+    ({"channel": "features", "targets": [2]}, "channel"),  # without spread_file
+    ({"channel": "features", "targets": [2], "spread_file": "/nonexistent.json"},
+     "spread_file"),
 ])
 def test_bad_parameters_exit_2_naming_the_parameter(ros_system, params, name):
     node = ros_system.start("attacker_node", "attacker", params=params)
