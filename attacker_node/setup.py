@@ -20,7 +20,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "attacker = attacker_node.attacker:main"
+            "attacker = attacker_node.attacker:main",
+            "tamper = attacker_node.tamper_node:main",
         ],
     },
 )

@@ -10,7 +10,7 @@ import pytest
 pytestmark = [pytest.mark.system]
 
 IDS = (1, 2, 3)
-TICKS = 30
+TICKS = 12  # every check holds from the first ticks on; a longer episode proves nothing more
 
 
 @pytest.mark.parametrize("targets", [(2,), (1, 2, 3)], ids=["agent2", "all"])

@@ -42,6 +42,7 @@ NODE_CONFIGS = {
     ("sim_node", "driver"): "sim_node.driver:DriverConfig",
     ("agent_node", "agent"): "agent_node.runner:AgentConfig",
     ("attacker_node", "attacker"): "attacker_node.runner:AttackerConfig",
+    ("attacker_node", "tamper"): "attacker_node.tamper:TamperConfig",
     ("trainer", "record"): "trainer.nodes.record:RecorderConfig",
     ("trainer", "replay"): "trainer.nodes.replay:ReplayConfig",
 }
