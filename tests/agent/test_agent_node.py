@@ -83,7 +83,10 @@ def test_full_lockstep_system_completes_an_episode(ros_system):
 def _lose_neighbour_3(ros_system, lose):
     """S1, 100 ticks, agent 3 lost at tick 8 or later: agent 1's controls, the step infos."""
     feats, ctls, infos = collect_all(ros_system)
-    sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=0.5)
+    # control_timeout_s is the guard for the lost agent only: 0.5 s was once shorter than
+    # agent 1's own tick beside the kill and the suite's other worker (CI, 2026-12-23), and
+    # vehicle 1 timed out on the tick agent 3 died; 2 s leaves the live agents a margin
+    sim = start_sim(ros_system, scenario="S1", max_ticks=100, control_timeout_s=2.0)
     # started without start_agents' waits: the sim ticks as soon as the agents are up, and on
     # a quiet machine (66 ticks/s) its 0.5 s settle alone let vehicle 3 reach its goal first
     agents = {k: ros_system.start("agent_node", "agent", name=f"agent{k}",
