@@ -13,13 +13,12 @@ install:
 demo: install
 	source ros_ws/env.sh && DEMO_BAGS='$(DEMO_BAGS)' bash scripts/demo.sh
 
-# Two pytest workers (pytest-xdist), one test file at a time each: most system tests wait on
-# DDS discovery and the lockstep, so two files share the 2 cores; a file's tests stay on one
-# worker, so its module fixtures (one live graph, one built checkpoint) are made once. Every
-# test has a ROS domain of its own (tests/harness.py), so the workers never meet.
-# --durations: the slowest tests are listed, to keep the suite inside its 15 minutes.
-# PYTEST_WORKERS=0 runs everything in this process (a debugger, pdb).
-PYTEST_WORKERS ?= 2
+# The suite runs in one pytest process. PYTEST_WORKERS=2 runs two pytest-xdist workers, one
+# test file each at a time (module fixtures stay shared; every test has a ROS domain of its
+# own): about 5-8 % faster on 2 cores, since the suite is CPU-bound, and not the default: in
+# one of three clean-clone runs (2026-12-23) a live collector test hung in its worker
+# (docs/performance.md). --durations: the slowest tests are listed.
+PYTEST_WORKERS ?= 0
 XDIST = $(if $(filter 0,$(PYTEST_WORKERS)),-p no:xdist,-n $(PYTEST_WORKERS) --dist loadfile)
 
 test: install
