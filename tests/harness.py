@@ -228,7 +228,6 @@ class RosSystem:
     def shutdown(self) -> list[str]:
         """Stop everything still running, release an own domain; return the problems found."""
         try:
-            self.group.close_graph()  # before the nodes stop (rccmarl_common.processes)
             for node in self.processes:
                 if node.is_running():
                     self.stop(node)

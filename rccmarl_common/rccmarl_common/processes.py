@@ -385,8 +385,6 @@ class ProcessGroup:
         #: the class of the processes it starts (a subclass may add waits, as the harness does)
         self.process_class: type[ManagedProcess] = ManagedProcess
         self._closed = False
-        #: the graph probe of every wait_ready, made at the first and destroyed at close()
-        self._graph: GraphProbe | None = None
 
     # --- context ---------------------------------------------------------------------------
     def __enter__(self) -> ProcessGroup:
@@ -396,21 +394,10 @@ class ProcessGroup:
                  tb: TracebackType | None) -> None:
         self.close()
 
-    def close_graph(self) -> None:
-        """Destroy the group's graph probe (if any); call it while the graph is steady."""
-        if self._graph is not None:
-            graph, self._graph = self._graph, None
-            graph.close()
-
     def close(self) -> list[str]:
         """Stop every process still running, release an own domain claim; return the names
         of processes that had to be killed (idempotent)."""
         try:
-            # the probe goes first, while the graph is steady: destroying a participant while
-            # discovery callbacks are in flight (nodes just started, or stopping) once hung
-            # Fast DDS 2.14 for good, in DomainParticipant::set_listener (2026-12-23: a
-            # probe destroyed at the end of every wait_ready, right after the nodes started)
-            self.close_graph()
             killed = self.stop_all()
         finally:
             if self._own_claim and not self._closed:
@@ -478,23 +465,25 @@ class ProcessGroup:
         more, for them to match each other); ProcessError if a ``watch`` process exits first
         or the time runs out, naming what is missing."""
         needs = list(needs)
-        if probe is None and self._graph is None:
-            self._graph = GraphProbe(self.domain_id)
-        graph = self._graph if probe is None else probe
-        assert graph is not None
-        deadline = time.monotonic() + timeout_s
-        while True:
-            missing = graph.missing(needs)
-            if not missing:
-                break
-            self.check_alive(watch)
-            if time.monotonic() > deadline:
-                alive = ", ".join(f"{p.name} ({p.exit_text()})" for p in watch)
-                raise ProcessError(f"not ready within {timeout_s:.0f} s: missing "
-                                   f"{'; '.join(missing)}" + (f"; {alive}" if alive else ""))
-            time.sleep(0.05)
-        if settle_s > 0:
-            time.sleep(settle_s)
+        own = probe is None
+        graph = GraphProbe(self.domain_id) if probe is None else probe
+        try:
+            deadline = time.monotonic() + timeout_s
+            while True:
+                missing = graph.missing(needs)
+                if not missing:
+                    break
+                self.check_alive(watch)
+                if time.monotonic() > deadline:
+                    alive = ", ".join(f"{p.name} ({p.exit_text()})" for p in watch)
+                    raise ProcessError(f"not ready within {timeout_s:.0f} s: missing "
+                                       f"{'; '.join(missing)}" + (f"; {alive}" if alive else ""))
+                time.sleep(0.05)
+            if settle_s > 0:
+                time.sleep(settle_s)
+        finally:
+            if own:
+                graph.close()
 
     # --- stopping --------------------------------------------------------------------------
     def stop(self, proc: ManagedProcess, timeout_s: float | None = None) -> int:
