@@ -92,8 +92,8 @@ def verdicts(results: list[dict[str, Any]], names: list[str], pairs: list[tuple[
                 rows.append({"a": a, "b": b, "condition": cond, "metric": metric,
                              "a_mean": float(va.mean()), "b_mean": float(vb.mean()),
                              "difference": c.mean, "low": c.low, "high": c.high,
-                             "verdict": c.verdict.replace("A", a).replace("B", b)
-                             if c.verdict != "not distinguishable" else c.verdict,
+                             "verdict": {"A ahead": f"{a} ahead", "B ahead": f"{b} ahead"}
+                             .get(c.verdict, c.verdict),
                              "seeds": int(va.shape[0]), "episodes": int(va.shape[1])})
     return {"folders": names, "level": 0.95, "rows": rows}
 
