@@ -187,10 +187,13 @@ class EvalConfig:
             self.v2v_attack()
         except AttackError as exc:
             raise TrainerError(f"bad V2V attack settings: {exc}") from None
-        if self.random_start is not None and not (math.isfinite(self.random_start)
-                                                  and self.random_start >= 0):
-            raise TrainerError(f"--random-start must be a finite number >= 0, got "
-                               f"{self.random_start}")
+        from attacker_node.bim import AttackConfig
+
+        try:  # the camera attack's own checks, random start included
+            AttackConfig(eps=self.eps, iterations=self.iterations, variant=self.variant,
+                         loss=self.loss, random_start=self.random_start)
+        except AttackError as exc:
+            raise TrainerError(f"bad attack settings: {exc}") from None
 
     def v2v_attack(self) -> V2VAttackConfig:
         """The :class:`attacker_node.v2v.V2VAttackConfig` of the ``v2v*`` conditions."""
