@@ -56,6 +56,7 @@ __all__ = [
     "AttackLoss",
     "AttackResult",
     "bim_attack",
+    "start_noise",
     "fgsm_attack",
     "intent_loss",
     "eq7_loss",
@@ -261,6 +262,13 @@ def _evaluate(
     return model.heads_from_context(model.encode(images, numeric), context)
 
 
+def start_noise(rows: int, height: int, width: int, seed: int) -> torch.Tensor:
+    """The random start :func:`bim_attack` draws for a batch of ``rows`` images (no
+    ``row_seeds``): uniform [0, 1) noise ``(rows, 3, height, width)`` from ``seed``."""
+    gen = torch.Generator(device="cpu").manual_seed(seed)
+    return torch.rand((rows, 3, height, width), generator=gen, dtype=torch.float32)
+
+
 def _start_noise(clean: torch.Tensor, seed: int, row_seeds: Sequence[int] | None
                  ) -> torch.Tensor:
     """Uniform [0, 1) noise shaped like ``clean``: per row from its own seed, or one draw."""
@@ -283,6 +291,7 @@ def bim_attack(
     cfg: AttackConfig | None = None,
     loss_fn: AttackLoss | None = None,
     row_seeds: Sequence[int] | None = None,
+    start_noise: torch.Tensor | None = None,
 ) -> AttackResult:
     """Run FGSM/BIM on a batch of B agents' images; see the module docstring.
 
@@ -296,6 +305,10 @@ def bim_attack(
         row_seeds: one seed per agent for the random start, so an agent's start (and so its
             attack) does not depend on which other agents share the batch; None: one
             generator seeded with ``cfg.seed`` draws the whole batch's start.
+        start_noise: (B, 3, H, W) uniform [0, 1) noise of the random start, drawn by the
+            caller (:func:`start_noise`); overrides ``row_seeds``. A caller that batches the
+            attacks of several episodes passes each episode's own draw, so each attack starts
+            where it would alone.
     """
     cfg = cfg if cfg is not None else AttackConfig()
     _check_inputs(model, images, numeric, neigh, mask)
@@ -318,7 +331,11 @@ def bim_attack(
         adv = clean.clone()
         start = cfg.resolved_random_start() if iterations > 0 else 0.0
         if start > 0:
-            noise = _start_noise(clean, cfg.seed, row_seeds)
+            if start_noise is not None and tuple(start_noise.shape) != tuple(clean.shape):
+                raise AttackError(f"start_noise has shape {tuple(start_noise.shape)}, the "
+                                  f"images {tuple(clean.shape)}")
+            noise = (start_noise if start_noise is not None
+                     else _start_noise(clean, cfg.seed, row_seeds))
             adv = _clip(adv + (2.0 * noise.to(clean.device) - 1.0) * start, clean, cfg)
 
         for _ in range(iterations):

@@ -13,6 +13,7 @@ from attacker_node.bim import (
     bim_attack,
     fgsm_attack,
     quantize_to_uint8,
+    start_noise,
 )
 from attacker_node.errors import AttackError
 
@@ -133,6 +134,20 @@ def test_a_rows_random_start_comes_from_its_own_seed(model: UniversalPolicy, bat
     assert torch.equal(a.adv_images, b.adv_images)
     with pytest.raises(AttackError, match="row_seeds: 1 seeds for a batch of"):
         bim_attack(model, *batch, cfg, row_seeds=[0])
+
+
+def test_a_callers_start_noise_is_the_start_it_would_draw(model: UniversalPolicy,
+                                                         batch: tuple) -> None:
+    """start_noise() is the batch's own draw; passed in, it gives the same attack."""
+    assert torch.equal(start_noise(B, 80, 160, 5), _start_noise(batch[0], 5, None))
+    cfg = AttackConfig(eps=0.02, iterations=2, variant="projected", loss="kl", seed=5)
+    own = bim_attack(model, *batch, cfg)
+    given = bim_attack(model, *batch, cfg, start_noise=start_noise(B, 80, 160, 5))
+    assert torch.equal(own.adv_images, given.adv_images)
+    other = bim_attack(model, *batch, cfg, start_noise=start_noise(B, 80, 160, 6))
+    assert not torch.equal(own.adv_images, other.adv_images)
+    with pytest.raises(AttackError, match="start_noise has shape"):
+        bim_attack(model, *batch, cfg, start_noise=start_noise(1, 80, 160, 5))
 
 
 def test_inputs_other_than_images_untouched(model: UniversalPolicy, batch: tuple) -> None:

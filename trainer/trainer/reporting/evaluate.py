@@ -50,23 +50,19 @@ import argparse
 import csv
 import json
 import logging
-import math
 import os
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 import torch
 
 from attacker_node.bim import DEFAULT_VARIANT
 from attacker_node.errors import AttackError
-from attacker_node.v2v import DEFAULT_V2V_EPS, FeatureSpread, V2VAttackConfig, v2v_attack
-from rccmarl_common.contract import Status
-from trainer.bags.schema import pre_action_risk
+from attacker_node.v2v import DEFAULT_V2V_EPS, FeatureSpread, V2VAttackConfig
 from trainer.cli import (
     add_attack_arguments,
     existing_file,
@@ -77,14 +73,15 @@ from trainer.cli import (
 )
 from trainer.errors import TrainerError
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
-from trainer.reporting.records import RecordFile, record_files
-from trainer.rollout.step import (
-    attacked_features,
-    commands,
-    in_vehicle_order,
-    observe,
-    policy_step,
+from trainer.reporting.episodes import (
+    EpisodeMetrics,
+    EpisodeRunner,
+    EpisodeTask,
+    episode_from_json,
+    episode_to_json,
+    metrics_from_episode,
 )
+from trainer.reporting.records import RecordFile, record_files
 
 __all__ = [
     "CONDITIONS",
@@ -143,6 +140,8 @@ _CONDITION_TITLES = {
 #: condition attacks the channel, so the camera conditions' records stay as they were
 _V2V_FIELDS = ("v2v_eps", "v2v_iterations", "v2v_loss", "spread_episodes", "spread_seed")
 _N_AGENTS = 3
+#: ``--batch``'s default: the knee of the measured batch curve (docs/performance.md)
+DEFAULT_BATCH = 8
 
 
 @dataclass(frozen=True)
@@ -167,6 +166,9 @@ class EvalConfig:
     #: the clean episodes measuring each checkpoint's feature spread (the V2V budget's unit)
     spread_episodes: int = 5
     spread_seed: int = 40000
+    #: episodes stepped together (trainer.reporting.episodes): an episode's bits depend on
+    #: its seed and this, so it is part of every record's settings where it is not 1
+    batch: int = 1
 
     def __post_init__(self) -> None:
         unknown = [c for c in self.conditions if c not in CONDITIONS]
@@ -181,6 +183,8 @@ class EvalConfig:
             raise TrainerError(f"--episodes must be >= 1, got {self.episodes}")
         if self.max_ticks is not None and self.max_ticks < 1:
             raise TrainerError(f"--max-ticks must be >= 1, got {self.max_ticks}")
+        if self.batch < 1:
+            raise TrainerError(f"--batch must be >= 1, got {self.batch}")
         if self.spread_episodes < 1:
             raise TrainerError(f"--spread-episodes must be >= 1, got {self.spread_episodes}")
         try:
@@ -203,71 +207,6 @@ class EvalConfig:
     def episode_seeds(self) -> list[int]:
         """Env seed of each episode: ``seed + i`` (the same for every method and condition)."""
         return [self.seed + i for i in range(self.episodes)]
-
-
-@dataclass
-class EpisodeMetrics:
-    """Metrics of one episode (agents in vehicle-id order)."""
-
-    seed: int
-    success: list[bool]
-    returns: list[float]
-    risks: list[float]
-    team_reward: float
-    team_risk: float
-    ticks: int
-    statuses: list[int]
-    #: (T, N, 2) |steer|, |throttle| deviation (NaN where the agent is done); ``all`` only.
-    deviation: npt.NDArray[np.float64] | None = field(default=None, repr=False)
-
-
-def metrics_from_episode(ep: Any) -> EpisodeMetrics:
-    """Metrics of a :class:`trainer.bags.schema.EpisodeData` (e.g. read from a bag)."""
-    alive = np.asarray(ep.alive, bool)
-    rewards = np.where(alive, np.asarray(ep.rewards, np.float64), 0.0)
-    # The risk of each state a vehicle acted in, as the in-process runner sums it.
-    pre_p, _, pre_sys = pre_action_risk(ep)
-    p_tot = np.where(alive, pre_p.astype(np.float64), 0.0)
-    final = np.asarray(ep.status)[-1]
-    returns = rewards.sum(axis=0)
-    return EpisodeMetrics(
-        seed=int(ep.seed),
-        success=[bool(int(s) == Status.GOAL) for s in final],
-        returns=[float(r) for r in returns],
-        risks=[float(-r) for r in p_tot.sum(axis=0)],
-        team_reward=float(returns.sum()),
-        team_risk=float(-pre_sys.astype(np.float64).sum()),
-        ticks=int(alive.shape[0]),
-        statuses=[int(s) for s in final],
-    )
-
-
-def episode_to_json(e: EpisodeMetrics) -> dict[str, Any]:
-    """JSON-ready dict of one episode (its deviation as nested lists, NaN -> null)."""
-    d = {k: v for k, v in asdict(e).items() if k != "deviation"}
-    if e.deviation is not None:
-        d["deviation"] = [[[None if math.isnan(x) else x for x in a] for a in t]
-                          for t in e.deviation.tolist()]
-    return d
-
-
-def deviation_from_json(dev: list[Any]) -> npt.NDArray[np.float64]:
-    """A deviation stored as nested lists (null for NaN) back as a (T, N, 2) array."""
-    return np.array([[[np.nan if x is None else x for x in a] for a in t] for t in dev],
-                    np.float64)
-
-
-def episode_from_json(d: dict[str, Any]) -> EpisodeMetrics:
-    """Inverse of :func:`episode_to_json`."""
-    dev = d.get("deviation")
-    return EpisodeMetrics(
-        seed=int(d["seed"]), success=[bool(x) for x in d["success"]],
-        returns=[float(x) for x in d["returns"]], risks=[float(x) for x in d["risks"]],
-        team_reward=float(d["team_reward"]), team_risk=float(d["team_risk"]),
-        ticks=int(d["ticks"]), statuses=[int(x) for x in d["statuses"]],
-        deviation=(None if dev is None else
-                   deviation_from_json(dev).reshape(-1, len(d["success"]), 2)),
-    )
 
 
 class EpisodeRecord:
@@ -309,6 +248,8 @@ class EpisodeRecord:
             d.pop(k)
         if d["random_start"] is None:  # the loss's default: as recorded before it was settable
             d.pop("random_start")
+        if d["batch"] == 1:  # one episode at a time: as recorded before batching
+            d.pop("batch")
         return d
 
     def _settings_of(self, condition: str) -> dict[str, Any]:
@@ -364,7 +305,8 @@ class EpisodeRecord:
 
 
 class _Runner:
-    """Runs evaluation episodes of one model in an IntersectionEnv (no ROS)."""
+    """The :class:`trainer.reporting.episodes.EpisodeRunner` of one model under ``cfg``, and
+    its V2V budget unit (measured on first use)."""
 
     def __init__(self, model: Any, cfg: EvalConfig) -> None:
         from attacker_node.bim import AttackConfig
@@ -376,131 +318,25 @@ class _Runner:
         kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
         if cfg.max_ticks is not None:
             kwargs["max_ticks"] = cfg.max_ticks
-        self.env = IntersectionEnv(SimConfig(**kwargs))
-        from attacker_node.errors import AttackError
-
-        try:
-            self.attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations,
-                                       variant=cfg.variant, loss=cfg.loss, seed=cfg.seed,
-                                       random_start=cfg.random_start)
-        except AttackError as exc:
-            raise TrainerError(f"bad attack settings: {exc}") from exc
-        self.v2v = cfg.v2v_attack()
+        sim = SimConfig(**kwargs)
+        attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations, variant=cfg.variant,
+                              loss=cfg.loss, seed=cfg.seed, random_start=cfg.random_start)
+        self.episodes = EpisodeRunner(model, lambda: IntersectionEnv(sim), attack,
+                                      cfg.v2v_attack(), cfg.batch)
         self.spread: FeatureSpread | None = None
-        self.attack_s = 0.0
 
     def feature_spread(self, checkpoint_id: str) -> FeatureSpread:
         """The V2V budget's unit for this model: measured on its first use, then kept."""
         if self.spread is None:
             from trainer.reporting.feature_spread import measure_spread
 
-            self.spread = measure_spread(self.env, self.model, checkpoint_id,
+            self.spread = measure_spread(self.episodes.env(0), self.model, checkpoint_id,
                                          self.cfg.spread_episodes, self.cfg.spread_seed)
         return self.spread
 
     def close(self) -> None:
-        """Release the simulator."""
-        self.env.close()
-
-    @torch.no_grad()
-    def episode(self, seed: int, targets: tuple[int, ...], deviation: bool,
-                video: Path | None = None, video_label: str = "",
-                senders: tuple[int, ...] = (),
-                spread: FeatureSpread | None = None) -> EpisodeMetrics:
-        """Run one episode with ``targets`` (agent indices) camera-attacked and ``senders``'
-        outgoing features V2V-attacked (within ``spread`` units) every tick; with ``video``
-        also write its video there (trainer.reporting.video)."""
-        if senders and spread is None:
-            raise TrainerError("a V2V attack needs the checkpoint's feature spread")
-        from agent_node.model import raw_to_command
-
-        model = self.model
-        obs = self.env.reset(seed=seed)
-        rec = None
-        if video is not None:
-            from trainer.reporting.video import EpisodeRecorder
-
-            rec = EpisodeRecorder(self.env)
-        vids = sorted(obs)
-        n = len(vids)
-        returns = np.zeros(n)
-        risks = np.zeros(n)
-        team_risk = 0.0
-        devs: list[npt.NDArray[np.float64]] = []
-        info = self.env.last_info
-        ticks = 0
-        while True:
-            tick = observe(obs, vids)
-            alive = tick.alive
-            sel = [i for i in targets if i < n and alive[i]]
-            attacked = None
-
-            def attack(x: Any, num: Any, clean: Any, idx: Any, mask: Any) -> Any:
-                """BIM on the targets' images; they act on and share the attacked features."""
-                nonlocal attacked
-                start = time.perf_counter()
-                feats, adv_u8 = attacked_features(model, self.attack, sel, x, num, clean, idx,
-                                                  mask)
-                self.attack_s += time.perf_counter() - start
-                attacked = tick.images.copy()
-                attacked[sel] = adv_u8.numpy()
-                return feats
-
-            sending = [i for i in senders if i < n and alive[i]]
-
-            def channel(feats: Any, idx: Any, mask: Any) -> Any:
-                """PGD on what the senders broadcast; each still acts on its own features."""
-                assert spread is not None  # checked at the episode's start
-                start = time.perf_counter()
-                res = v2v_attack(model, feats, feats, idx, mask, sending, spread, self.v2v)
-                self.attack_s += time.perf_counter() - start
-                return res.shared
-
-            on = bool(sel) and self.attack.iterations > 0 and self.attack.eps > 0
-            v2v_on = bool(sending) and self.v2v.active
-            step = policy_step(model, tick, attack if on else None, channel if v2v_on else None)
-            out = step.out
-            steer, throttle = raw_to_command(out.mean())
-            if deviation:
-                with torch.no_grad():
-                    clean = model.heads(step.clean_features, step.clean_features[step.idx],
-                                        step.mask)
-                c_steer, c_throttle = raw_to_command(clean.mean())
-                d = torch.stack(((steer - c_steer).abs(), (throttle - c_throttle).abs()), 1)
-                d_np = d.double().numpy()
-                d_np[~alive] = np.nan
-                devs.append(d_np)
-            if info is not None:
-                risks -= np.where(alive, in_vehicle_order(info, "p_tot", vids), 0.0)
-                team_risk -= float(info.p_tot_system)
-            if rec is not None:
-                rec.before_step(obs, out.mean().double().numpy(), attacked)
-            res_step = self.env.step(commands(tick, steer, throttle))
-            if rec is not None:
-                rec.after_step(res_step)
-            returns += np.array([res_step.rewards.get(v, 0.0) if alive[i] else 0.0
-                                 for i, v in enumerate(vids)])
-            ticks += 1
-            info = res_step.info
-            obs = res_step.observations
-            if bool(getattr(info, "episode_done", False)) or all(obs[v].done for v in vids):
-                break
-        statuses = [int(obs[v].status) for v in vids]
-        if rec is not None and video is not None:
-            from trainer.reporting.video import write_video
-
-            write_video(rec.episode(), video, label=video_label)
-        return EpisodeMetrics(
-            seed=seed,
-            success=[s == Status.GOAL for s in statuses],
-            returns=[float(r) for r in returns],
-            risks=[float(r) for r in risks],
-            team_reward=float(returns.sum()),
-            team_risk=team_risk,
-            ticks=ticks,
-            statuses=statuses,
-            deviation=np.stack(devs) if deviation else None,
-        )
+        """Release the simulators."""
+        self.episodes.close()
 
 
 def _load_models(paths: list[str]) -> list[Any]:
@@ -571,27 +407,37 @@ def evaluate_checkpoints(
             try:
                 for cond in cfg.conditions:
                     start = time.perf_counter()
-                    eps_list = []
-                    ran = 0
+                    found: dict[int, EpisodeMetrics] = {}
+                    tasks = []
+                    bar.set_postfix_str(f"{label}/{cond}")
                     for i, seed in enumerate(seeds):
                         if i % world.world_size != world.rank:
                             continue
-                        bar.set_postfix_str(f"{label}/{cond}")
                         done = (record.get(ck.checkpoint_id, cond, seed, label)
                                 if record is not None else None)
-                        if done is None:
-                            video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
-                                     if i < videos and video_dir is not None else None)
-                            senders = V2V_SENDERS.get(cond, ())
-                            done = runner.episode(
-                                seed, CONDITIONS[cond], cond in DEVIATION_CONDITIONS, video,
-                                f"{label}: {_CONDITION_TITLES[cond]}", senders,
-                                runner.feature_spread(ck.checkpoint_id) if senders else None)
-                            ran += 1
-                            if record is not None:
-                                record.put(ck.checkpoint_id, label, cond, done)
-                        eps_list.append(done)
+                        if done is not None:
+                            found[seed] = done
+                            bar.update(1)
+                            continue
+                        video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
+                                 if i < videos and video_dir is not None else None)
+                        tasks.append(EpisodeTask(seed, video,
+                                                 f"{label}: {_CONDITION_TITLES[cond]}"))
+
+                    def finished(e: EpisodeMetrics, cond: str = cond) -> None:
+                        if record is not None:
+                            record.put(ck.checkpoint_id, label, cond, e)
                         bar.update(1)
+
+                    senders = V2V_SENDERS.get(cond, ())
+                    fresh = runner.episodes.run(
+                        tasks, CONDITIONS[cond], senders, cond in DEVIATION_CONDITIONS,
+                        runner.feature_spread(ck.checkpoint_id) if senders else None,
+                        finished)
+                    found.update((e.seed, e) for e in fresh)
+                    eps_list = [found[seed] for i, seed in enumerate(seeds)
+                                if i % world.world_size == world.rank]
+                    ran = len(fresh)
                     if world.active:
                         # rank r holds episodes r, r + W, ...: interleave them back in order
                         parts = world.gather(eps_list)
@@ -963,6 +809,10 @@ def main(argv: list[str] | None = None) -> int:
                         help="comma-separated condition of each --bags group (default none)")
     add_eval_arguments(parser, episodes=EvalConfig.episodes)
     parser.add_argument("--threads", type=positive_int, default=2)
+    parser.add_argument("--batch", type=positive_int, default=DEFAULT_BATCH,
+                        help="episodes stepped together, one BIM batch over all their "
+                        "targeted frames per tick (default %(default)s; an episode's bits "
+                        "depend on its seed and this, docs/performance.md)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--videos", type=int, default=0, metavar="N",
                         help="write a video of each of the first N episodes per method and "
@@ -999,7 +849,7 @@ def main(argv: list[str] | None = None) -> int:
         if len(bag_conds) != len(args.bags):
             raise TrainerError("--bag-conditions needs one condition per --bags group")
         conditions = tuple(dict.fromkeys(bag_conds))
-    cfg = replace(eval_config_from_args(args), conditions=conditions)
+    cfg = replace(eval_config_from_args(args), conditions=conditions, batch=args.batch)
     if args.bags:
         labels = args.labels or [f"bags{i + 1}" for i in range(len(args.bags))]
         results = results_from_bags(args.bags, labels, bag_conds, cfg)

@@ -32,10 +32,10 @@ import numpy as np
 
 from trainer.cli import guarded, prepare_output
 from trainer.errors import TrainerError
+from trainer.reporting.episodes import deviation_from_json
 from trainer.reporting.evaluate import (
     _METRICS,
     _safe,
-    deviation_from_json,
     plot_action_deviation,
     plot_team_reward,
     plot_team_risk,
