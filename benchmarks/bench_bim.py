@@ -1,10 +1,18 @@
-"""Benchmark: BIM-20 attack time (1 frame and 3 frames batched), policy forward latency, and
-the attacker node's end-to-end per-frame latency.
+"""Benchmark: BIM-20 attack time by batch size (the curve batched evaluation rests on), policy
+forward latency, the FLOP bound, and the attacker node's end-to-end per-frame latency.
 
 Run from the repository root::
 
-    PYTHONPATH=agent_node:attacker_node python benchmarks/bench_bim.py [--threads 2]
-        [--device cpu|cuda] [--repeats 30] [--checkpoint PATH] [--no-node] [--node-ticks 40]
+    PYTHONPATH=agent_node:attacker_node:rccmarl_common python benchmarks/bench_bim.py
+        [--threads 2] [--device cpu|cuda] [--repeats 30] [--checkpoint PATH]
+        [--batches 1,3,6,12,24] [--contiguous] [--peak-gflops 150] [--no-node]
+        [--node-ticks 40]
+
+For every batch size B it times the policy forward and BIM-20 on B frames (channels_last
+images, as ``images_to_tensor`` gives every caller; ``--contiguous`` for NCHW), then prints
+the curve of milliseconds per frame with the GFLOP/s each reaches against the FLOP bound: the
+encoder's and heads' multiply-adds counted by hooks, one BIM iteration counted as a forward
+and the input-gradient backward (the same multiply-adds; weight gradients are not computed).
 
 Target (docs/model.md): BIM-20 on one 160x80 frame and on 3 batched frames each under 100 ms
 on 2 CPU cores, so the attacker keeps up with the 10 Hz lockstep simulation.
@@ -44,27 +52,42 @@ def main() -> int:
     parser.add_argument("--variant", default=DEFAULT_VARIANT, choices=VARIANTS)
     parser.add_argument("--loss", default="intent")
     parser.add_argument(
-        "--channels-last", action="store_true", help="NHWC images (weights always are)"
-    )
+        "--contiguous", action="store_true",
+        help="NCHW-contiguous images instead of the channels_last (NHWC) layout that "
+        "images_to_tensor gives every caller (evaluation, attacker node, training)")
+    parser.add_argument("--batches", default="1,3,6,12,24",
+                        help="batch sizes of the BIM curve (comma-separated)")
+    parser.add_argument("--peak-gflops", type=float, default=150.0,
+                        help="the cores' fp32 peak for the FLOP bound (2 AVX2-FMA cores)")
     parser.add_argument("--no-node", action="store_true", help="skip the node latency")
     parser.add_argument("--node-ticks", type=int, default=40, help="ticks per node run")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
+    cfg_iterations = 20
     device = torch.device(args.device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     loaded = load_checkpoint(args.checkpoint or default_checkpoint_path(), map_location=device)
     model = loaded.model
-    layout = torch.channels_last if args.channels_last else torch.contiguous_format
+    layout = torch.contiguous_format if args.contiguous else torch.channels_last
     params = sum(p.numel() for p in model.parameters())
     print(
         f"device={device} torch={torch.__version__} threads={torch.get_num_threads()} "
         f"checkpoint={loaded.checkpoint_id} ({loaded.method}) params={params} "
-        f"channels_last={args.channels_last}"
+        f"channels_last={not args.contiguous}"
     )
-    cfg = AttackConfig(eps=0.1, iterations=20, variant=args.variant, loss=args.loss)
+    fwd_flops = _forward_flops(model, device)
+    # one BIM iteration: a forward and the input-gradient backward (same multiply-adds; the
+    # weight gradients are not computed); plus the clean and the final forward
+    bim_flops = (2 * cfg_iterations + 2) * fwd_flops
+    print(f"encoder + heads forward: {fwd_flops / 1e6:.1f} MFLOP per frame; BIM-"
+          f"{cfg_iterations}: {bim_flops / 1e9:.2f} GFLOP per frame; at "
+          f"{args.peak_gflops:g} GFLOP/s the bound is {bim_flops / args.peak_gflops / 1e6:.1f} "
+          "ms per frame")
+    cfg = AttackConfig(eps=0.1, iterations=cfg_iterations, variant=args.variant, loss=args.loss)
     gen = torch.Generator().manual_seed(0)
-    for batch in (1, 3):
+    curve = []
+    for batch in (int(b) for b in args.batches.split(",")):
         images = torch.rand(batch, 3, 80, 160, generator=gen).to(device, memory_format=layout)
         numeric = torch.tensor([[0.5, 6.0, 0.0, 0.2, 0.05]]).repeat(batch, 1).to(device)
         neigh = (torch.rand(batch, 2, 64, generator=gen) * 2 - 1).to(device)
@@ -78,12 +101,16 @@ def main() -> int:
             return bim_attack(model, images, numeric, neigh, mask, cfg)
 
         fwd = time_ms(forward, args.repeats * 5, sync)
-        att = time_ms(attack, args.repeats, sync)
+        att = time_ms(attack, max(3, args.repeats * 3 // max(batch, 3)), sync)
+        curve.append((batch, att[0] / batch))
         print(f"forward       batch={batch}: median {fwd[0]:7.2f} ms  p90 {fwd[1]:7.2f} ms")
         print(
             f"BIM-20 {cfg.variant:<9} batch={batch}: median {att[0]:7.2f} ms  p90 {att[1]:7.2f} ms"
             f"  ({'OK' if att[1] < 100 else 'OVER'} vs 100 ms)"
         )
+    print("BIM-20 per frame by batch size: " + ", ".join(
+        f"B={b}: {ms:.1f} ms ({bim_flops / ms / 1e6:.1f} GFLOP/s, "
+        f"{100 * bim_flops / ms / 1e6 / args.peak_gflops:.0f} % of peak)" for b, ms in curve))
     if not args.no_node:
         if shutil.which("ros2") is None:
             print("node latency: skipped (no ros2 on PATH; source ros_ws/env.sh)")
@@ -91,6 +118,33 @@ def main() -> int:
             for targets in ((2,), (1, 2, 3)):
                 _node_latency(targets, args.node_ticks, args.variant, args.loss)
     return 0
+
+
+def _forward_flops(model: Any, device: torch.device) -> float:
+    """FLOPs (2 per multiply-add) of one frame's encoder and heads, counted by hooks on the
+    convolutions and linear layers."""
+    total = [0.0]
+
+    def conv(mod: Any, _inp: Any, out: torch.Tensor) -> None:
+        k = mod.kernel_size[0] * mod.kernel_size[1] * mod.in_channels // mod.groups
+        total[0] += 2.0 * k * out[0].numel()
+
+    def linear(mod: Any, _inp: Any, out: torch.Tensor) -> None:
+        total[0] += 2.0 * mod.in_features * out[0].numel()
+
+    hooks = [m.register_forward_hook(conv if isinstance(m, torch.nn.Conv2d) else linear)
+             for m in model.modules() if isinstance(m, (torch.nn.Conv2d, torch.nn.Linear))]
+    cfg = model.config
+    try:
+        with torch.no_grad():
+            model(torch.rand(1, 3, cfg.image_height_px, cfg.image_width_px, device=device),
+                  torch.zeros(1, cfg.num_numeric, device=device),
+                  torch.zeros(1, cfg.max_neighbours, cfg.feature_dim, device=device),
+                  torch.ones(1, cfg.max_neighbours, dtype=torch.bool, device=device))
+    finally:
+        for h in hooks:
+            h.remove()
+    return total[0]
 
 
 def _pct(samples: list[float], q: float) -> float:
