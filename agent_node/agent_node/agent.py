@@ -42,15 +42,18 @@ from agent_node.runner import (
 )
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
-from rccmarl_common.node_util import Throttle, bad_parameter, declare_config, entry_point
+from rccmarl_common.node_util import (
+    Deadline,
+    Throttle,
+    bad_parameter,
+    declare_config,
+    entry_point,
+)
 from rccmarl_common.ros_qos import QOS, READER_QOS
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import EncodedFeatures, VehicleControl, VehicleState
 from rccmarl_msgs.srv import ReloadCheckpoint
-
-#: period of the timer that checks neighbour and camera timeouts (see AgentNode.__init__)
-TIMEOUT_CHECK_PERIOD_S = 0.02
 
 
 class AgentNode(Node):
@@ -100,10 +103,10 @@ class AgentNode(Node):
         self._own_update = False
         self._show_checkpoint()
         self.add_on_set_parameters_callback(self.on_parameters)
-        # timeouts are checked on a timer; arrivals are handled in their callbacks. 20 ms is
-        # 2 % of the 1 s neighbour timeout; a 5 ms timer cost each idle agent about 30 % of a
-        # core in rclpy's executor, which an attacker on the same 2 cores needs
-        self.create_timer(TIMEOUT_CHECK_PERIOD_S, self.check_timeouts)
+        # arrivals are handled in their callbacks; the time limits (a neighbour's features,
+        # a camera frame) fire a one-shot Deadline armed at the earliest of them (_rearm), so
+        # an agent waits without polling
+        self.wake = Deadline(self, self.check_timeouts)
         self.camera_topic = self.resolve_topic_name(wire.LEAF_IMAGE)
         self.get_logger().info(
             f"vehicle {self.config.vehicle_id}: checkpoint {self.runner.checkpoint_id} "
@@ -154,6 +157,7 @@ class AgentNode(Node):
                 f"a second frame for stamp {key} ns (the first one is used)"))
             return
         self.try_encode(key)
+        self._rearm()
 
     def on_state(self, msg: VehicleState) -> None:
         """State of a tick: check it, start a new episode's bookkeeping if needed."""
@@ -187,6 +191,7 @@ class AgentNode(Node):
         self.check_writers(key)
         self.exchange.add_state(key, msg)
         self.try_encode(key)
+        self._rearm()
 
     def on_neighbour(self, peer: int, msg: EncodedFeatures) -> None:
         """A neighbour's features: usable if authentic, same model, right length, finite."""
@@ -223,6 +228,7 @@ class AgentNode(Node):
                 return
         self.exchange.add_neighbour(key, peer, xy, features, bool(msg.done))
         self.try_act(key)
+        self._rearm()
 
     # --- the tick ------------------------------------------------------------------------
     def try_encode(self, key: int) -> None:
@@ -329,12 +335,22 @@ class AgentNode(Node):
                                                   READER_QOS)
 
     def check_timeouts(self) -> None:
-        """Timer: act on ticks whose neighbour wait has run out; notice a silent camera."""
+        """Deadline: act on ticks whose neighbour wait has run out; notice a silent camera."""
         for key in self.exchange.pending_keys():
             self.try_act(key)
         warning = self.camera.poll(time.monotonic())
         if warning:
             self.get_logger().warning(f"{warning} ({self.camera_topic})")
+        self._rearm()
+
+    def _rearm(self) -> None:
+        """Arm the Deadline at the earliest time limit now pending (none: disarm)."""
+        times = [t for t in (self.exchange.next_deadline(), self.camera.next_deadline())
+                 if t is not None]
+        if not times:
+            self.wake.disarm()
+        elif self.wake.at_s != min(times):
+            self.wake.arm(min(times))
 
     def check_writers(self, key: int) -> None:
         """Once per tick: strangers on the camera topic or the neighbours' features topics."""

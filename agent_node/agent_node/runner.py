@@ -389,6 +389,15 @@ class TickExchange:
         heard = self._neigh.get(key, {})
         return [p for p in self.peers if p not in heard]
 
+    def next_deadline(self) -> float | None:
+        """The wall time (``started_s`` clock) at which the earliest neighbour wait of a tick
+        still waiting runs out, or None when no tick waits."""
+        times = [t.started_s + self.timeout_s for key, t in self._ticks.items()
+                 if t.features is not None and not t.acted and t.started_s is not None
+                 and any(p not in self._neigh.get(key, {}) and p not in self.absent
+                         for p in self.peers)]
+        return min(times) if times else None
+
     def pending_keys(self) -> list[int]:
         """Ticks encoded but not yet acted on, oldest first."""
         return sorted(k for k, t in self._ticks.items() if t.features is not None and not t.acted)
@@ -436,6 +445,10 @@ class CameraWatch:
             return (f"camera frames are back after {self.silent_ticks} tick(s) without "
                     "(its publisher recovered or caught up)")
         return ""
+
+    def next_deadline(self) -> float | None:
+        """The wall time at which :meth:`poll` would next find a silent camera, or None."""
+        return min(self._waiting.values()) + self.silence_s if self._waiting else None
 
     def poll(self, now_s: float) -> str:
         """A warning when the camera just went silent, else ""."""

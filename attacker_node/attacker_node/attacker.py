@@ -51,7 +51,13 @@ from attacker_node.runner import (
     StateInfo,
 )
 from rccmarl_common import contract as wire
-from rccmarl_common.node_util import bad_parameter, declare_config, drain, entry_point
+from rccmarl_common.node_util import (
+    bad_parameter,
+    declare_config,
+    drain,
+    entry_point,
+    spin_once,
+)
 from rccmarl_common.ros_qos import QOS, READER_QOS, RELAY_QOS  # the sim's and agents' QoS
 from rccmarl_common.throttle import KindThrottle
 from rccmarl_msgs.msg import AttackReport, EncodedFeatures, VehicleState
@@ -290,12 +296,10 @@ class AttackerNode(Node):
 
     def drain(self) -> int:
         """After a stop request: relay and attack what already arrived (``drain_s``)."""
-        import rclpy
-
         features = self.features
         progress = ((lambda: self.book.counters["frames"] + self.reports) if features is None
                     else features.messages)
-        handled = drain(lambda: rclpy.spin_once(self, timeout_sec=0.05), progress,
+        handled = drain(lambda: spin_once(self, 0.05), progress,
                         self.config.drain_s)
         if handled:
             self.get_logger().info(f"handled {handled} frames and results that had arrived "

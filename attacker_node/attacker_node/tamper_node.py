@@ -33,6 +33,7 @@ from rccmarl_common.node_util import (
     drain,
     entry_point,
     message_class,
+    spin_once,
 )
 from rccmarl_common.ros_qos import READER_QOS, RELAY_QOS
 
@@ -95,9 +96,7 @@ class TamperNode(Node):
 
     def drain(self) -> int:
         """After a stop request: relay what arrives, at most ``drain_s``."""
-        import rclpy
-
-        return drain(lambda: rclpy.spin_once(self, timeout_sec=0.05),
+        return drain(lambda: spin_once(self, 0.05),
                      lambda: self.book.counters["messages"], self.config.drain_s)
 
     def close(self) -> None:

@@ -200,6 +200,38 @@ class Throttle:
         return True
 
 
+class Deadline:
+    """A one-shot timer of a node: ``arm(at_s)`` calls ``callback`` once at that monotonic
+    time, unless ``disarm()``ed or armed again first. Waiting for something with a time limit
+    is then event-driven: the node sleeps until a message or the limit, instead of a periodic
+    timer that trades idle CPU for how late the limit is noticed."""
+
+    def __init__(self, node: Any, callback: Callable[[], None]) -> None:
+        self._callback = callback
+        self.at_s: float | None = None
+        self._timer = node.create_timer(3600.0, self._fire)
+        self._timer.cancel()
+
+    def arm(self, at_s: float) -> None:
+        """Fire at monotonic time ``at_s`` (at once if it has passed); replaces any earlier."""
+        import time
+
+        self.at_s = at_s
+        self._timer.timer_period_ns = max(1, int((at_s - time.monotonic()) * 1e9))
+        self._timer.reset()
+
+    def disarm(self) -> None:
+        """Do not fire."""
+        self.at_s = None
+        self._timer.cancel()
+
+    def _fire(self) -> None:
+        self._timer.cancel()
+        if self.at_s is not None:
+            self.at_s = None
+            self._callback()
+
+
 def format_param(value: Any) -> str:
     """A Python value as the text of ``-p name:=value`` (rcl reads it as YAML)."""
     if isinstance(value, bool):
@@ -285,6 +317,38 @@ def init_ros(args: list[str] | None) -> None:
 
 def _fatal(text: str) -> None:
     print(f"[FATAL] {text}", file=sys.stderr, flush=True)
+
+
+#: each node's own executor (:func:`spin_once`), kept for the node's life
+_EXECUTORS: dict[int, Any] = {}
+
+
+def spin_once(node: Any, timeout_sec: float) -> None:
+    """Handle one ready callback of ``node``, or wait up to ``timeout_sec`` for one.
+
+    ``rclpy.spin_once(node)`` adds the node to the global executor and removes it again on
+    every call: each call wakes the wait once for the add, builds a new wait set and a new
+    timeout timer, and the callbacks that one wait found ready are not handed out one after
+    another. Here the node gets one ``SingleThreadedExecutor`` for its life
+    (:func:`release_executor` at its end), so messages arriving together are handled from one
+    wait, and an idle node sleeps in the middleware until traffic or the timeout.
+    """
+    executor = _EXECUTORS.get(id(node))
+    if executor is None:
+        from rclpy.executors import SingleThreadedExecutor
+
+        executor = SingleThreadedExecutor(context=node.context)
+        executor.add_node(node)
+        _EXECUTORS[id(node)] = executor
+    executor.spin_once(timeout_sec=timeout_sec)
+
+
+def release_executor(node: Any) -> None:
+    """Shut down the executor :func:`spin_once` made for ``node`` (no-op without one)."""
+    executor = _EXECUTORS.pop(id(node), None)
+    if executor is not None:
+        executor.remove_node(node)
+        executor.shutdown(timeout_sec=0)
 
 
 def drain(spin_once: Callable[[], None], progress: Callable[[], int], limit_s: float,
@@ -375,16 +439,29 @@ def run(make_node: Callable[[], Any], *,
 
     The process runs with the project's Fast DDS profile (:mod:`rccmarl_common.fastdds`,
     unless the environment names one). ``spin``, ``soft_stop``, ``user_errors``: see
-    :func:`_run`.
+    :func:`_run`. With ``RCCMARL_PROFILE_DIR`` set, the whole run is profiled (``cProfile``)
+    into ``<dir>/<executable>-<pid>.prof`` (docs/performance.md: where a node's time goes).
     """
     from rccmarl_common import fastdds
 
     profile = fastdds.use_profile()
+    prof_dir = os.environ.get("RCCMARL_PROFILE_DIR")
+    profiler = None
+    if prof_dir:
+        import cProfile
+
+        profiler = cProfile.Profile()
+        profiler.enable()
     try:
         return _run(make_node, spin=spin, args=args, user_errors=user_errors,
                     soft_stop=soft_stop)
     finally:
         fastdds.release(profile)
+        if profiler is not None and prof_dir:
+            profiler.disable()
+            name = os.path.basename(sys.argv[0]) or "node"
+            os.makedirs(prof_dir, exist_ok=True)
+            profiler.dump_stats(os.path.join(prof_dir, f"{name}-{os.getpid()}.prof"))
 
 
 def _run(make_node: Callable[[], Any], *,
@@ -432,7 +509,7 @@ def _run(make_node: Callable[[], Any], *,
             # short waits: a Python signal handler only runs between them (rclpy.spin blocks
             # in C until the next callback, so Ctrl-C would wait for traffic)
             while rclpy.ok() and not stop.is_set():
-                rclpy.spin_once(node, timeout_sec=0.1)
+                spin_once(node, 0.1)
             # a soft-stopped node with a drain() handles what its readers already hold
             node_drain = getattr(node, "drain", None)
             if soft_stop and callable(node_drain) and rclpy.ok():
@@ -464,6 +541,7 @@ def _run(make_node: Callable[[], Any], *,
             if rclpy.ok():
                 _flush_at_stop(node)
             try:
+                release_executor(node)
                 node.destroy_node()
             except Exception:  # already destroyed with the context
                 pass

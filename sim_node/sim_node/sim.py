@@ -31,7 +31,14 @@ from sensor_msgs.msg import Image
 from rccmarl_common import contract as wire
 from rccmarl_common.auth import Authenticator, AuthError
 from rccmarl_common.graph import controller_nodes, node_keys
-from rccmarl_common.node_util import Throttle, bad_parameter, declare_config, entry_point
+from rccmarl_common.node_util import (
+    Deadline,
+    Throttle,
+    bad_parameter,
+    declare_config,
+    entry_point,
+    spin_once,
+)
 from rccmarl_common.ros_qos import QOS, READER_QOS
 from rccmarl_common.writers import WriterWatch, new_strangers
 from rccmarl_msgs.msg import StepInfo, TrafficState, VehicleControl, VehicleState
@@ -53,8 +60,10 @@ from sim_node.gate import ControlGate, EpisodeSummary, SimNodeConfig, TickOutcom
 UNRESPONSIVE_FRAME_EVERY = 20
 
 
-#: lockstep: period of the timer that polls the start and the control timeout
-LOCKSTEP_POLL_PERIOD_S = 0.02
+#: lockstep: period of the timer that polls, before tick 0 only, whether every agent, reader
+#: and recorder is there (the graph has no event rclpy could wait on); once the episodes run it
+#: is cancelled: a control's arrival steps the sim, and the tick's time limit is a Deadline
+LOCKSTEP_POLL_PERIOD_S = 0.1
 
 
 class SimNode(Node):
@@ -110,11 +119,11 @@ class SimNode(Node):
         self._obs: dict[int, Any] = {}
         self.start_deadline = time.monotonic() + cfg.start_timeout_s
         self.tick_wall: list[float] = []
-        # lockstep steps when the last control arrives (on_control); the timer only polls the
-        # start and the control timeout, so 20 ms (1 % of the 2 s timeout) is enough, and a
-        # 2 ms timer cost the waiting sim about 40 % of a core in rclpy's executor
+        # lockstep steps when the last control arrives (on_control), or when the tick's time
+        # limit fires (tick_deadline); the timer polls the start only (LOCKSTEP_POLL_PERIOD_S)
         period = 1.0 / cfg.rate_hz if cfg.mode == "realtime" else LOCKSTEP_POLL_PERIOD_S
-        self.create_timer(period, self.on_timer)
+        self.poll_timer = self.create_timer(period, self.on_timer)
+        self.tick_deadline = Deadline(self, self.on_tick_deadline)
         self.get_logger().info(
             f"{cfg.scenario} {cfg.mode}, seed {cfg.seed}, "
             f"{cfg.episodes or 'unlimited'} episode(s); waiting for agents' controls")
@@ -199,6 +208,8 @@ class SimNode(Node):
         self.neigh_flags = {}
         self.gate.open(env.episode, env.tick, live, time.monotonic(),
                        self.config.control_timeout_s)
+        if self.config.mode == "lockstep" and self.gate.is_open:
+            self.tick_deadline.arm(self.gate.deadline_s)
 
     def check_writers(self) -> list[int]:
         """Strangers on each vehicle's guarded topics, from the graph (checked every tick)."""
@@ -217,6 +228,7 @@ class SimNode(Node):
 
     def close_tick(self) -> None:
         """Lockstep: the tick is complete or expired; log who was lost or back, then step."""
+        self.tick_deadline.disarm()
         outcome: TickOutcome = self.gate.take()
         for vid in self.gate.recovered:
             self.get_logger().info(f"vehicle {vid} answers again: it is waited for again")
@@ -284,7 +296,7 @@ class SimNode(Node):
             self.close_tick()
 
     def on_timer(self) -> None:
-        """Start when the agents are there; lockstep timeouts; realtime stepping."""
+        """Start when the agents are there; realtime stepping."""
         if self.finished:
             return
         if not self.started:
@@ -297,8 +309,7 @@ class SimNode(Node):
                         f"not every agent (or reader, recorder) is ready after "
                         f"{self.config.start_timeout_s:.0f} s; starting anyway (missing "
                         "vehicles brake)")
-                    self.started = True
-                    self.start_episode()
+                    self._start()
                     return
                 else:
                     return
@@ -311,17 +322,29 @@ class SimNode(Node):
                                        "ready yet: waiting again")
                 self.ready_at = None
                 return
-            self.started = True
-            self.start_episode()
+            self._start()
             return
         if self.config.mode == "realtime":
             commands = {vid: c for vid, c in self.latest.items() if self.env.is_live(vid)}
             missing = [vid for vid in self.gate.waiting_for if vid not in self.latest]
             self.gate.take()
             self.advance(commands, missing)
+
+    def _start(self) -> None:
+        """Tick 0. In lockstep the start poll ends here: arrivals and deadlines drive the rest."""
+        self.started = True
+        if self.config.mode == "lockstep":
+            self.poll_timer.cancel()
+        self.start_episode()
+
+    def on_tick_deadline(self) -> None:
+        """Lockstep: the tick's time limit: step without the missing controls."""
+        if self.finished or not self.gate.is_open:
             return
-        if self.gate.is_open and (self.gate.complete() or self.gate.expired(time.monotonic())):
+        if self.gate.complete() or self.gate.expired(time.monotonic()):
             self.close_tick()
+        else:  # the timer fired a little early: wait out the rest
+            self.tick_deadline.arm(self.gate.deadline_s)
 
     def may_start(self) -> bool:
         """Every agent is up and every reader and recorder of tick 0 is ready.
@@ -396,9 +419,9 @@ class SimNode(Node):
             self.next_seed = int(request.seed)
         response.seed = self.next_seed
         self.gate.take()
+        self.tick_deadline.disarm()
         self.finished = False
-        self.started = True
-        self.start_episode()
+        self._start()
         response.success = True
         response.episode = self.env.episode
         response.message = f"episode {self.env.episode}: {scenario} seed {response.seed}"
@@ -415,7 +438,7 @@ def _spin(node: SimNode, stop: Any) -> None:
     import rclpy
 
     while rclpy.ok() and not node.exit_requested and not stop.is_set():
-        rclpy.spin_once(node, timeout_sec=0.1)
+        spin_once(node, 0.1)
 
 
 #: Entry point of ``ros2 run sim_node sim``.

@@ -246,3 +246,46 @@ def test_messages_sent_while_stopping_reach_every_reader(ros_system, tmp_path):
     msgs = got.wait_for(count, timeout_s=20)
     assert [int(m.data.split(":")[0]) for m in msgs] == list(range(count))
     assert "not acknowledged" not in proc.log(), proc.log()
+
+
+@pytest.mark.system
+def test_a_deadline_fires_once_when_armed_and_never_when_disarmed(ros_system):
+    """The one-shot timer the sim and the agents wait with, spun by the node's own executor."""
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+
+    from rccmarl_common.node_util import Deadline, release_executor, spin_once
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_system.domain_id)
+    node = rclpy.create_node("deadline_probe", context=ctx)
+    fired: list[float] = []
+    try:
+        deadline = Deadline(node, lambda: fired.append(time.monotonic()))
+
+        def spin_for(seconds: float) -> None:
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                spin_once(node, 0.05)
+
+        spin_for(0.3)
+        assert fired == []  # made disarmed
+        armed = time.monotonic() + 0.2
+        deadline.arm(armed)
+        deadline.arm(armed + 0.1)  # armed again: only the later time counts
+        spin_for(0.8)
+        assert len(fired) == 1 and fired[0] >= armed + 0.1 - 0.005
+        assert deadline.at_s is None
+        deadline.arm(time.monotonic() + 0.2)
+        deadline.disarm()
+        spin_for(0.5)
+        assert len(fired) == 1
+        deadline.arm(time.monotonic() - 1.0)  # already past: at once
+        spin_for(0.1)
+        assert len(fired) == 2
+    finally:
+        release_executor(node)
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)

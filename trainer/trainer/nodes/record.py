@@ -46,7 +46,7 @@ from typing import Any
 from rccmarl_common import contract as wire
 from rccmarl_common import fastdds
 from rccmarl_common.graph import controller_nodes
-from rccmarl_common.node_util import declare_config, drain, message_class, run
+from rccmarl_common.node_util import declare_config, drain, message_class, run, spin_once
 from trainer.bags.bagio import BagWriter, deserialize, typestore
 from trainer.errors import ConfigError, TrainerError
 
@@ -377,13 +377,13 @@ def _record(node: Any, stop: threading.Event) -> int:
     import rclpy
 
     while not stop.is_set() and rclpy.ok():
-        rclpy.spin_once(node, timeout_sec=0.05)
+        spin_once(node, 0.05)
         why = node.recorder.should_stop()
         if why:
             node.reason = why
             break
     if stop.is_set() and rclpy.ok():
-        node.recorder.drain(lambda: rclpy.spin_once(node, timeout_sec=0.05))
+        node.recorder.drain(lambda: spin_once(node, 0.05))
     return 0
 
 
