@@ -2,7 +2,8 @@
 live attack experiment: the same with the attacker node on all three cameras.
 
     source ros_ws/env.sh && python benchmarks/bench_lockstep.py [--ticks 300] [--scenario S1]
-        [--cases plain,attack,attack-pinned,realtime,realtime-pinned]
+        [--cases plain,attack,attack-pinned,realtime,realtime-pinned,idle]
+        [--attacker-threads 1] [--bound-repeats 10] [--idle-s 10]
 
 Each case starts ``ros2 run sim_node sim`` and three ``ros2 run agent_node agent`` processes on
 a domain of its own (a private one claimed with the project's domain lock; loopback only),
@@ -17,6 +18,14 @@ probe node that receives every clean camera frame and every control:
   attacker's deadline (``deadline_s``, 0.08 s).
 - ``*-pinned``: the attacker pinned to the last core and sim + agents to the others
   (``taskset``), so the attack's BLAS threads do not fight the agents' for a core.
+- ``idle``: what a waiting node costs. The sim alone (waiting for agents that never come), then
+  the three agents alone (waiting for a sim that never comes): each process group's CPU time
+  over ``--idle-s`` seconds once it is up, in percent of one core. Target: under 5 %.
+
+Before the cases it measures the in-process attack bound with the attacker's torch threads
+(``--attacker-threads``): one tick's work on the critical path, BIM-20 on the three frames of a
+real S1 tick batched plus the three agents' policy forwards, median of ``--bound-repeats``;
+after an attack case it prints ``live attack / in-process attack bound: X.XX``.
 
 Prints per case the latency from a clean frame's arrival to the control answering it
 (p50/p99), the ticks per second (from the sim's log), the live ticks without a control
@@ -103,7 +112,8 @@ def run_case(args: argparse.Namespace, case: str) -> dict[str, object]:
         group.wait_ready([publisher("/sim/step_info", node="/sim")], 60.0, watch=[sim])
         if attack:
             start("attacker", ["ros2", "run", "attacker_node", "attacker", "--ros-args", "-p",
-                               "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20"],
+                               "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20",
+                               "-p", f"torch_threads:={args.attacker_threads}"],
                   last)
         remap = ["-r", "camera/image_raw:=camera/image_attacked"] if attack else []
         for k in (1, 2, 3):
@@ -139,27 +149,131 @@ def run_case(args: argparse.Namespace, case: str) -> dict[str, object]:
     return out
 
 
+def attack_bound(args: argparse.Namespace) -> float:
+    """Ticks/s of the in-process attack bound (module docstring)."""
+    import statistics
+
+    import torch
+
+    from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
+    from agent_node.model import images_to_tensor
+    from attacker_node.bim import AttackConfig, bim_attack
+    from sim_node.core.config import SimConfig
+    from sim_node.core.env import IntersectionEnv
+    from trainer.learning.ppo import neighbour_slots
+    from trainer.rollout.step import observe
+
+    torch.set_num_threads(args.attacker_threads)
+    model = load_checkpoint(default_checkpoint_path()).model.eval()
+    env = IntersectionEnv(SimConfig(scenario=args.scenario, render_images=True))
+    tick = observe(env.reset(seed=0))
+    env.close()
+    x = images_to_tensor(tick.images)
+    num = torch.from_numpy(tick.numeric)
+    idx, mask = neighbour_slots(tick.positions[None], tick.alive[None],
+                                model.config.max_neighbours)
+    idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
+    cfg = AttackConfig(eps=0.1, iterations=20)
+
+    def one_tick() -> float:
+        start = time.perf_counter()
+        with torch.no_grad():
+            feats = model.encode(x, num)
+        bim_attack(model, x, num, feats[idx_t], mask_t, cfg)
+        with torch.no_grad():
+            for i in range(3):  # each agent's own forward on its (attacked) frame
+                model(x[i:i + 1], num[i:i + 1], feats[idx_t[i:i + 1]], mask_t[i:i + 1])
+        return time.perf_counter() - start
+
+    one_tick()
+    return 1.0 / statistics.median(one_tick() for _ in range(args.bound_repeats))
+
+
+def _group_cpu_s(pgid: int) -> float:
+    """CPU seconds (user + system) of every live process in process group ``pgid``."""
+    total = 0
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if int(fields[2]) == pgid:  # field 5 of stat: the process group
+            total += int(fields[11]) + int(fields[12])  # utime, stime (clock ticks)
+    return total / os.sysconf("SC_CLK_TCK")
+
+
+def idle_case(args: argparse.Namespace) -> list[tuple[str, float]]:
+    """CPU % of one core of the waiting sim, then of each waiting agent (module docstring)."""
+    from rccmarl_common.processes import ProcessGroup, publisher
+
+    out = []
+    for who in ("sim", "agents"):
+        group = ProcessGroup(tempfile.mkdtemp(prefix=f"bench_idle_{who}_"),
+                             stop_signals=(signal.SIGTERM,), stop_timeout_s=20.0)
+        try:
+            if who == "sim":
+                procs = {"sim": group.start("sim", "sim_node", "sim", params={
+                    "scenario": args.scenario, "start_timeout_s": 3600.0})}
+                needs = [publisher("/sim/step_info", node="/sim")]
+            else:
+                procs = {f"agent {k}": group.start(
+                    f"agent{k}", "agent_node", "agent", params={"vehicle_id": k},
+                    namespace=f"/vehicle_{k}") for k in (1, 2, 3)}
+                needs = [publisher(f"/vehicle_{k}/control", node=f"/vehicle_{k}/agent")
+                         for k in (1, 2, 3)]
+            group.wait_ready(needs, 120.0, watch=list(procs.values()))
+            time.sleep(3.0)  # imports, discovery and start-up work done
+            before = {name: _group_cpu_s(p.pid) for name, p in procs.items()}
+            time.sleep(args.idle_s)
+            for name, p in procs.items():
+                out.append((name, 100.0 * (_group_cpu_s(p.pid) - before[name]) / args.idle_s))
+        finally:
+            group.close()
+    return out
+
+
 def main() -> int:
     """Run the benchmark and print its figures."""
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--ticks", type=int, default=300)
     parser.add_argument("--scenario", default="S1")
-    parser.add_argument("--cases", default="plain,attack,attack-pinned,realtime,realtime-pinned")
+    parser.add_argument("--cases",
+                        default="plain,attack,attack-pinned,realtime,realtime-pinned,idle")
+    parser.add_argument("--idle-s", type=float, default=10.0,
+                        help="seconds of the idle case's CPU measurement")
+    parser.add_argument("--attacker-threads", type=int, default=1,
+                        help="the attacker node's torch_threads, and the bound's")
+    parser.add_argument("--bound-repeats", type=int, default=10)
     args = parser.parse_args()
     cases = [c for c in args.cases.split(",") if c]
-    known = {"plain", "attack", "attack-pinned", "realtime", "realtime-pinned"}
+    known = {"plain", "attack", "attack-pinned", "realtime", "realtime-pinned", "idle"}
     if not cases or set(cases) - known:
         parser.error(f"--cases must be a comma-separated subset of {sorted(known)}")
     print(f"{args.scenario}, {args.ticks} ticks, sim + 3 agents (+ attacker on all, projected "
           f"BIM-20 eps 0.1) on {os.cpu_count()} cores")
     print(f"{'case':16s} {'ticks/s':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'drops':>6s} "
           f"{'timeouts':>8s} {'attacked':>8s} {'late':>6s}")
+    bound = None
+    if any(c.startswith(("attack", "realtime")) for c in cases):
+        bound = attack_bound(args)
+        print(f"in-process attack bound ({args.attacker_threads} thread(s)): {bound:.1f} "
+              "ticks/s")
     for case in cases:
+        if case == "idle":
+            for name, pct in idle_case(args):
+                print(f"idle: {name} waiting costs {pct:.1f} % of a core "
+                      f"(over {args.idle_s:g} s)")
+            continue
         r = run_case(args, case)
         print(f"{case:16s} {r['ticks_per_s']:8.1f} {r['p50_ms']:8.1f} {r['p99_ms']:8.1f} "
               f"{r['dropped']:6d} {r['timeouts']:8d} {r.get('attacked', '-')!s:>8s} "
               f"{r.get('late', '-')!s:>6s}")
+        if case.startswith("attack") and bound is not None:
+            print(f"live attack / in-process attack bound: {r['ticks_per_s'] / bound:.2f}")
     return 0
 
 
