@@ -71,7 +71,12 @@ class WriterWatch:
 
     trusted: tuple[str, ...] = DEFAULT_TRUSTED
     unknown_grace_s: float = 2.0
+    #: :func:`new_strangers` reads a topic's writers again at least this often even if their
+    #: number stayed the same (a stranger that replaced a trusted writer between two ticks)
+    full_every_s: float = 1.0
     _seen: set[tuple[str, str, str]] = field(default_factory=set)
+    _counts: dict[str, int] = field(default_factory=dict)
+    _read_at: dict[str, float] = field(default_factory=dict)
     _nameless_since: dict[tuple[str, str], float] = field(default_factory=dict)
     current: dict[str, list[Writer]] = field(default_factory=dict)
 
@@ -79,6 +84,10 @@ class WriterWatch:
                now_s: float | None = None) -> list[Writer]:
         """Record the writers of ``topic`` now; return the strangers not reported before."""
         now = time.monotonic() if now_s is None else now_s
+        writers = list(writers)
+        nameless = {w.gid for w in writers if UNKNOWN_NODE in w.node}
+        for key in [k for k in self._nameless_since if k[0] == topic and k[1] not in nameless]:
+            del self._nameless_since[key]  # named (or gone) since
         strangers = []
         for w in writers:
             if is_trusted(w.node, vehicle_id, self.trusted):
@@ -95,6 +104,21 @@ class WriterWatch:
         self._seen.update((topic, w.gid, w.node) for w in new)
         return new
 
+    def needs_reading(self, topic: str, writers: int, now_s: float) -> bool:
+        """Whether ``topic``'s writers must be read again, given how many the graph counts now:
+        the number changed, a nameless writer is still in its grace, or the last reading is
+        ``full_every_s`` old. (Counting is several times cheaper than reading the writers.)"""
+        if self._counts.get(topic) != writers:
+            return True
+        if any(t == topic for t, _ in self._nameless_since):
+            return True
+        return now_s - self._read_at.get(topic, -float("inf")) >= self.full_every_s
+
+    def read(self, topic: str, writers: int, now_s: float) -> None:
+        """The writers of ``topic`` were read now (``writers`` of them)."""
+        self._counts[topic] = writers
+        self._read_at[topic] = now_s
+
     def count(self, topics: Iterable[str]) -> int:
         """Strangers writing any of ``topics`` at the last update."""
         return sum(len(self.current.get(t, [])) for t in topics)
@@ -109,14 +133,21 @@ def new_strangers(node: Any, watch: WriterWatch, topic: str, vehicle_id: int | N
                   ) -> list[Writer]:
     """Query ``node``'s graph for ``topic``'s writers; return the strangers not reported yet.
 
-    ``node`` is an rclpy Node (duck-typed: ``get_publishers_info_by_topic``,
-    ``get_logger``). A failing graph query is logged (throttled) and yields none: it must not
-    stop a tick. Shared by the sim (controls) and the agents (camera, neighbours' features).
+    Each call counts the writers; they are read (the costly query) only when
+    :meth:`WriterWatch.needs_reading` says so. ``node`` is an rclpy Node (duck-typed:
+    ``count_publishers``, ``get_publishers_info_by_topic``, ``get_logger``). A failing graph
+    query is logged (throttled) and yields none: it must not stop a tick. Shared by the sim
+    (controls) and the agents (camera, neighbours' features).
     """
+    now = time.monotonic()
     try:
+        count = int(node.count_publishers(topic))
+        if not watch.needs_reading(topic, count, now):
+            return []  # the same writers as at the last reading: nothing new, counts kept
         infos = node.get_publishers_info_by_topic(topic)
     except Exception as exc:  # noqa: BLE001 - the graph query must not stop a tick
         node.get_logger().warning(f"graph query of {topic} failed: {exc!r}",
                                   throttle_duration_sec=5.0)
         return []
-    return watch.update(topic, vehicle_id, writers_from_infos(infos))
+    watch.read(topic, len(infos), now)
+    return watch.update(topic, vehicle_id, writers_from_infos(infos), now)

@@ -164,3 +164,53 @@ def test_a_state_tag_changes_with_any_value():
     assert signer.check("state", msg) == ""
     msg.x_m = 1.5  # moved by a stranger
     assert "auth tag is wrong" in signer.check("state", msg)
+
+
+def test_writers_are_read_again_only_when_their_number_changes_or_each_second() -> None:
+    from types import SimpleNamespace
+
+    from rccmarl_common.writers import new_strangers
+
+    class Graph:
+        """A node's graph queries, counted."""
+
+        def __init__(self) -> None:
+            self.infos = [SimpleNamespace(node_name="sim", node_namespace="/",
+                                          endpoint_gid=[1])]
+            self.reads = 0
+
+        def count_publishers(self, topic: str) -> int:
+            return len(self.infos)
+
+        def get_publishers_info_by_topic(self, topic: str) -> list[object]:
+            self.reads += 1
+            return list(self.infos)
+
+    graph = Graph()
+    watch = WriterWatch(full_every_s=3600.0)
+    topic = "/vehicle_1/control"
+    assert new_strangers(graph, watch, topic, 1) == [] and graph.reads == 1
+    assert new_strangers(graph, watch, topic, 1) == [] and graph.reads == 1  # counted only
+    graph.infos.append(SimpleNamespace(node_name="intruder", node_namespace="/",
+                                       endpoint_gid=[2]))
+    assert [w.node for w in new_strangers(graph, watch, topic, 1)] == ["/intruder"]
+    assert graph.reads == 2 and watch.count([topic]) == 1
+    # the same number of writers, but the stranger replaced the sim: found at the next full
+    # reading (full_every_s)
+    graph.infos = [SimpleNamespace(node_name="other", node_namespace="/", endpoint_gid=[3]),
+                   graph.infos[1]]
+    assert new_strangers(graph, watch, topic, 1) == []
+    watch.full_every_s = 0.0
+    assert [w.node for w in new_strangers(graph, watch, topic, 1)] == ["/other"]
+    # a nameless writer is read every time until it has a name, then no more
+    watch = WriterWatch(full_every_s=3600.0)
+    graph.infos = [SimpleNamespace(node_name="_NODE_NAME_UNKNOWN_",
+                                   node_namespace="_NODE_NAMESPACE_UNKNOWN_", endpoint_gid=[1])]
+    graph.reads = 0
+    new_strangers(graph, watch, topic, 1)
+    new_strangers(graph, watch, topic, 1)
+    assert graph.reads == 2
+    graph.infos = [SimpleNamespace(node_name="sim", node_namespace="/", endpoint_gid=[1])]
+    new_strangers(graph, watch, topic, 1)
+    new_strangers(graph, watch, topic, 1)
+    assert graph.reads == 3
