@@ -3,7 +3,7 @@ live attack experiment: the same with the attacker node on all three cameras.
 
     source ros_ws/env.sh && python benchmarks/bench_lockstep.py [--ticks 300] [--scenario S1]
         [--cases plain,attack,attack-pinned,realtime,realtime-pinned,idle]
-        [--attacker-threads 1] [--bound-repeats 10] [--idle-s 10]
+        [--attacker-threads 1] [--bound-repeats 10] [--idle-s 10] [--targets 1,2,3]
 
 Each case starts ``ros2 run sim_node sim`` and three ``ros2 run agent_node agent`` processes on
 a domain of its own (a private one claimed with the project's domain lock; loopback only),
@@ -23,8 +23,8 @@ probe node that receives every clean camera frame and every control:
   over ``--idle-s`` seconds once it is up, in percent of one core. Target: under 5 %.
 
 Before the cases it measures the in-process attack bound with the attacker's torch threads
-(``--attacker-threads``): one tick's work on the critical path, BIM-20 on the three frames of a
-real S1 tick batched plus the three agents' policy forwards, median of ``--bound-repeats``;
+(``--attacker-threads``): one tick's work on the critical path, BIM-20 on the targets' frames of
+a real S1 tick batched plus the three agents' policy forwards, median of ``--bound-repeats``;
 after an attack case it prints ``live attack / in-process attack bound: X.XX``.
 
 Prints per case the latency from a clean frame's arrival to the control answering it
@@ -112,7 +112,8 @@ def run_case(args: argparse.Namespace, case: str) -> dict[str, object]:
         group.wait_ready([publisher("/sim/step_info", node="/sim")], 60.0, watch=[sim])
         if attack:
             start("attacker", ["ros2", "run", "attacker_node", "attacker", "--ros-args", "-p",
-                               "targets:=[1,2,3]", "-p", "eps:=0.1", "-p", "iterations:=20",
+                               f"targets:=[{args.targets}]", "-p", "eps:=0.1", "-p",
+                               "iterations:=20",
                                "-p", f"torch_threads:={args.attacker_threads}"],
                   last)
         remap = ["-r", "camera/image_raw:=camera/image_attacked"] if attack else []
@@ -174,12 +175,13 @@ def attack_bound(args: argparse.Namespace) -> float:
                                 model.config.max_neighbours)
     idx_t, mask_t = torch.from_numpy(idx[0]), torch.from_numpy(mask[0])
     cfg = AttackConfig(eps=0.1, iterations=20)
+    sel = torch.tensor([int(t) - 1 for t in args.targets.split(",")])
 
     def one_tick() -> float:
         start = time.perf_counter()
         with torch.no_grad():
             feats = model.encode(x, num)
-        bim_attack(model, x, num, feats[idx_t], mask_t, cfg)
+        bim_attack(model, x[sel], num[sel], feats[idx_t[sel]], mask_t[sel], cfg)
         with torch.no_grad():
             for i in range(3):  # each agent's own forward on its (attacked) frame
                 model(x[i:i + 1], num[i:i + 1], feats[idx_t[i:i + 1]], mask_t[i:i + 1])
@@ -248,13 +250,15 @@ def main() -> int:
     parser.add_argument("--attacker-threads", type=int, default=1,
                         help="the attacker node's torch_threads, and the bound's")
     parser.add_argument("--bound-repeats", type=int, default=10)
+    parser.add_argument("--targets", default="1,2,3",
+                        help="the attacker's targets in the attack and realtime cases")
     args = parser.parse_args()
     cases = [c for c in args.cases.split(",") if c]
     known = {"plain", "attack", "attack-pinned", "realtime", "realtime-pinned", "idle"}
     if not cases or set(cases) - known:
         parser.error(f"--cases must be a comma-separated subset of {sorted(known)}")
-    print(f"{args.scenario}, {args.ticks} ticks, sim + 3 agents (+ attacker on all, projected "
-          f"BIM-20 eps 0.1) on {os.cpu_count()} cores")
+    print(f"{args.scenario}, {args.ticks} ticks, sim + 3 agents (+ attacker on vehicle(s) "
+          f"{args.targets}, projected BIM-20 eps 0.1) on {os.cpu_count()} cores")
     print(f"{'case':16s} {'ticks/s':>8s} {'p50 ms':>8s} {'p99 ms':>8s} {'drops':>6s} "
           f"{'timeouts':>8s} {'attacked':>8s} {'late':>6s}")
     bound = None
