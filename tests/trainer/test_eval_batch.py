@@ -152,7 +152,7 @@ def test_records_are_keyed_by_the_batch(model: UniversalPolicy, tmp_path: Path) 
     common = ["--checkpoints", str(ck), "--episodes", "3", "--max-ticks", "6", "--iterations",
               "2", "--conditions", "none,all", "--no-progress", "--threads", "1", "--out",
               str(out)]
-    assert main(common) == 0
+    assert main([*common, "--batch", "1"]) == 0
     assert main([*common, "--resume", "--batch", "2"]) == 0
     entries = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert len(entries) == 12  # batch 2 reused none of batch 1's six episodes
@@ -161,3 +161,6 @@ def test_records_are_keyed_by_the_batch(model: UniversalPolicy, tmp_path: Path) 
     assert json.loads((out / "results.json").read_text())["config"]["batch"] == 2
     assert main([*common, "--resume", "--batch", "2"]) == 0  # all read back now
     assert len((out / "episodes.jsonl").read_text().splitlines()) == 12
+    assert main([*common, "--resume"]) == 0  # the default, 8: a batch of its own
+    entries = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(entries) == 18 and {e["settings"].get("batch") for e in entries[12:]} == {8}
