@@ -39,9 +39,17 @@ for i in range({SENT}):
     if i % 50 == 0:
         time.sleep(0.002)  # the reader's transport keeps up; only its queue is not read
 time.sleep(1.0)
-end = time.monotonic() + 5
-while time.monotonic() < end and len(got) < {SENT}:
-    rclpy.spin_once(reader, timeout_sec=0.05)
+# one executor for the whole read (rclpy.spin_once(node) adds and removes the node on every
+# call: thousands of them took most of a fixed 5 s window on a loaded machine, and 7695 of the
+# 8000 samples that were there were taken in time); stop once nothing came for 3 s
+from rclpy.executors import SingleThreadedExecutor
+ex = SingleThreadedExecutor()
+ex.add_node(reader)
+last, quiet = len(got), time.monotonic()
+while len(got) < {SENT} and time.monotonic() - quiet < 3.0:
+    ex.spin_once(timeout_sec=0.05)
+    if len(got) != last:
+        last, quiet = len(got), time.monotonic()
 print(f"received {{len(got)}}, in order: {{got == sorted(got)}}", flush=True)
 """
 
