@@ -41,13 +41,19 @@ import numpy as np
 import numpy.typing as npt
 import torch
 
-from attacker_node.bim import AttackConfig, bim_attack, quantize_to_uint8, start_noise
+from attacker_node.bim import AttackConfig, start_noise
 from attacker_node.v2v import FeatureSpread, V2VAttackConfig, v2v_attack
 from rccmarl_common.contract import Status
 from trainer.bags.schema import pre_action_risk
 from trainer.errors import TrainerError
 from trainer.learning.ppo import neighbour_slots
-from trainer.rollout.step import TickView, commands, in_vehicle_order, observe
+from trainer.rollout.step import (
+    TickView,
+    attacked_features,
+    commands,
+    in_vehicle_order,
+    observe,
+)
 
 __all__ = ["EpisodeMetrics", "EpisodeRunner", "EpisodeTask", "deviation_from_json",
            "episode_from_json", "episode_to_json", "metrics_from_episode"]
@@ -356,25 +362,14 @@ class EpisodeRunner:
         against its neighbours' clean features, quantised to uint8 as the attacker node
         publishes it. Returns every row's features as then shared (the targets' from their
         attacked images) and the targets' attacked images, in the order of ``sel``."""
-        from agent_node.model import images_to_tensor
-
         flat = [r for part in sel for r in part]
-        rows = flat + [flat[0]] * (width - len(flat))  # filler rows: results dropped
-        r = torch.tensor(rows, dtype=torch.long)
         noise = None
         if self.attack.resolved_random_start() > 0:
             # each slot's targets start from the draw the attack makes for them alone
             h, w = x.shape[2], x.shape[3]
-            parts = [start_noise(len(p), h, w, self.attack.seed) for p in sel if p]
-            parts.append(torch.zeros(width - len(flat), 3, h, w))
-            noise = torch.cat(parts)
+            noise = torch.cat([start_noise(len(p), h, w, self.attack.seed) for p in sel if p])
         t0 = time.perf_counter()
-        res = bim_attack(self.model, x[r], num[r], clean[idx[r]], mask[r], self.attack,
-                         start_noise=noise)
-        eps_q = self.attack.eps if self.attack.variant == "projected" else None
-        adv_u8 = quantize_to_uint8(res.adv_images, x[r], eps_q)
-        feats = clean.clone()
-        feats[r[:len(flat)]] = self.model.encode(images_to_tensor(adv_u8.numpy()),
-                                                 num[r])[:len(flat)]
+        feats, adv_u8 = attacked_features(self.model, self.attack, flat, x, num, clean, idx,
+                                          mask, width, noise)
         self.attack_s += time.perf_counter() - t0
-        return feats, adv_u8[:len(flat)].numpy()
+        return feats, adv_u8.numpy()

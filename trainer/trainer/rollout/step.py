@@ -114,24 +114,35 @@ def policy_step(model: UniversalPolicy, tick: TickView,
 
 def attacked_features(model: UniversalPolicy, attack: Any, sel: Sequence[int], x: torch.Tensor,
                       num: torch.Tensor, clean: torch.Tensor, idx: torch.Tensor,
-                      mask: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+                      mask: torch.Tensor, width: int | None = None,
+                      start_noise: torch.Tensor | None = None
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
     """The evaluation's attack of one tick, for a :data:`FeaturesHook`: BIM (``attack``, an
     ``attacker_node.bim.AttackConfig``) on the images of the agents ``sel``, each against the
     clean features of its neighbours, quantised to uint8 as the attacker node publishes them.
+
+    ``width`` pads the attack's batch to that many rows (copies of the first target, results
+    dropped: a fixed shape, see trainer.reporting.episodes); ``start_noise`` is the random start
+    of the real rows (``bim_attack``'s own draw when None).
 
     Returns every agent's features as then shared (the targets' from their attacked images, the
     others' clean) and the targets' attacked images ``(len(sel), H, W, 3)`` uint8.
     """
     from attacker_node.bim import bim_attack, quantize_to_uint8
 
-    s = torch.tensor(list(sel), dtype=torch.long)
-    res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], attack)
+    n = len(sel)
+    pad = 0 if width is None else width - n
+    s = torch.tensor(list(sel) + [sel[0]] * pad, dtype=torch.long)
+    if start_noise is not None and pad:
+        start_noise = torch.cat([start_noise, torch.zeros(pad, *start_noise.shape[1:])])
+    res = bim_attack(model, x[s], num[s], clean[idx[s]], mask[s], attack,
+                     start_noise=start_noise)
     eps_q = attack.eps if attack.variant == "projected" else None
     adv_u8 = quantize_to_uint8(res.adv_images, x[s], eps_q)
     feats = clean.clone()
     with torch.no_grad():
-        feats[s] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])
-    return feats, adv_u8
+        feats[s[:n]] = model.encode(images_to_tensor(adv_u8.numpy()), num[s])[:n]
+    return feats, adv_u8[:n]
 
 
 def commands(tick: TickView, steer: Any, throttle: Any) -> dict[int, Any]:
