@@ -209,8 +209,12 @@ class Deadline:
     def __init__(self, node: Any, callback: Callable[[], None]) -> None:
         self._callback = callback
         self.at_s: float | None = None
-        self._timer = node.create_timer(3600.0, self._fire)
-        self._timer.cancel()
+        from rclpy.clock import Clock, ClockType
+
+        # The steady clock: a time limit counts wall time whether or not the node follows a
+        # simulated /clock (use_sim_time), and it is created cancelled.
+        self._timer = node.create_timer(3600.0, self._fire, autostart=False,
+                                        clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def arm(self, at_s: float) -> None:
         """Fire at monotonic time ``at_s`` (at once if it has passed); replaces any earlier."""

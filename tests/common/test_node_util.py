@@ -289,3 +289,33 @@ def test_a_deadline_fires_once_when_armed_and_never_when_disarmed(ros_system):
         release_executor(node)
         node.destroy_node()
         rclpy.shutdown(context=ctx)
+
+
+def test_a_deadline_counts_wall_time_on_a_node_that_follows_sim_time(ros_system):
+    """With use_sim_time and no /clock the node's clock stands still; a limit still fires."""
+    import time
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.parameter import Parameter
+
+    from rccmarl_common.node_util import Deadline, release_executor, spin_once
+
+    ctx = Context()
+    rclpy.init(context=ctx, domain_id=ros_system.domain_id)
+    node = rclpy.create_node("deadline_sim_time_probe", context=ctx, parameter_overrides=[
+        Parameter("use_sim_time", Parameter.Type.BOOL, True)])
+    fired: list[float] = []
+    try:
+        assert node.get_clock().now().nanoseconds == 0  # no /clock: sim time stands at 0
+        deadline = Deadline(node, lambda: fired.append(time.monotonic()))
+        armed = time.monotonic() + 0.2
+        deadline.arm(armed)
+        end = time.monotonic() + 1.0
+        while time.monotonic() < end and not fired:
+            spin_once(node, 0.05)
+        assert len(fired) == 1 and fired[0] >= armed - 0.005
+    finally:
+        release_executor(node)
+        node.destroy_node()
+        rclpy.shutdown(context=ctx)
