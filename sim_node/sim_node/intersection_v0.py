@@ -166,9 +166,8 @@ class IntersectionParallelEnv(ParallelEnv[str, dict[str, np.ndarray], np.ndarray
         terminations: dict[str, bool] = {}
         truncations: dict[str, bool] = {}
         for a in acting:
-            o = self._obs[self._vid[a]]
-            truncations[a] = o.status == Status.TIME_LIMIT
-            terminations[a] = o.done and not truncations[a]
+            truncations[a] = bool(result.truncations[self._vid[a]])
+            terminations[a] = bool(result.terminations[self._vid[a]])
         observations = self._observations(acting)
         infos = self._infos(acting, result.info)
         self.agents = [a for a in acting if not self._obs[self._vid[a]].done]

@@ -75,6 +75,25 @@ def test_step_returns_rewards_dones_and_risk_info(make_env) -> None:
     assert env.sim_time_s > t0 + 0.1 and env.episode == 1
 
 
+def test_a_time_limit_truncates_and_a_goal_terminates(make_env) -> None:
+    """StepResult carries terminations and truncations apart (as PettingZoo): braking to the
+    time limit truncates every agent; the autopilot's goals terminate them."""
+    env = make_env(scenario="S1", render_images=False, max_ticks=3)
+    env.reset(seed=0)
+    for _ in range(3):
+        res = env.step({i: BRAKE for i in (1, 2, 3)})
+    assert res.truncations == {1: True, 2: True, 3: True}
+    assert res.terminations == {1: False, 2: False, 3: False}
+    assert res.dones == {1: True, 2: True, 3: True}
+    env = make_env(scenario="S1", render_images=False)
+    env.reset(seed=0)
+    while not env.episode_done:
+        res = env.step(autopilot.drive(env))
+        assert not any(res.truncations.values())
+        assert all(res.dones[i] == res.terminations[i] for i in (1, 2, 3))
+    assert res.terminations == {1: True, 2: True, 3: True}
+
+
 def test_missing_action_means_full_brake(make_env) -> None:
     env = make_env(scenario="S1", render_images=False, initial_speed_mps=5.0)
     env.reset(seed=0)

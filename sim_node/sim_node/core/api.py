@@ -66,12 +66,17 @@ class StepInfoData:
 
 @dataclass(frozen=True)
 class StepResult:
-    """What IntersectionEnv.step returns."""
+    """What IntersectionEnv.step returns. Per agent after the step, as PettingZoo separates
+    them: ``terminations`` (ended by a terminal event: goal, collision, off route),
+    ``truncations`` (stopped by the time limit: not a terminal state, a learner bootstraps)
+    and ``dones`` (either). A vehicle done earlier stays so."""
 
     observations: dict[int, AgentObservation]
     rewards: dict[int, float]
     dones: dict[int, bool]
     info: StepInfoData
+    terminations: dict[int, bool]
+    truncations: dict[int, bool]
 
 
 @dataclass(frozen=True)

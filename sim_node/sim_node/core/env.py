@@ -452,8 +452,12 @@ class IntersectionEnv:
         self._render_agents()
         info = self._info(rewards)
         self._last_info = info
+        # the one place an end is classified: the time limit truncates, the rest terminates
+        truncations = {i: self._vehicles[i].status == Status.TIME_LIMIT for i in AGENT_IDS}
+        terminations = {i: self._vehicles[i].done and not truncations[i] for i in AGENT_IDS}
         return StepResult(self._observations(), rewards,
-                          {i: self._vehicles[i].done for i in AGENT_IDS}, info)
+                          {i: self._vehicles[i].done for i in AGENT_IDS}, info,
+                          terminations, truncations)
 
     # ------------------------------------------------------------------ outputs
     def _render_agents(self) -> None:
