@@ -53,11 +53,11 @@ def test_evaluate_missing_truncated_checkpoint_and_existing_output(tmp_path, tru
 
 
 def test_collector_refuses_bad_counts_and_an_existing_bag(tmp_path):
-    one_line_error(run("trainer.collector", "--episodes", "-1", "--out", str(tmp_path / "b")),
+    one_line_error(run("trainer.collect", "--episodes", "-1", "--out", str(tmp_path / "b")),
                    "-1 must be >= 1")
     (tmp_path / "b").mkdir()
     (tmp_path / "b" / "metadata.yaml").write_text("x")
-    one_line_error(run("trainer.collector", "--episodes", "1", "--out", str(tmp_path / "b")),
+    one_line_error(run("trainer.collect", "--episodes", "1", "--out", str(tmp_path / "b")),
                    "output bag")
 
 
@@ -84,8 +84,8 @@ def test_live_eval_and_action_deviation_refuse_missing_inputs(tmp_path):
     one_line_error(run("trainer.live_eval", "--checkpoint", str(ckpt), "--episodes", "0",
                        "--out", str(tmp_path / "o")), "must be >= 1")
     one_line_error(run("trainer.live_eval", "--checkpoint", str(ckpt), "--conditions",
-                       "none,v2v_all", "--out", str(tmp_path / "o")),
-                   "conditions ['v2v_all'] attack the V2V channel")
+                       "none,v2v_all", "--v2v-eps", "-1", "--out", str(tmp_path / "o")),
+                   "v2v")
     one_line_error(run("trainer.feature_spread", "--checkpoint", "nope.pt", "--out",
                        str(tmp_path / "s.json")), "nope.pt: no such file")
     one_line_error(run("trainer.feature_spread", "--checkpoint", str(ckpt), "--out",

@@ -12,7 +12,7 @@ from test_ppo import fake_episode, tiny_config
 from agent_node.checkpoint import load_checkpoint, save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.errors import TrainerError
-from trainer.learning.config import TrainConfig
+from trainer.learning.config import BCConfig, TrainConfig
 from trainer.learning.train import Trainer, main, parse_args
 
 
@@ -156,6 +156,32 @@ def test_presets_set_defaults_and_explicit_options_win() -> None:
     assert (mixed.mu_pi, mixed.reg_form) == (0.05, "action")
 
 
+def test_every_config_field_is_an_option_with_help_and_the_old_names_still_work() -> None:
+    """The options are TrainConfig's fields (issue 33 item 4), each with its comment as help;
+    the names of the commands written before the options were generated still parse."""
+    from dataclasses import fields
+
+    from trainer.cli import config_kwargs
+    from trainer.learning.config import TrainConfig
+    from trainer.learning.train import build_parser, parse_args
+
+    actions = {a.dest: a for a in build_parser()._actions}
+    for f in fields(TrainConfig):
+        if f.name in ("method", "model"):
+            continue
+        assert f.name in actions, f"TrainConfig.{f.name} has no option"
+        assert not str(actions[f.name].help).startswith("(default"), f"{f.name}: no help"
+    args = parse_args(["--method", "mappo", "--out", "x", "--gamma", "0.9", "--epochs", "3",
+                       "--threads", "1", "--no-anneal-lr", "--target-kl", "none",
+                       "--ernie-coef", "0.2", "--max-ticks", "7", "--adv-every", "2"])
+    cfg = TrainConfig(method=args.method, **config_kwargs(TrainConfig, args, ("method", "model")))
+    assert (cfg.gamma, cfg.update_epochs, cfg.num_threads, cfg.anneal_lr, cfg.target_kl,
+            cfg.ernie_coef, cfg.max_ticks, cfg.adv_every_k_ticks) == (
+        0.9, 3, 1, False, None, 0.2, 7, 2)
+    # every other field keeps its dataclass default
+    assert cfg.clip_coef == TrainConfig.clip_coef and cfg.iterations == TrainConfig.iterations
+
+
 def test_cli_unknown_preset_exits_with_message(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as exc:
         main(["--method", "rccmarl", "--out", "unused", "--preset", "fast"])
@@ -233,9 +259,9 @@ def test_behaviour_clone_tiny(tmp_path: Path) -> None:
 
     from trainer.learning.train import behaviour_clone
 
-    result = behaviour_clone(tmp_path / "bc.pt", samples=9, epochs=1, dagger_rounds=1,
-                             max_ticks=3, model_config=TINY_MODEL, num_threads=1,
-                             tb_dir=tmp_path / "tb")
+    result = behaviour_clone(tmp_path / "bc.pt", BCConfig(samples=9, epochs=1, dagger_rounds=1,
+                                                          max_ticks=3, num_threads=1),
+                             model_config=TINY_MODEL, tb_dir=tmp_path / "tb")
     assert np.isfinite(result["nll"])
     ckpt = load_checkpoint(tmp_path / "bc.pt")
     assert ckpt.method == "bc" and ckpt.meta["final_nll"] == result["nll"]
@@ -272,9 +298,9 @@ def test_behaviour_clone_round_without_an_ended_agent(
     from trainer.learning.train import behaviour_clone
 
     caplog.set_level("INFO", logger="trainer.learning.train")
-    result = behaviour_clone(tmp_path / "bc.pt", samples=3, epochs=1, dagger_rounds=0,
-                             max_ticks=5, model_config=TINY_MODEL, num_threads=1,
-                             tb_dir=tmp_path / "tb")
+    result = behaviour_clone(tmp_path / "bc.pt", BCConfig(samples=3, epochs=1, dagger_rounds=0,
+                                                          max_ticks=5, num_threads=1),
+                             model_config=TINY_MODEL, tb_dir=tmp_path / "tb")
     assert "goal_rate_round0" not in result and result["agents_ended"] == 0.0
     assert "no agent ended" in caplog.text and "nan" not in caplog.text
     assert "bc/goal_rate" not in _tb_scalars(tmp_path / "tb")
@@ -334,10 +360,11 @@ def test_cli_bc_passes_the_teacher_and_refuses_an_attack_without_a_budget(
     teacher = tmp_path / "teacher.pt"
     ckpt_id = save_checkpoint(teacher, train_mod._seeded_model(TINY_MODEL, 1), method="rccmarl")
     seen: dict[str, object] = {}
-    monkeypatch.setattr(train_mod, "behaviour_clone", lambda path, **kw: seen.update(kw) or {})
+    monkeypatch.setattr(train_mod, "behaviour_clone",
+                        lambda path, cfg, **kw: seen.update(kw, cfg=cfg) or {})
     assert main(["--method", "bc", "--out", str(tmp_path / "bc"), "--bc-teacher", str(teacher),
                  "--bc-adv-eps", "0.1", "--bc-drive-attack-steps", "5"]) == 0
-    assert seen["drive_attack_steps"] == 5 and seen["teacher"] is not None
+    assert seen["cfg"].drive_attack_steps == 5 and seen["teacher"] is not None  # type: ignore[attr-defined]
     assert seen["teacher_id"] == f"{teacher} (id {ckpt_id})"
     assert main(["--method", "bc", "--out", str(tmp_path / "bc2"),
                  "--bc-drive-attack-steps", "5"]) == 2
@@ -351,9 +378,13 @@ def test_cli_bc_writes_tensorboard_under_out(tmp_path: Path,
     import trainer.learning.train as train_mod
 
     seen: dict[str, object] = {}
-    monkeypatch.setattr(train_mod, "behaviour_clone", lambda path, **kw: seen.update(kw) or {})
-    assert main(["--method", "bc", "--out", str(tmp_path / "bc")]) == 0
+    monkeypatch.setattr(train_mod, "behaviour_clone",
+                        lambda path, cfg, **kw: seen.update(kw, cfg=cfg) or {})
+    assert main(["--method", "bc", "--out", str(tmp_path / "bc"), "--bc-samples", "7",
+                 "--seed", "3", "--threads", "1"]) == 0
     assert seen["tb_dir"] == tmp_path / "bc" / "tb"
+    # every BCConfig field is an option (--bc-<field>); seed, scenario, ... are the run's
+    assert seen["cfg"] == BCConfig(samples=7, seed=3, num_threads=1)
 
 
 @pytest.mark.slow

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rccmarl_common.contract import Status
+
 IMAGE_SHAPE = (80, 160, 3)
 NUM_NUMERIC = 5
 
@@ -52,6 +54,25 @@ class EpisodeData:
     truncated: bool = False  # episode ended by the time limit / end of data, not by all dones
     source: str = ""  # where it came from (bag path, "collector")
     extra: dict[str, np.ndarray] = field(default_factory=dict)
+    #: (T, N) bool, the vehicle was stopped by the time limit in the transition t -> t+1, as
+    #: the sim said (``StepResult.truncations``, passed by the collector); None where the
+    #: episode was read back from a bag (:attr:`truncated_rows` reads ``status`` then)
+    truncations: np.ndarray | None = None
+
+    @property
+    def truncated_rows(self) -> np.ndarray:
+        """(T, N) bool: a truncation in the transition t -> t+1 (part of ``dones``; a learner
+        bootstraps it): the sim's own, or for a recorded episode its time-limit status, the
+        one place a recorded episode's ends are classified."""
+        if self.truncations is not None:
+            return np.asarray(self.truncations, bool)
+        return np.asarray(self.dones, bool) & (np.asarray(self.status) == int(Status.TIME_LIMIT))
+
+    @property
+    def terminations(self) -> np.ndarray:
+        """(T, N) bool: the vehicle ended in a terminal state (goal, collision, off route) in
+        the transition t -> t+1; ``dones`` without the truncations."""
+        return np.asarray(self.dones, bool) & ~self.truncated_rows
 
     @property
     def num_ticks(self) -> int:
@@ -82,6 +103,8 @@ class EpisodeData:
             "p_tot_system": (t,),
             "status": (t, n),
         }
+        if self.truncations is not None:
+            expect["truncations"] = (t, n)
         if self.adv_images is not None:
             expect["adv_images"] = (t, n, *IMAGE_SHAPE)
         for name, shape in expect.items():

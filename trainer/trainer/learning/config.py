@@ -16,7 +16,7 @@ from agent_node.model import ModelConfig
 from attacker_node.bim import DEFAULT_VARIANT, VARIANTS
 from trainer.errors import ConfigError
 
-__all__ = ["METHODS", "PRESETS", "TrainConfig"]
+__all__ = ["BCConfig", "METHODS", "PRESETS", "TrainConfig"]
 
 #: PPO-family training methods (``--method``); "bc" (behaviour cloning) is separate.
 METHODS: tuple[str, ...] = ("mappo", "risk_only", "rccmarl", "ernie")
@@ -61,38 +61,37 @@ class TrainConfig:
     0.5, ``multiplier_max`` 10, the training attack (PGD, 2 steps, random start) and ERNIE's.
     """
 
-    method: str = "rccmarl"
-    seed: int = 0
-    scenario: str = "S1"
+    method: str = "rccmarl"  # METHODS: the loss terms (trainer.learning.methods)
+    seed: int = 0  # the run's seed: weights of a fresh model, episode seeds, actions, shuffles
+    scenario: str = "S1"  # the sim's scenario (S1, S2)
     # -- schedule ---------------------------------------------------------------------------
     iterations: int = 100  # total PPO iterations of the run (resume continues up to this)
     episodes_per_iter: int = 8  # episodes collected per iteration (fewer if memory is full)
     memory_size: int = 5000  # Table 1: cap on samples (alive agent-ticks) per iteration
     max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
     # -- PPO --------------------------------------------------------------------------------
-    gamma: float = 0.99  # Table 1
-    gae_lambda: float = 0.95
-    lr_start: float = 1e-4  # Table 1 upper end
-    lr_end: float = 1e-6  # Table 1 lower end, reached linearly at the last iteration
-    anneal_lr: bool = True
-    clip_coef: float = 0.2  # Table 1
-    update_epochs: int = 4
+    gamma: float = 0.99  # discount factor (Table 1)
+    gae_lambda: float = 0.95  # GAE's lambda (rewards and safety)
+    lr_start: float = 1e-4  # learning rate of the first iteration (Table 1's upper end)
+    lr_end: float = 1e-6  # learning rate of the last, reached linearly (Table 1's lower end)
+    anneal_lr: bool = True  # decay the learning rate linearly from lr_start to lr_end
+    clip_coef: float = 0.2  # PPO's clip ratio (Table 1)
+    update_epochs: int = 4  # passes over the iteration's batch
     num_minibatches: int = 4  # minibatches are whole ticks (all agents of a tick together)
-    norm_adv: bool = True
     clip_vloss: bool = False  # off: returns reach -100 (collisions); 0.2 would stall V
-    ent_coef: float = 0.001
-    vf_coef: float = 0.5
+    ent_coef: float = 0.001  # weight of the entropy bonus
+    vf_coef: float = 0.5  # weight of the value loss
     safety_coef: float = 0.5  # weight of the eq. 13 MSE (risk_only, rccmarl)
-    max_grad_norm: float = 0.5
-    adam_eps: float = 1e-5
-    target_kl: float | None = 0.03  # stop the update before a step past 1.5x this approx-KL
+    max_grad_norm: float = 0.5  # clip of the gradient's global norm
+    adam_eps: float = 1e-5  # Adam's epsilon
+    target_kl: float | None = 0.03  # end the update before a step past 1.5x this approx-KL
     reward_scale: float = 0.01  # rewards x this for the critic (returns of +-100 -> +-1)
     critic_warmup_iters: int = 2  # first iterations fit the critic/safety heads only
     critic_warmup_epochs: int = 20  # epochs of each warm-up iteration (heads only: cheap)
     critic_warmup_lr: float = 1e-3  # Adam step of the warm-up (heads only)
     # -- risk (eq. 12-15) -------------------------------------------------------------------
     credit_sign: str = "penalise"  # "penalise": the risk agent i adds is a cost; "as_printed"
-    credit_coef: float = 1.0
+    credit_coef: float = 1.0  # weight of the credit (the risk agent i adds) in the signal
     risk_coef: float = 1.0  # weight of S_t - S_theta in eq. 14's raw sum (1 = as printed)
     # -- R-CCMARL (eq. 21-35) ---------------------------------------------------------------
     reg_coef: float = 1.0  # fixed weight of L_reg (eq. 21); alpha adds to it
@@ -104,9 +103,9 @@ class TrainConfig:
     eps_safe: float = 0.1  # Table 1: safe-set threshold of C2 (S in [0, 1])
     omega: float = 1.0  # CBF gain (1/s)
     dt_s: float = 0.1  # tick length for the state derivative (10 Hz)
-    lagrange_lr: float = 1e-2  # Table 1
-    alpha_init: float = 0.01  # Table 1
-    beta_init: float = 0.01  # Table 1
+    lagrange_lr: float = 1e-2  # multipliers' dual-ascent step per minibatch (eq. 35; Table 1)
+    alpha_init: float = 0.01  # starting value of alpha, C_pi's multiplier (Table 1)
+    beta_init: float = 0.01  # starting value of beta, C2's multiplier (Table 1)
     multiplier_max: float = 10.0  # alpha, beta are projected onto [0, this]
     # -- attack budget: the evaluation's BIM (attacker_node.bim) and the training attacks -----
     attack_eps: float = 0.1  # L-inf budget (paper: eps 0.1); R-CCMARL and ERNIE train to it
@@ -115,7 +114,7 @@ class TrainConfig:
     # budget from the first actor step. As SA-PPO schedules its eps (docs/training.md).
     attack_eps_ramp_iters: int = 0
     attack_iterations: int = 20  # BIM iterations of stored adversarial frames (collector)
-    attack_variant: str = DEFAULT_VARIANT
+    attack_variant: str = DEFAULT_VARIANT  # BIM variant of stored adversaries (projected, paper)
     adv_every_k_ticks: int = 1  # stored adversarial frames every k ticks (collector --adversarial)
     train_attack_steps: int = 2  # R-CCMARL: PGD steps (random start) per minibatch, fresh s_A
     # R-CCMARL: the loss the fresh s_A maximises: "kl" = D itself (eq. 21's max over the ball,
@@ -238,6 +237,8 @@ class TrainConfig:
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
         """Inverse of :meth:`to_dict`; unknown fields raise :class:`ConfigError`."""
         names = {f.name for f in fields(cls)}
+        # a field removed since (never read by the code): older checkpoints still carry it
+        data = {k: v for k, v in data.items() if k not in _REMOVED_FIELDS}
         unknown = sorted(set(data) - names)
         if unknown:
             raise ConfigError(f"TrainConfig dict has unknown fields {unknown}")
@@ -245,6 +246,49 @@ class TrainConfig:
         if "model" in kwargs and isinstance(kwargs["model"], dict):
             kwargs["model"] = ModelConfig.from_dict(kwargs["model"])
         return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class BCConfig:
+    """Settings of one behaviour-cloning run (``python -m trainer.train --method bc``; validated
+    on construction): DAgger from an expert, the sim's autopilot or a teacher policy
+    (:func:`trainer.learning.train.behaviour_clone`)."""
+
+    samples: int = 2000  # agent-ticks each round adds
+    epochs: int = 6  # epochs of Beta log-likelihood over everything collected, per round
+    dagger_rounds: int = 4  # rounds where the policy drives and the expert labels (after round 0)
+    minibatch: int = 64  # frames per gradient step
+    lr: float = 3e-4  # Adam's learning rate
+    seed: int = 0  # weights of a fresh model, episode seeds, steering noise, shuffles
+    scenario: str = "S1"  # the sim's scenario (S1, S2)
+    max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
+    steer_noise: float = 0.1  # round 0: the expert's steering plus uniform noise of +- this
+    num_threads: int = 2  # torch.set_num_threads
+    adv_eps: float = 0.0  # adversarial training at this L-inf budget (0 = plain cloning)
+    adv_steps: int = 2  # PGD steps of that attack
+    # every second DAgger episode is driven under projected BIM of this many steps at adv_eps
+    # on every agent, so the states an attack leads to get labels (0 = never)
+    drive_attack_steps: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("samples", "epochs", "minibatch", "num_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"BCConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.dagger_rounds < 0:
+            raise ConfigError(f"BCConfig.dagger_rounds must be >= 0, got {self.dagger_rounds}")
+        if not (_finite(self.lr) and self.lr > 0) or not _finite(self.steer_noise):
+            raise ConfigError(f"BCConfig.lr must be > 0 and steer_noise finite, got "
+                              f"{self.lr}, {self.steer_noise}")
+        if not (_finite(self.adv_eps) and 0.0 <= self.adv_eps <= 1.0) or self.adv_steps < 0:
+            raise ConfigError("--bc-adv-eps must be in [0, 1] and --bc-adv-steps >= 0")
+        if self.drive_attack_steps < 0 or (self.drive_attack_steps > 0
+                                           and self.adv_eps <= 0.0):
+            raise ConfigError("--bc-drive-attack-steps must be >= 0, and > 0 only with "
+                              "--bc-adv-eps > 0 (the attack's budget)")
+
+
+#: fields of older TrainConfigs that no code read; dropped when an old checkpoint is resumed
+_REMOVED_FIELDS = frozenset({"norm_adv"})
 
 
 def _finite(value: object) -> bool:

@@ -26,6 +26,7 @@ import torch
 import torch.distributed as dist
 
 from trainer.errors import TrainerError
+from trainer.learning import losses
 
 __all__ = ["Dist", "SINGLE", "init_from_env"]
 
@@ -64,6 +65,33 @@ class Dist:
         t = torch.tensor([value], dtype=torch.float64)
         dist.all_reduce(t, op=dist.ReduceOp.SUM)
         return float(t.item())
+
+    def mean_float(self, local_mean: float, local_count: float) -> float:
+        """The mean over every rank's samples from each rank's mean and count (the local mean
+        on one rank)."""
+        if not self.active:
+            return local_mean
+        t = torch.tensor([local_mean * local_count, local_count], dtype=torch.float64)
+        self.sum_(t)
+        return float(t[0] / t[1].clamp_min(1.0))
+
+    def normalise(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+        """:func:`trainer.learning.losses.normalise` with the mean and std of every rank's
+        selected entries."""
+        if not self.active:
+            return losses.normalise(x, mask)
+        sel = x[mask].double()
+        stats = torch.stack((torch.tensor(float(sel.numel()), dtype=torch.float64), sel.sum(),
+                             (sel * sel).sum()))
+        self.sum_(stats)
+        n = float(stats[0])
+        if n == 0:
+            return x
+        mean = stats[1] / n
+        if n == 1:
+            return x - mean.to(x.dtype)
+        std = torch.sqrt((stats[2] / n - mean * mean).clamp_min(0.0))
+        return (x - mean.to(x.dtype)) / (std.to(x.dtype) + 1e-8)
 
     def sum_grads_(self, params: list[torch.nn.Parameter]) -> None:
         """Sum every parameter's gradient over the ranks, one flat all-reduce (None = 0)."""

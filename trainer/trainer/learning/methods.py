@@ -32,11 +32,15 @@ from dataclasses import dataclass
 import torch
 
 from agent_node.model import PolicyOutput
+from attacker_node.bim import LOSSES as ATTACK_LOSSES
 from trainer.errors import ConfigError
+from trainer.learning import losses
 from trainer.learning.config import METHODS
 from trainer.learning.losses import beta_kl
+from trainer.learning.minibatch import Step
 
-__all__ = ["MethodSpec", "ernie_regulariser", "get_method", "pgd_images", "policy_kl"]
+__all__ = ["MethodSpec", "c2_advantage", "ernie_regulariser", "ernie_term", "get_method",
+           "perturbation_term", "pgd_images", "policy_kl"]
 
 
 @dataclass(frozen=True)
@@ -137,3 +141,83 @@ def ernie_regulariser(
         return torch.zeros(images.shape[0], dtype=images.dtype, device=images.device)
     adv = pgd_images(policy_fn, images, clean_out, policy_kl, eps, steps, step_size, generator)
     return policy_kl(policy_fn(adv), clean_out)
+
+
+# ------------------------------------------------------------ the methods' terms of an update
+
+
+def c2_advantage(step: Step, adv: torch.Tensor) -> tuple[torch.Tensor, float]:
+    """R-CCMARL's C2 (eq. 24-25) as a PPO-Lagrangian term: the actor's advantage
+    ``(A_f + beta A_C2) / (1 + beta)`` with C2's normalised values as ``A_C2`` (h detached),
+    and C2's mean over every rank's valid rows (the dual ascent's input)."""
+    mb, world = step.mb, step.world
+    c2_value = world.mean_float(float(losses.masked_mean(mb.cbf, mb.cbf_valid)),
+                                float(mb.cbf_valid.sum()))
+    a_c2 = torch.where(mb.cbf_valid, world.normalise(mb.cbf, mb.cbf_valid), 0.0)
+    step.log("c2", c2_value)
+    return losses.constrained_advantage(adv, a_c2, step.multipliers.beta), c2_value
+
+
+def perturbation_term(step: Step) -> tuple[torch.Tensor | None, float | None]:
+    """R-CCMARL's regulariser (eq. 21) on the adversarial states and ``C_pi = mu_pi - D``.
+
+    ``s_A`` of all agents of a tick (neighbours' features from the attacked images), inside
+    the training attacks' budget, on a random ``adv_fraction`` of the minibatch's ticks: a
+    fresh PGD against the current policy, or the collector's stored BIM adversaries (of the
+    ticks that have one; Algorithm 1). The clean policy is the target (detached): D pulls the
+    attacked policy toward it. Returns the loss term ``(reg_coef + alpha) D`` and C_pi's value
+    over every rank (None, None: no stored adversary in these ticks on a single rank).
+    """
+    cfg, mb, world, generator = step.cfg, step.mb, step.world, step.generator
+    stored = cfg.train_attack_source == "stored"
+    cand = torch.nonzero(mb.adv_mask()).flatten() if stored else torch.arange(mb.num_ticks)
+    k_ticks = max(1, round(cfg.adv_fraction * cand.numel())) if cand.numel() else 0
+    if k_ticks < cand.numel():
+        pick = cand[torch.randperm(cand.numel(), generator=generator)[:k_ticks]].sort()[0]
+    else:
+        pick = cand
+    if pick.numel() == 0:  # on several ranks this rank still joins the mean of D (count 0)
+        return None, (cfg.mu_pi - world.mean_float(0.0, 0.0)) if world.active else None
+    rows = mb.rows_of(pick)
+    sub_images, sub_valid = mb.images[rows], mb.valid[rows]
+    sub_policy = step.policy(pick)
+    out = step.out
+    clean_alpha, clean_beta = out.alpha[rows].detach(), out.beta[rows].detach()
+    if stored:
+        adv_x = mb.stored_adversaries(pick)
+    else:
+        adv_x = pgd_images(
+            sub_policy, sub_images,
+            PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
+                         safety=out.safety[rows]),
+            ATTACK_LOSSES[cfg.train_attack_loss], step.eps, cfg.train_attack_steps, None,
+            generator,
+        )
+    out_adv = sub_policy(adv_x)
+    if cfg.reg_form == "action":
+        per_sample = losses.mean_action_distance(
+            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps)
+    else:
+        per_sample = losses.kl_regulariser(
+            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps,
+            mean_only=cfg.reg_form == "mean")
+    divergence = losses.masked_mean(per_sample, sub_valid)
+    c_pi = cfg.mu_pi - world.mean_float(float(divergence.detach()), float(sub_valid.sum()))
+    linf = float((adv_x - sub_images).abs().amax())
+    step.log("reg", divergence)
+    step.log("c_pi", c_pi)
+    step.log("attack_linf", linf)
+    step.log("c1", step.eps - linf)
+    return (cfg.reg_coef + step.multipliers.alpha) * divergence, c_pi
+
+
+def ernie_term(step: Step) -> torch.Tensor:
+    """ERNIE's loss term ``ernie_coef * E[KL(pi(s) || pi(s + delta*))]`` over the valid rows."""
+    cfg = step.cfg
+    reg = losses.masked_mean(
+        ernie_regulariser(step.policy(), step.mb.images, step.out, step.eps, cfg.ernie_steps,
+                          cfg.ernie_step_size, step.generator),
+        step.mb.valid,
+    )
+    step.log("ernie_reg", reg)
+    return cfg.ernie_coef * reg

@@ -27,15 +27,27 @@ import numpy.typing as npt
 import torch
 from torch import nn
 
-from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
-from attacker_node.bim import LOSSES as ATTACK_LOSSES
+from agent_node.model import PolicyOutput, UniversalPolicy
 from rccmarl_common.contract import Status
 from trainer.bags.schema import EpisodeData
 from trainer.errors import DataError
 from trainer.learning import losses
 from trainer.learning.config import TrainConfig
 from trainer.learning.distributed import SINGLE, Dist
-from trainer.learning.methods import ernie_regulariser, get_method, pgd_images
+from trainer.learning.methods import (
+    MethodSpec,
+    c2_advantage,
+    ernie_term,
+    get_method,
+    perturbation_term,
+)
+from trainer.learning.minibatch import (
+    Minibatch,
+    StatLog,
+    Step,
+    forward_frames,
+    frames_to_tensor,
+)
 
 __all__ = [
     "Batch",
@@ -132,34 +144,9 @@ def neighbour_slots(
     return idx, mask
 
 
-def forward_frames(
-    model: UniversalPolicy,
-    images: torch.Tensor,
-    numeric: torch.Tensor,
-    neigh_idx: torch.Tensor,
-    neigh_mask: torch.Tensor,
-    detach_neighbours: bool = False,
-) -> tuple[PolicyOutput, torch.Tensor]:
-    """Policy outputs of all agents of ``m`` frames: encode every image, then the heads.
-
-    ``images (m*N, 3, H, W)`` float, ``numeric (m*N, 5)``, ``neigh_idx / neigh_mask (m, N, K)``.
-    Each agent's neighbour slots are gathered from the same frame's freshly encoded features.
-    Returns the flattened ``PolicyOutput`` (m*N) and the features ``(m, N, F)``.
-    """
-    m, n, k = neigh_idx.shape
-    feats = model.encode(images, numeric).view(m, n, -1)
-    neigh = feats[torch.arange(m)[:, None, None], neigh_idx]  # (m, N, K, F)
-    if detach_neighbours:
-        neigh = neigh.detach()
-    out = model.heads(
-        feats.reshape(m * n, -1), neigh.reshape(m * n, k, -1), neigh_mask.reshape(m * n, k)
-    )
-    return out, feats
-
-
 def _episode_terminals(ep: EpisodeData) -> npt.NDArray[np.bool_]:
     """Real terminal transitions: done, except by the time limit (a truncation)."""
-    return np.asarray(ep.dones, dtype=bool) & (np.asarray(ep.status) != Status.TIME_LIMIT)
+    return ep.terminations
 
 
 def terminal_safety(status: npt.NDArray[np.integer]) -> npt.NDArray[np.float32]:
@@ -286,11 +273,6 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
     )
 
 
-def _frames_to_tensor(images: npt.NDArray[np.uint8]) -> torch.Tensor:
-    """uint8 ``(m, N, H, W, 3)`` -> float ``(m*N, 3, H, W)`` in [0, 1]."""
-    return images_to_tensor(images.reshape(-1, *images.shape[2:]))
-
-
 def ppo_update(
     model: UniversalPolicy,
     optimizer: torch.optim.Optimizer,
@@ -306,11 +288,13 @@ def ppo_update(
     ``attack_eps`` is the budget of the training attacks (R-CCMARL's fresh s_A, ERNIE's
     perturbation) this iteration; None = ``cfg.attack_eps`` (see ``cfg.train_attack_eps``).
 
-    The loss terms follow ``cfg.method`` (see :mod:`trainer.learning.methods`); ``multipliers`` are
-    updated in place by dual ascent for R-CCMARL after every minibatch step (eq. 34, then 35).
-    ``generator`` drives the minibatch shuffle and the attacks' random starts, so
-    a seeded run is reproducible. With ``cfg.target_kl``, an epoch stops before the first
-    minibatch step whose approx-KL to the behaviour policy exceeds 1.5x the target.
+    Each minibatch step (:func:`_minibatch_step`) sums the critic losses, the clipped
+    surrogate and the method's own terms (:mod:`trainer.learning.methods`); ``multipliers``
+    are updated in place by dual ascent for R-CCMARL after every step (eq. 34, then 35).
+    ``generator`` drives the minibatch shuffle and the attacks' random starts, so a seeded run
+    is reproducible. With ``cfg.target_kl``, the whole update (this epoch and every later one)
+    stops before the first minibatch step whose approx-KL to the behaviour policy exceeds 1.5x
+    the target.
 
     With ``world`` of several ranks (:mod:`trainer.learning.distributed`) each rank holds its own
     ``batch``: every epoch splits it into exactly ``num_minibatches`` parts, the advantage
@@ -324,200 +308,34 @@ def ppo_update(
     model.train()
     start_time = time.perf_counter()
     num_frames = batch.num_frames
-    mb_frames = max(1, -(-num_frames // cfg.num_minibatches))
     if world.active and num_frames < cfg.num_minibatches:
         raise DataError(
             f"rank {world.rank} has {num_frames} ticks of experience, fewer than the "
             f"{cfg.num_minibatches} minibatches every rank must step through; collect more"
         )
-    params = [q for q in model.parameters()]
-    sums: dict[str, float] = {}
-    counts: dict[str, int] = {}
-    steps = 0
-    pushed = 0
-    stopped_early = 0.0
-
-    def log(name: str, value: torch.Tensor | float) -> None:
-        sums[name] = sums.get(name, 0.0) + float(
-            value.detach() if isinstance(value, torch.Tensor) else value
-        )
-        counts[name] = counts.get(name, 0) + 1
-
-    stored = cfg.train_attack_source == "stored"
-    if spec.constraints and stored and (batch.adv_images is None or batch.adv_mask is None):
+    if (spec.constraints and cfg.train_attack_source == "stored"
+            and (batch.adv_images is None or batch.adv_mask is None)):
         raise DataError(
             "train_attack_source 'stored' needs the collector's adversarial frames in every "
             "episode (bags recorded without them cannot train it); use 'fresh'")
+    log = StatLog()
+    steps = pushed = 0
+    stopped_early = 0.0
     for _epoch in range(cfg.update_epochs):
-        b_inds = torch.randperm(num_frames, generator=generator)
-        kl_exceeded = False
-        if world.active:
-            chunks = list(torch.tensor_split(b_inds, cfg.num_minibatches))
-        else:
-            chunks = [b_inds[start : start + mb_frames]
-                      for start in range(0, num_frames, mb_frames)]
-        for mb_inds in chunks:
-            mb_valid = batch.valid[mb_inds].reshape(-1)
-            if not world.active and not bool(mb_valid.any()):
+        for inds in _minibatch_indices(torch.randperm(num_frames, generator=generator),
+                                       cfg.num_minibatches, world):
+            mb = Minibatch.of(batch, inds)
+            if not world.active and not bool(mb.valid.any()):
                 continue
-            # This rank's share of the step's valid samples (1 on a single rank).
-            n_local = float(mb_valid.sum())
-            share = n_local / max(world.sum_float(n_local), 1.0) if world.active else 1.0
-            mb_images = _frames_to_tensor(batch.images[mb_inds.numpy()])
-            mb_numeric = batch.numeric[mb_inds].reshape(-1, batch.numeric.shape[-1])
-            mb_idx, mb_mask = batch.neigh_idx[mb_inds], batch.neigh_mask[mb_inds]
-            out, _ = forward_frames(model, mb_images, mb_numeric, mb_idx, mb_mask)
-
-            v_loss = losses.value_loss(
-                out.value, batch.returns[mb_inds].reshape(-1), mb_valid,
-                batch.values[mb_inds].reshape(-1) if cfg.clip_vloss else None,
-                cfg.clip_coef if cfg.clip_vloss else None,
-            )
-            loss = cfg.vf_coef * v_loss
-            if spec.risk:
-                s_loss = losses.safety_loss(
-                    out.safety, batch.safety_returns[mb_inds].reshape(-1), mb_valid
-                )
-                loss = loss + cfg.safety_coef * s_loss
-                log("safety_loss", s_loss)
-            log("value_loss", v_loss)
-
-            dist = out.distribution()
-            newlogprob = dist.log_prob(batch.actions[mb_inds].reshape(-1, 2))
-            entropy_loss = losses.entropy_mean(dist.entropy(), mb_valid)
-            mb_adv = batch.advantages[mb_inds].reshape(-1)
-            if spec.risk:
-                # Eq. 14 as a raw sum: with rewards x reward_scale both are on the scale of
-                # one episode outcome (a collision: about -1 in each); normalised together.
-                mb_adv = losses.risk_advantage(
-                    mb_adv, batch.safety_advantages[mb_inds].reshape(-1), cfg.risk_coef
-                )
-            mb_adv = _normalise(mb_adv, mb_valid, world)
-            c2_value = 0.0
-            if spec.constraints:
-                # C2 as a PPO-Lagrangian term: its advantage (h detached) steers the actor.
-                mb_cbf = batch.cbf[mb_inds].reshape(-1)
-                cbf_ok = batch.cbf_valid[mb_inds].reshape(-1)
-                c2_value = _mean_over_ranks(float(losses.masked_mean(mb_cbf, cbf_ok)),
-                                            float(cbf_ok.sum()), world)
-                a_c2 = torch.where(cbf_ok, _normalise(mb_cbf, cbf_ok, world), 0.0)
-                mb_adv = losses.constrained_advantage(mb_adv, a_c2, multipliers.beta)
-                log("c2", c2_value)
-            pg = losses.ppo_clip_loss(
-                newlogprob, batch.logprobs[mb_inds].reshape(-1), mb_adv, cfg.clip_coef,
-                mb_valid,
-            )
-            step_kl = _mean_over_ranks(float(pg.approx_kl), n_local, world)
-            if cfg.target_kl is not None and step_kl > 1.5 * cfg.target_kl:
-                kl_exceeded = True
-                log("approx_kl", pg.approx_kl)
+            if not _minibatch_step(model, optimizer, mb, cfg, spec, multipliers, generator,
+                                   world, eps, log):
+                stopped_early = 1.0
                 break
-            loss = loss + pg.loss - cfg.ent_coef * entropy_loss
-            log("policy_loss", pg.loss)
-            log("entropy", entropy_loss)
-            log("approx_kl", pg.approx_kl)
-            log("clip_fraction", pg.clip_fraction)
-
-            c_pi_value: float | None = 0.0
-
-            def policy_fn(x: torch.Tensor) -> PolicyOutput:
-                return forward_frames(model, x, mb_numeric, mb_idx, mb_mask)[0]
-
-            if spec.constraints:
-                # s_A of all agents of a tick (neighbours' features from the attacked images),
-                # inside the evaluation's budget, on a random ``adv_fraction`` of the
-                # minibatch's ticks: fresh PGD against the current policy, or the collector's
-                # stored BIM adversaries (of the ticks that have one).
-                m_frames, n_agents = mb_idx.shape[0], mb_idx.shape[1]
-                cand = (torch.nonzero(batch.adv_mask[mb_inds]).flatten()  # type: ignore[index]
-                        if stored else torch.arange(m_frames))
-                k_frames = max(1, round(cfg.adv_fraction * cand.numel())) if cand.numel() else 0
-                if k_frames < cand.numel():
-                    pick = cand[torch.randperm(cand.numel(), generator=generator)[:k_frames]]
-                    pick = pick.sort()[0]
-                else:
-                    pick = cand
-                if pick.numel() == 0 and not world.active:
-                    c_pi_value = None  # no stored adversary in these ticks: no C_pi step
-                elif pick.numel() == 0:  # still joins the ranks' mean of D (count 0)
-                    c_pi_value = cfg.mu_pi - _mean_over_ranks(0.0, 0.0, world)
-                else:
-                    rows = (pick[:, None] * n_agents + torch.arange(n_agents)).reshape(-1)
-                    sub_images, sub_numeric = mb_images[rows], mb_numeric[rows]
-                    sub_idx, sub_mask, sub_valid = mb_idx[pick], mb_mask[pick], mb_valid[rows]
-
-                    def sub_policy(x: torch.Tensor) -> PolicyOutput:
-                        return forward_frames(model, x, sub_numeric, sub_idx, sub_mask)[0]
-
-                    clean_alpha, clean_beta = out.alpha[rows].detach(), out.beta[rows].detach()
-                    if stored:
-                        frames = mb_inds[pick].numpy()
-                        adv_x = _frames_to_tensor(batch.adv_images[frames])  # type: ignore[index]
-                    else:
-                        adv_x = pgd_images(
-                            sub_policy, sub_images,
-                            PolicyOutput(alpha=clean_alpha, beta=clean_beta, value=out.value[rows],
-                                         safety=out.safety[rows]),
-                            ATTACK_LOSSES[cfg.train_attack_loss], eps,
-                            cfg.train_attack_steps, None, generator,
-                        )
-                    out_adv = sub_policy(adv_x)
-                    # The clean policy is the target (detached): the term pulls the attacked
-                    # policy toward it, not the clean one toward the attacked (docs/training.md).
-                    if cfg.reg_form == "action":
-                        per_sample = losses.mean_action_distance(
-                            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps)
-                    else:
-                        per_sample = losses.kl_regulariser(
-                            clean_alpha, clean_beta, out_adv.alpha, out_adv.beta, cfg.reg_eps,
-                            mean_only=cfg.reg_form == "mean")
-                    divergence = losses.masked_mean(per_sample, sub_valid)
-                    loss = loss + (cfg.reg_coef + multipliers.alpha) * divergence
-                    c_pi_value = cfg.mu_pi - _mean_over_ranks(float(divergence.detach()),
-                                                              float(sub_valid.sum()), world)
-                    linf = float((adv_x - sub_images).abs().amax())
-                    log("reg", divergence)
-                    log("c_pi", c_pi_value)
-                    log("attack_linf", linf)
-                    log("c1", eps - linf)
-            if spec.ernie:
-                ernie_reg = losses.masked_mean(
-                    ernie_regulariser(
-                        policy_fn, mb_images, out, eps, cfg.ernie_steps,
-                        cfg.ernie_step_size, generator,
-                    ),
-                    mb_valid,
-                )
-                loss = loss + cfg.ernie_coef * ernie_reg
-                log("ernie_reg", ernie_reg)
-
-            optimizer.zero_grad()
-            if world.active:
-                (loss * share).backward()
-                world.sum_grads_(params)
-            else:
-                loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
-            optimizer.step()
-
-            if spec.constraints:
-                # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
-                if c_pi_value is not None:
-                    multipliers.alpha = losses.dual_ascent(
-                        multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max
-                    )
-                multipliers.beta = losses.dual_ascent(
-                    multipliers.beta, c2_value, cfg.lagrange_lr, cfg.multiplier_max
-                )
             steps += 1
-            pushed += int(mb_valid.sum())
-            log("loss", loss)
-            log("grad_norm", grad_norm)
-        if kl_exceeded:
-            stopped_early = 1.0
+            pushed += int(mb.valid.sum())
+        if stopped_early:
             break
-
-    stats = {name: total / max(counts[name], 1) for name, total in sums.items()}
+    stats = log.means()
     valid = batch.valid
     stats["explained_variance"] = losses.explained_variance(
         batch.values[valid], batch.returns[valid]
@@ -540,6 +358,91 @@ def ppo_update(
     # Samples pushed through the network (one optimiser step each) per second.
     stats["update_samples_per_s"] = pushed / max(elapsed, 1e-9)
     return stats
+
+
+def _minibatch_indices(order: torch.Tensor, parts: int, world: Dist) -> list[torch.Tensor]:
+    """One epoch's minibatches of ticks from a shuffled ``order``: ``parts`` of them on several
+    ranks (every rank steps the same number of times), else chunks of ``ceil(M / parts)``."""
+    if world.active:
+        return list(torch.tensor_split(order, parts))
+    size = max(1, -(-order.numel() // parts))
+    return [order[start : start + size] for start in range(0, order.numel(), size)]
+
+
+def _minibatch_step(
+    model: UniversalPolicy, optimizer: torch.optim.Optimizer, mb: Minibatch, cfg: TrainConfig,
+    spec: MethodSpec, multipliers: Multipliers, generator: torch.Generator, world: Dist,
+    eps: float, log: StatLog,
+) -> bool:
+    """One minibatch step: losses, gradient step, dual ascent; False at the KL stop (no step)."""
+    n_local = float(mb.valid.sum())  # this rank's share of the step's valid samples
+    share = n_local / max(world.sum_float(n_local), 1.0) if world.active else 1.0
+    out, _ = forward_frames(model, mb.images, mb.numeric, mb.neigh_idx, mb.neigh_mask)
+    loss = _critic_loss(out, mb, cfg, spec.risk, log)
+    step = Step(model, cfg, mb, out, multipliers, generator, world, eps, log)
+    dist = out.distribution()
+    newlogprob = dist.log_prob(mb.actions)
+    entropy_loss = losses.entropy_mean(dist.entropy(), mb.valid)
+    adv = mb.advantages
+    if spec.risk:
+        # Eq. 14 as a raw sum: with rewards x reward_scale both are on the scale of one
+        # episode outcome (a collision: about -1 in each); normalised together.
+        adv = losses.risk_advantage(adv, mb.safety_advantages, cfg.risk_coef)
+    adv = world.normalise(adv, mb.valid)
+    c2_value = 0.0
+    if spec.constraints:
+        adv, c2_value = c2_advantage(step, adv)
+    pg = losses.ppo_clip_loss(newlogprob, mb.logprobs, adv, cfg.clip_coef, mb.valid)
+    if cfg.target_kl is not None and (world.mean_float(float(pg.approx_kl), n_local)
+                                      > 1.5 * cfg.target_kl):
+        log("approx_kl", pg.approx_kl)
+        return False
+    loss = loss + pg.loss - cfg.ent_coef * entropy_loss
+    log("policy_loss", pg.loss)
+    log("entropy", entropy_loss)
+    log("approx_kl", pg.approx_kl)
+    log("clip_fraction", pg.clip_fraction)
+    c_pi_value: float | None = 0.0
+    if spec.constraints:
+        term, c_pi_value = perturbation_term(step)
+        if term is not None:
+            loss = loss + term
+    if spec.ernie:
+        loss = loss + ernie_term(step)
+    optimizer.zero_grad()
+    if world.active:
+        (loss * share).backward()
+        world.sum_grads_(list(model.parameters()))
+    else:
+        loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(model.parameters(), cfg.max_grad_norm)
+    optimizer.step()
+    if spec.constraints:
+        # Eq. 35 with the policy frozen at this minibatch's step: projected ascent.
+        if c_pi_value is not None:
+            multipliers.alpha = losses.dual_ascent(
+                multipliers.alpha, c_pi_value, cfg.lagrange_lr, cfg.multiplier_max)
+        multipliers.beta = losses.dual_ascent(
+            multipliers.beta, c2_value, cfg.lagrange_lr, cfg.multiplier_max)
+    log("loss", loss)
+    log("grad_norm", grad_norm)
+    return True
+
+
+def _critic_loss(out: PolicyOutput, mb: Minibatch, cfg: TrainConfig, risk: bool,
+                 log: StatLog) -> torch.Tensor:
+    """The value loss, and with ``risk`` the safety network's MSE (eq. 13), weighted."""
+    v_loss = losses.value_loss(
+        out.value, mb.returns, mb.valid, mb.values if cfg.clip_vloss else None,
+        cfg.clip_coef if cfg.clip_vloss else None,
+    )
+    loss = cfg.vf_coef * v_loss
+    if risk:
+        s_loss = losses.safety_loss(out.safety, mb.safety_returns, mb.valid)
+        loss = loss + cfg.safety_coef * s_loss
+        log("safety_loss", s_loss)
+    log("value_loss", v_loss)
+    return loss
 
 
 def fit_critic(
@@ -567,7 +470,7 @@ def fit_critic(
         for start in range(0, batch.num_frames, m_chunk):
             sl = slice(start, start + m_chunk)
             m = batch.neigh_idx[sl].shape[0]
-            own = model.encode(_frames_to_tensor(batch.images[sl]),
+            own = model.encode(frames_to_tensor(batch.images[sl]),
                                batch.numeric[sl].reshape(-1, batch.numeric.shape[-1]))
             f = own.view(m, -1, own.shape[-1])
             k = batch.neigh_idx.shape[-1]
@@ -626,30 +529,3 @@ def fit_critic(
     if spec.risk:
         stats["safety_loss"] = float(s_loss.detach())
     return stats
-
-
-def _mean_over_ranks(local_mean: float, local_count: float, world: Dist) -> float:
-    """The mean over every rank's samples from each rank's mean and count (local if single)."""
-    if not world.active:
-        return local_mean
-    t = torch.tensor([local_mean * local_count, local_count], dtype=torch.float64)
-    world.sum_(t)
-    return float(t[0] / t[1].clamp_min(1.0))
-
-
-def _normalise(x: torch.Tensor, mask: torch.Tensor, world: Dist) -> torch.Tensor:
-    """:func:`losses.normalise` with the mean and std of all ranks' selected entries."""
-    if not world.active:
-        return losses.normalise(x, mask)
-    sel = x[mask].double()
-    stats = torch.stack((torch.tensor(float(sel.numel()), dtype=torch.float64), sel.sum(),
-                         (sel * sel).sum()))
-    world.sum_(stats)
-    n = float(stats[0])
-    if n == 0:
-        return x
-    mean = stats[1] / n
-    if n == 1:
-        return x - mean.to(x.dtype)
-    std = torch.sqrt((stats[2] / n - mean * mean).clamp_min(0.0))
-    return ((x - mean.to(x.dtype)) / (std.to(x.dtype) + 1e-8))

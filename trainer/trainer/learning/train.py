@@ -35,9 +35,10 @@ from tqdm import tqdm
 from agent_node.checkpoint import LoadedCheckpoint, load_checkpoint, save_checkpoint
 from agent_node.errors import CheckpointError
 from agent_node.model import ModelConfig, PolicyOutput, UniversalPolicy, images_to_tensor
+from attacker_node.bim import VARIANTS
 from rccmarl_common.contract import Status, command_to_raw, raw_to_command
 from trainer.bags.schema import EpisodeData
-from trainer.cli import guarded, prepare_output
+from trainer.cli import add_config_arguments, config_kwargs, guarded, prepare_output
 from trainer.errors import ConfigError, TrainerError
 from trainer.learning import losses
 from trainer.learning.config import (
@@ -47,6 +48,7 @@ from trainer.learning.config import (
     REG_FORMS,
     TRAIN_ATTACK_LOSSES,
     TRAIN_ATTACK_SOURCES,
+    BCConfig,
     TrainConfig,
 )
 from trainer.learning.distributed import SINGLE, Dist, init_from_env
@@ -610,34 +612,77 @@ def _clone_provenance(rounds: int, seed: int, scenario: str, adv_eps: float, adv
     return {"init_checkpoint_id": init_id, "lineage": [*(init_lineage or []), own]}
 
 
+def _report_round(round_: int, rounds: int, autopilot: bool, roll: dict[str, float],
+                  nll: float, mae: float, samples: int, result: dict[str, float],
+                  writer: Any) -> None:
+    """Log one cloning round, add its figures to ``result`` and TensorBoard (``bc/...``)."""
+    expert = "autopilot" if autopilot else "teacher"
+    driver = expert if round_ == 0 else "policy"
+    ended = int(roll["agents_ended"])
+    # A round can end before any agent does (few samples, long episodes): say so rather than
+    # log a rate of nothing.
+    goals = (f"goal rate {roll['goals'] / ended:.2f} of {ended} agents that ended"
+             if ended else "no agent ended")
+    attacked_ended = int(roll["attacked_agents_ended"])
+    if attacked_ended:
+        goals += (f", {roll['attacked_goals'] / attacked_ended:.2f} of the "
+                  f"{attacked_ended} that ended under attack")
+    _LOG.info("bc round %d/%d (%s drove, %s) | %d samples | nll %.4f | "
+              "mean-action abs error %.4f", round_, rounds, driver, goals, samples, nll, mae)
+    round_stats = {"nll": nll, "mean_abs_error": mae, "samples": float(samples),
+                   "agents_ended": float(ended)}
+    if ended:
+        round_stats["goal_rate"] = roll["goals"] / ended
+        result[f"goal_rate_round{round_}"] = round_stats["goal_rate"]
+    if attacked_ended:
+        round_stats["attacked_goal_rate"] = roll["attacked_goals"] / attacked_ended
+        result[f"attacked_goal_rate_round{round_}"] = round_stats["attacked_goal_rate"]
+    result.update({k: v for k, v in round_stats.items()
+                   if k not in ("goal_rate", "attacked_goal_rate")})
+    if writer is not None:
+        for key, value in round_stats.items():
+            writer.add_scalar(f"bc/{key}", value, round_)
+        writer.flush()
+
+
+def _clone_extra(cfg: BCConfig, samples: int, result: dict[str, float], autopilot: bool,
+                 teacher_id: str, init_id: str | None,
+                 init_lineage: list[dict[str, Any]] | None) -> dict[str, Any]:
+    """The clone checkpoint's ``extra``: its settings, final fit and provenance."""
+    return {"samples": samples, "epochs": cfg.epochs, "dagger_rounds": cfg.dagger_rounds,
+            "seed": cfg.seed, "scenario": cfg.scenario, "final_nll": result["nll"],
+            "final_mean_abs_error": result["mean_abs_error"],
+            "adv_eps": cfg.adv_eps, "adv_steps": cfg.adv_steps,
+            "drive_attack_steps": cfg.drive_attack_steps, "teacher": teacher_id,
+            "note": "behaviour clone (DAgger) of "
+                    + ("sim_node.core.autopilot" if autopilot
+                       else f"the policy {teacher_id}")
+                    + (f", adversarially trained at eps {cfg.adv_eps}"
+                       if cfg.adv_eps > 0 else ""),
+            **_clone_provenance(cfg.dagger_rounds, cfg.seed, cfg.scenario, cfg.adv_eps,
+                                cfg.adv_steps, cfg.drive_attack_steps, teacher_id, init_id,
+                                init_lineage)}
+
+
 def behaviour_clone(
     out_path: str | Path,
-    samples: int = 2000,
-    epochs: int = 6,
-    dagger_rounds: int = 4,
-    minibatch: int = 64,
-    lr: float = 3e-4,
-    seed: int = 0,
-    scenario: str = "S1",
-    max_ticks: int | None = None,
-    steer_noise: float = 0.1,
+    cfg: BCConfig | None = None,
+    *,
     model_config: ModelConfig | None = None,
-    num_threads: int = 2,
     sim_overrides: dict[str, Any] | None = None,
     tb_dir: str | Path | None = None,
-    adv_eps: float = 0.0,
-    adv_steps: int = 2,
     init_model: UniversalPolicy | None = None,
-    teacher: UniversalPolicy | None = None,
-    teacher_id: str = "",
-    drive_attack_steps: int = 0,
     init_id: str | None = None,
     init_lineage: list[dict[str, Any]] | None = None,
+    teacher: UniversalPolicy | None = None,
+    teacher_id: str = "",
 ) -> dict[str, float]:
     """Clone an expert into the Beta policy with DAgger; save with method "bc".
 
-    The expert is the sim's rule-based autopilot, or ``teacher`` (a trained policy: its clean
-    Beta mean is the label, and it drives round 0); with ``adv_eps`` > 0 a teacher is distilled
+    ``cfg`` (:class:`trainer.learning.config.BCConfig`, its defaults if None) holds the run's
+    settings; the keywords are what the run starts from. The expert is the sim's rule-based
+    autopilot, or ``teacher`` (a trained policy: its clean Beta mean is the label, and it
+    drives round 0); with ``adv_eps`` > 0 a teacher is distilled
     into a policy that acts on attacked images as it does on clean ones. ``init_model``
     continues from given weights (e.g. the shipped clone) instead of a seeded initialisation;
     ``adv_eps`` > 0 fits adversarially (:func:`_clone_fit`). ``drive_attack_steps`` > 0: in
@@ -658,26 +703,27 @@ def behaviour_clone(
     from sim_node.core.config import SimConfig
     from sim_node.core.env import IntersectionEnv
 
-    torch.set_num_threads(num_threads)
+    cfg = cfg if cfg is not None else BCConfig()
+    torch.set_num_threads(cfg.num_threads)
     mcfg = model_config if model_config is not None else ModelConfig()
-    seeds = np.random.SeedSequence(seed).spawn(4)
+    seeds = np.random.SeedSequence(cfg.seed).spawn(4)
     model = (init_model if init_model is not None
              else _seeded_model(mcfg, int(seeds[0].generate_state(1)[0])))
     seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
     noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
     shuffle = torch.Generator().manual_seed(int(seeds[3].generate_state(1)[0]))
-    sim_kwargs: dict[str, Any] = {"scenario": scenario, "render_images": True}
-    if max_ticks is not None:
-        sim_kwargs["max_ticks"] = max_ticks
+    sim_kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
+    if cfg.max_ticks is not None:
+        sim_kwargs["max_ticks"] = cfg.max_ticks
     sim_kwargs.update(sim_overrides or {})
     env = IntersectionEnv(SimConfig(**sim_kwargs))
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     drive_attack = None
-    if drive_attack_steps > 0:
+    if cfg.drive_attack_steps > 0:
         from attacker_node.bim import AttackConfig
 
-        drive_attack = AttackConfig(eps=adv_eps, iterations=drive_attack_steps,
-                                    variant="projected", loss="intent", seed=seed)
+        drive_attack = AttackConfig(eps=cfg.adv_eps, iterations=cfg.drive_attack_steps,
+                                    variant="projected", loss="intent", seed=cfg.seed)
     if teacher is not None:
         teacher.eval()
     data = _CloneData()
@@ -688,62 +734,42 @@ def behaviour_clone(
 
         writer = SummaryWriter(str(tb_dir))
     try:
-        for round_ in range(dagger_rounds + 1):
-            roll = _clone_rollouts(env, data, samples, seed_rng, noise_rng, steer_noise,
+        for round_ in range(cfg.dagger_rounds + 1):
+            roll = _clone_rollouts(env, data, cfg.samples, seed_rng, noise_rng, cfg.steer_noise,
                                    None if round_ == 0 else model, teacher, drive_attack)
-            nll, mae = _clone_fit(model, optimizer, data, epochs, minibatch, shuffle,
-                                  adv_eps, adv_steps)
-            expert = "autopilot" if teacher is None else "teacher"
-            driver = expert if round_ == 0 else "policy"
-            ended = int(roll["agents_ended"])
-            # A round can end before any agent does (few samples, long episodes): say so
-            # rather than log a rate of nothing.
-            goals = (f"goal rate {roll['goals'] / ended:.2f} of {ended} agents that ended"
-                     if ended else "no agent ended")
-            attacked_ended = int(roll["attacked_agents_ended"])
-            if attacked_ended:
-                goals += (f", {roll['attacked_goals'] / attacked_ended:.2f} of the "
-                          f"{attacked_ended} that ended under attack")
-            _LOG.info("bc round %d/%d (%s drove, %s) | %d samples | nll %.4f | "
-                      "mean-action abs error %.4f", round_, dagger_rounds, driver, goals,
-                      data.samples, nll, mae)
-            round_stats = {"nll": nll, "mean_abs_error": mae, "samples": float(data.samples),
-                           "agents_ended": float(ended)}
-            if ended:
-                round_stats["goal_rate"] = roll["goals"] / ended
-                result[f"goal_rate_round{round_}"] = round_stats["goal_rate"]
-            if attacked_ended:
-                round_stats["attacked_goal_rate"] = roll["attacked_goals"] / attacked_ended
-                result[f"attacked_goal_rate_round{round_}"] = round_stats["attacked_goal_rate"]
-            result.update({k: v for k, v in round_stats.items()
-                           if k not in ("goal_rate", "attacked_goal_rate")})
-            if writer is not None:
-                for key, value in round_stats.items():
-                    writer.add_scalar(f"bc/{key}", value, round_)
-                writer.flush()
+            nll, mae = _clone_fit(model, optimizer, data, cfg.epochs, cfg.minibatch, shuffle,
+                                  cfg.adv_eps, cfg.adv_steps)
+            _report_round(round_, cfg.dagger_rounds, teacher is None, roll, nll, mae,
+                          data.samples, result, writer)
     finally:
         env.close()
         if writer is not None:
             writer.close()
-    ckpt_id = save_checkpoint(
-        out_path, model, method="bc",
-        extra={"samples": data.samples, "epochs": epochs, "dagger_rounds": dagger_rounds,
-               "seed": seed, "scenario": scenario, "final_nll": result["nll"],
-               "final_mean_abs_error": result["mean_abs_error"],
-               "adv_eps": adv_eps, "adv_steps": adv_steps,
-               "drive_attack_steps": drive_attack_steps, "teacher": teacher_id,
-               "note": "behaviour clone (DAgger) of "
-                       + ("sim_node.core.autopilot" if teacher is None
-                          else f"the policy {teacher_id}")
-                       + (f", adversarially trained at eps {adv_eps}" if adv_eps > 0 else ""),
-               **_clone_provenance(dagger_rounds, seed, scenario, adv_eps, adv_steps,
-                                   drive_attack_steps, teacher_id, init_id, init_lineage)},
-    )
+    ckpt_id = save_checkpoint(out_path, model, method="bc", extra=_clone_extra(
+        cfg, data.samples, result, teacher is None, teacher_id, init_id, init_lineage))
     _LOG.info("behaviour clone saved to %s (id %s)", out_path, ckpt_id)
     return result
 
 
 # ---------------------------------------------------------------------- CLI
+
+
+#: TrainConfig field -> the option names it had before the options were generated
+_ALIASES: dict[str, tuple[str, ...]] = {
+    "update_epochs": ("--epochs",), "num_minibatches": ("--minibatches",),
+    "critic_warmup_iters": ("--critic-warmup",), "attack_eps_ramp_iters": ("--attack-eps-ramp",),
+    "adv_every_k_ticks": ("--adv-every",), "num_threads": ("--threads",),
+}
+#: TrainConfig field -> its allowed values (TrainConfig.validate checks the rest)
+_CHOICES: dict[str, tuple[str, ...]] = {
+    "scenario": ("S1", "S2"), "credit_sign": CREDIT_SIGNS, "reg_form": REG_FORMS,
+    "train_attack_loss": TRAIN_ATTACK_LOSSES, "train_attack_source": TRAIN_ATTACK_SOURCES,
+    "attack_variant": tuple(VARIANTS),
+}
+
+
+#: BCConfig fields set by TrainConfig's options of the same name (--seed, --scenario, ...)
+_BC_SHARED = ("seed", "scenario", "max_ticks", "num_threads")
 
 
 def _add_preset(p: argparse.ArgumentParser) -> None:
@@ -759,12 +785,6 @@ def build_parser() -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--method", required=True, choices=[*METHODS, "bc"])
     _add_preset(p)
-    p.add_argument("--iterations", type=int, default=TrainConfig.iterations)
-    p.add_argument("--episodes-per-iter", type=int, default=TrainConfig.episodes_per_iter)
-    p.add_argument("--memory-size", type=int, default=TrainConfig.memory_size)
-    p.add_argument("--scenario", default="S1", choices=["S1", "S2"])
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--max-ticks", type=int, default=None, help="episode length override")
     p.add_argument("--out", required=True, help="run folder (checkpoints, tb events)")
     p.add_argument("--resume", default=None, help="ckpt_last.pt of the run to continue")
     p.add_argument("--stop-after", type=int, default=None,
@@ -772,67 +792,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-checkpoint", default=None, help="start from these weights")
     p.add_argument("--data", nargs="+", default=None,
                    help="learn offline from these bags (recorded live or by the collector)")
-    p.add_argument("--epochs", type=int, default=TrainConfig.update_epochs)
-    p.add_argument("--minibatches", type=int, default=TrainConfig.num_minibatches)
-    p.add_argument("--credit-sign", default=TrainConfig.credit_sign, choices=CREDIT_SIGNS,
-                   help="penalise (default) the risk an agent adds, or add it as eq. 14 prints")
-    p.add_argument("--critic-warmup", type=int, default=TrainConfig.critic_warmup_iters,
-                   help="first iterations that fit only the critic and safety heads")
-    p.add_argument("--target-kl", type=float, default=TrainConfig.target_kl,
-                   help="stop an epoch before a step whose approx-KL exceeds 1.5x this")
-    p.add_argument("--train-attack-steps", type=int, default=TrainConfig.train_attack_steps,
-                   help="rccmarl: PGD steps (after a random start) of the fresh s_A")
-    p.add_argument("--train-attack-loss", default=TrainConfig.train_attack_loss,
-                   choices=TRAIN_ATTACK_LOSSES,
-                   help="rccmarl: what the fresh s_A maximises: kl (the regulariser's own D) "
-                        "or intent (the evaluation attacker's loss)")
-    p.add_argument("--adv-fraction", type=float, default=TrainConfig.adv_fraction,
-                   help="rccmarl: share of each minibatch's ticks given a fresh s_A")
-    p.add_argument("--train-attack-source", default=TrainConfig.train_attack_source,
-                   choices=TRAIN_ATTACK_SOURCES,
-                   help="rccmarl: fresh (PGD-<train-attack-steps> against the current policy "
-                        "in every minibatch) or stored (Algorithm 1: the collector's BIM-20 "
-                        "adversaries of the collecting policy, maximising "
-                        "--train-attack-loss)")
-    p.add_argument("--reg-coef", type=float, default=TrainConfig.reg_coef,
-                   help="rccmarl: fixed weight of the KL regulariser (alpha adds to it)")
-    p.add_argument("--reg-form", default=TrainConfig.reg_form, choices=REG_FORMS,
-                   help="rccmarl: D compares the full policies (paper: eq. 21's KL), their "
-                        "mean actions at the clean concentration (mean), or the distance of "
-                        "the mean actions (action)")
-    p.add_argument("--mu-pi", type=float, default=TrainConfig.mu_pi,
-                   help="rccmarl: bound on D = sqrt(0.5 KL(clean || attacked)) (C_pi)")
-    p.add_argument("--attack-eps-ramp", type=int, default=TrainConfig.attack_eps_ramp_iters,
-                   help="rccmarl, ernie: grow the training attacks' eps linearly to "
-                        "attack_eps over this many actor iterations (0 = full from the start)")
-    p.add_argument("--multiplier-max", type=float, default=TrainConfig.multiplier_max,
-                   help="rccmarl: cap of the Lagrange multipliers alpha and beta")
-    p.add_argument("--lagrange-lr", type=float, default=TrainConfig.lagrange_lr,
-                   help="rccmarl: step of the multipliers' dual ascent per minibatch (eq. 35; "
-                        "Table 1: 0.01)")
-    p.add_argument("--alpha-init", type=float, default=TrainConfig.alpha_init,
-                   help="rccmarl: starting value of the multiplier alpha (Table 1: 0.01)")
-    p.add_argument("--lr-start", type=float, default=TrainConfig.lr_start,
-                   help="learning rate of the first iteration (Table 1: 1e-4)")
-    p.add_argument("--lr-end", type=float, default=TrainConfig.lr_end,
-                   help="learning rate of the last iteration, reached linearly (Table 1: "
-                        "1e-6; equal to --lr-start for a constant rate)")
-    p.add_argument("--threads", type=int, default=2)
+    # every TrainConfig field but the method and the network shape (the start's, or the
+    # default), under its own name and the shorter names of the commands written before
+    add_config_arguments(p.add_argument_group("TrainConfig (trainer.learning.config)"),
+                         TrainConfig, skip=("method", "model"), aliases=_ALIASES,
+                         choices=_CHOICES)
     p.add_argument("--no-progress", action="store_true")
-    p.add_argument("--bc-samples", type=int, default=2000, help="bc: agent-ticks to clone")
-    p.add_argument("--bc-epochs", type=int, default=6, help="bc: epochs per round")
-    p.add_argument("--bc-dagger-rounds", type=int, default=4,
-                   help="bc: rounds where the policy drives and the autopilot labels")
-    p.add_argument("--bc-adv-eps", type=float, default=0.0,
-                   help="bc: adversarial training at this L-inf budget (0 = plain cloning)")
-    p.add_argument("--bc-adv-steps", type=int, default=2, help="bc: PGD steps of that attack")
+    # every BCConfig field but those TrainConfig's options already set, as --bc-<field>
+    add_config_arguments(p.add_argument_group("BCConfig, --method bc (trainer.learning.config)"),
+                         BCConfig, skip=_BC_SHARED, prefix="bc")
     p.add_argument("--bc-teacher", default=None,
                    help="bc: a checkpoint whose clean Beta mean is the label instead of the "
                         "autopilot's command (it also drives round 0): with --bc-adv-eps, "
                         "robust distillation of that policy")
-    p.add_argument("--bc-drive-attack-steps", type=int, default=0,
-                   help="bc: every second DAgger episode is driven under projected BIM of "
-                        "this many steps at --bc-adv-eps on every agent (0 = never)")
     return p
 
 
@@ -863,22 +835,13 @@ def main(argv: list[str] | None = None) -> int:
         if world.active and args.method == "bc":
             raise TrainerError("behaviour cloning runs in one process; start it without torchrun")
         if args.method == "bc":
-            if not 0.0 <= args.bc_adv_eps <= 1.0 or args.bc_adv_steps < 0:
-                raise TrainerError("--bc-adv-eps must be in [0, 1] and --bc-adv-steps >= 0")
-            if args.bc_drive_attack_steps < 0 or (args.bc_drive_attack_steps > 0
-                                                  and args.bc_adv_eps <= 0.0):
-                raise TrainerError("--bc-drive-attack-steps must be >= 0, and > 0 only with "
-                                   "--bc-adv-eps > 0 (the attack's budget)")
+            bc = BCConfig(**{name: getattr(args, name) for name in _BC_SHARED},
+                          **config_kwargs(BCConfig, args, skip=_BC_SHARED, prefix="bc"))
             start = (load_checkpoint(args.init_checkpoint)
                      if args.init_checkpoint is not None else None)
             teacher = load_checkpoint(args.bc_teacher) if args.bc_teacher is not None else None
             behaviour_clone(
-                Path(args.out) / "ckpt_last.pt", samples=args.bc_samples,
-                epochs=args.bc_epochs, dagger_rounds=args.bc_dagger_rounds, seed=args.seed,
-                scenario=args.scenario,
-                max_ticks=args.max_ticks, num_threads=args.threads,
-                tb_dir=Path(args.out) / "tb", adv_eps=args.bc_adv_eps,
-                adv_steps=args.bc_adv_steps,
+                Path(args.out) / "ckpt_last.pt", bc, tb_dir=Path(args.out) / "tb",
                 init_model=None if start is None else start.model,
                 init_id=None if start is None else start.checkpoint_id,
                 init_lineage=(None if start is None else
@@ -886,7 +849,6 @@ def main(argv: list[str] | None = None) -> int:
                 teacher=None if teacher is None else teacher.model,
                 teacher_id=("" if teacher is None
                             else f"{args.bc_teacher} (id {teacher.checkpoint_id})"),
-                drive_attack_steps=args.bc_drive_attack_steps,
             )
             return 0
         model_config = ModelConfig()
@@ -895,22 +857,8 @@ def main(argv: list[str] | None = None) -> int:
             model_config = load_checkpoint(args.init_checkpoint).config
         elif args.resume is not None:
             model_config = load_checkpoint(args.resume).config
-        cfg = TrainConfig(
-            method=args.method, seed=args.seed, scenario=args.scenario,
-            iterations=args.iterations, episodes_per_iter=args.episodes_per_iter,
-            memory_size=args.memory_size, max_ticks=args.max_ticks,
-            update_epochs=args.epochs, num_minibatches=args.minibatches,
-            credit_sign=args.credit_sign, critic_warmup_iters=args.critic_warmup,
-            target_kl=args.target_kl, train_attack_steps=args.train_attack_steps,
-            adv_fraction=args.adv_fraction, mu_pi=args.mu_pi,
-            reg_coef=args.reg_coef, reg_form=args.reg_form,
-            train_attack_loss=args.train_attack_loss,
-            train_attack_source=args.train_attack_source,
-            multiplier_max=args.multiplier_max, attack_eps_ramp_iters=args.attack_eps_ramp,
-            lagrange_lr=args.lagrange_lr, lr_start=args.lr_start, lr_end=args.lr_end,
-            alpha_init=args.alpha_init,
-            num_threads=args.threads, model=model_config,
-        )
+        cfg = TrainConfig(method=args.method, model=model_config,
+                          **config_kwargs(TrainConfig, args, skip=("method", "model")))
         trainer = Trainer(cfg, args.out, init_checkpoint=args.init_checkpoint, data=args.data,
                           progress=not args.no_progress, world=world)
         if args.resume is not None:

@@ -13,7 +13,7 @@ The live path (the ROS graph: sim node, agent nodes, recorder) produces the same
 :class:`~trainer.bags.schema.EpisodeData` through a recorded bag and :mod:`trainer.bags.dataset`;
 the trainer takes either (``python -m trainer.train --data BAG ...``). Episodes collected here can
 be written to a bag with the live system's topics (:func:`write_bag`, ``python -m
-trainer.collector --out BAG``).
+trainer.collect --out BAG``).
 
 Randomness: one numpy Generator samples the actions, another draws the episode seeds of the
 env (the env seed sequence); both are in :meth:`Collector.state_dict` so a resumed training
@@ -35,7 +35,6 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import UniversalPolicy, raw_to_command
-from rccmarl_common.contract import Status
 from trainer.bags.schema import EpisodeData, initial_risk_extra
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.learning.config import TrainConfig
@@ -241,6 +240,10 @@ class Collector:
                 np.array([bool(res.dones.get(v, False)) and alive[i]
                           for i, v in enumerate(vids)])
             )
+            rows.setdefault("truncations", []).append(
+                np.array([bool(res.truncations.get(v, False)) and alive[i]
+                          for i, v in enumerate(vids)])
+            )
             rows.setdefault("alive", []).append(alive)
             rows.setdefault("p_tot", []).append(p_tot)
             rows.setdefault("credit", []).append(credit)
@@ -257,7 +260,7 @@ class Collector:
             )
             if all_done:
                 # A time-limit end is a truncation (bootstrapped), not a terminal state.
-                truncated = any(int(next_obs[v].status) == Status.TIME_LIMIT for v in vids)
+                truncated = any(res.truncations.get(v, False) for v in vids)
                 break
             if budget is not None and samples >= budget:
                 truncated = True
@@ -269,8 +272,7 @@ class Collector:
         # Value and safety of the state after the last row: bootstrap of a truncated end.
         # (a vehicle at its time limit is bootstrapped as alive)
         f_view = observe(final_obs, vids)
-        f_alive = f_view.alive | np.array(
-            [int(final_obs[v].status) == Status.TIME_LIMIT for v in vids], bool)
+        f_alive = f_view.alive | arrays["truncations"][-1]
         f_out = policy_step(self.model, dataclasses.replace(f_view, alive=f_alive)).out
         extra: dict[str, npt.NDArray[Any]] = {
             "bootstrap_values": f_out.value.numpy().astype(np.float32),
@@ -379,13 +381,13 @@ def write_bag(path: str | os.PathLike[str], episodes: list[EpisodeData],
     return write_episodes(path, episodes, checkpoint_id=checkpoint_id, writer_name="collector")
 
 
-@guarded("python -m trainer.collector")
+@guarded("python -m trainer.collect")
 def main(argv: list[str] | None = None) -> int:
-    """CLI: ``python -m trainer.collector --episodes 4 --out bags/run1 [--checkpoint P]``."""
+    """CLI: ``python -m trainer.collect --episodes 4 --out bags/run1 [--checkpoint P]``."""
     from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 
     parser = argparse.ArgumentParser(
-        prog="python -m trainer.collector",
+        prog="python -m trainer.collect",
         description="Collect episodes and write them as a rosbag2: in-process (no ROS) by "
         "default, or with --live through the ROS nodes (sim, agents, recorder); "
         "`python -m trainer.train --data BAG` learns from either.",
