@@ -40,24 +40,22 @@ import torch
 from agent_node.checkpoint import default_checkpoint_path, load_checkpoint
 from trainer.live.live_eval import LiveEvalConfig, run_live_eval
 from trainer.reporting.episodes import EpisodeTask, episode_to_json
-from trainer.reporting.evaluate import CONDITIONS as CONDS
-from trainer.reporting.evaluate import V2V_SENDERS, EvalConfig, _Runner
+from trainer.reporting.evaluate import CheckpointRunner, EvalConfig
 
 CONDITIONS = ("none", "all")
 PAPER = ("none", "agent1", "agent2", "agent3", "all")
 PAPER_EPISODES = 50
 
 
-def _run(model: Any, cfg: EvalConfig, cond: str, seeds: list[int]
+def _run(ck: Any, cfg: EvalConfig, cond: str, seeds: list[int]
          ) -> tuple[float, list[Any]]:
     """Wall seconds and episodes of ``seeds`` under ``cond`` (a fresh runner: sims built
     before the clock starts)."""
-    runner = _Runner(model, cfg)
+    runner = CheckpointRunner(ck.model, cfg)
     for i in range(cfg.batch):
         runner.episodes.env(i)
     start = time.perf_counter()
-    eps = runner.episodes.run([EpisodeTask(s) for s in seeds], CONDS[cond], V2V_SENDERS.get(
-        cond, ()), cond == "all")
+    eps = runner.run_condition(cond, [EpisodeTask(s) for s in seeds], ck.checkpoint_id)
     wall = time.perf_counter() - start
     runner.close()
     return wall, eps
@@ -80,7 +78,7 @@ def main() -> None:
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     torch.set_num_threads(args.threads)
-    model = load_checkpoint(args.checkpoint).model
+    ck = load_checkpoint(args.checkpoint)
     seeds = [args.seed + i for i in range(args.episodes)]
 
     lines = [f"evaluation, S1, {args.max_ticks} ticks per episode, BIM-{args.iterations} "
@@ -93,7 +91,7 @@ def main() -> None:
     for batch in (1, args.batch):
         cfg = EvalConfig(iterations=args.iterations, max_ticks=args.max_ticks, batch=batch)
         for cond in CONDITIONS:
-            walls[(batch, cond)], runs[(batch, cond)] = _run(model, cfg, cond, seeds)
+            walls[(batch, cond)], runs[(batch, cond)] = _run(ck, cfg, cond, seeds)
             sec = walls[(batch, cond)] / args.episodes
             lines.append(f"{f'in-process, --batch {batch}':<44} {cond:<9} {args.episodes:>8} "
                          f"{sec:>10.2f} {60.0 / sec:>13.1f}")
@@ -109,7 +107,7 @@ def main() -> None:
              f"{walls[(1, 'all')] / walls[(args.batch, 'all')]:.2f}"]
     if not args.no_protocol:
         cfg = EvalConfig(iterations=args.iterations, batch=args.batch)
-        _, full = _run(model, cfg, "none", seeds)
+        _, full = _run(ck, cfg, "none", seeds)
         length = sum(e.ticks for e in full) / len(full)
         short = replace(cfg, max_ticks=args.max_ticks)
         total = 0.0
@@ -117,7 +115,7 @@ def main() -> None:
             if (args.batch, cond) in walls:
                 wall, eps = walls[(args.batch, cond)], runs[(args.batch, cond)]
             else:
-                wall, eps = _run(model, short, cond, seeds)
+                wall, eps = _run(ck, short, cond, seeds)
             per_tick = wall / sum(e.ticks for e in eps)
             total += per_tick * length * PAPER_EPISODES
             lines.append(f"  {cond:<7} {per_tick * 1e3:7.1f} ms per episode-tick")

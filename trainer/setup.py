@@ -27,8 +27,8 @@ setup(
             "train = trainer.learning.train:main",
             "collect = trainer.rollout.collector:main",
             "evaluate = trainer.reporting.evaluate:main",
-            "aggregate = trainer.reporting.seeds:main",
-            "pack_episodes = trainer.reporting.records:main",
+            "aggregate = trainer.reporting.aggregate:main",
+            "pack_episodes = trainer.reporting.pack_episodes:main",
             "breakdown = trainer.reporting.breakdown:main",
             "bag_repair = trainer.bags.repair:main",
             "bag_compare = trainer.bags.compare:main",
@@ -37,6 +37,7 @@ setup(
             "render_episode = trainer.reporting.render_episode:main",
             "feature_spread = trainer.reporting.feature_spread:main",
             "verdicts = trainer.reporting.verdicts:main",
+            "cbf_threshold = trainer.cbf_threshold:main",
         ],
     },
 )

@@ -16,7 +16,7 @@ pytest.importorskip("pybullet")
 
 REPO = Path(__file__).resolve().parents[2]
 #: a shipped, trained checkpoint: its attention module 1 listens to the neighbours
-CHECKPOINT = REPO / "models" / "S1" / "mappo" / "seed0.pt"
+CHECKPOINT = REPO / "models" / "S1_adv_start" / "mappo" / "seed0.pt"
 
 
 @pytest.fixture(scope="module")

@@ -187,7 +187,7 @@ def test_a_partial_last_line_is_dropped_and_a_damaged_one_named(
 def test_reuse_reads_other_folders_and_packed_archives(ckpts: list[str], full_run: Path,
                                                        tmp_path: Path,
                                                        capsys: pytest.CaptureFixture[str]) -> None:
-    from trainer.reporting.records import main as pack_main
+    from trainer.reporting.pack_episodes import main as pack_main
 
     base = ["--checkpoints", ckpts[0], "--labels", "MAPPO", *_FAST[2:], "--conditions",
             "none,all"]
@@ -290,3 +290,34 @@ def test_the_random_start_is_settable_and_keys_the_records(ckpts: list[str],
     again = json.loads((tmp_path / "rs2" / "results.json").read_text())
     assert again["methods"]["M"]["conditions"]["all"]["episodes"][0] == wide  # seeded
     assert main([*base[:-2], "--out", str(tmp_path / "rs3"), "--random-start", "-1"]) == 2
+
+
+def test_every_eval_config_field_is_an_option_of_both_evaluations() -> None:
+    """The evaluation options are EvalConfig's fields (issue 33 item 4), each with its comment
+    as help; the live evaluation has all but --batch (it steps one episode at a time)."""
+    import argparse
+    from dataclasses import fields
+
+    from trainer.reporting.evaluate import (
+        DEFAULT_BATCH,
+        EvalConfig,
+        add_eval_arguments,
+        eval_config_from_args,
+    )
+
+    for batch in (True, False):
+        parser = argparse.ArgumentParser()
+        add_eval_arguments(parser, episodes=3, batch=batch)
+        actions = {a.dest: a for a in parser._actions}
+        for f in fields(EvalConfig):
+            if f.name == "batch" and not batch:
+                assert "batch" not in actions
+                continue
+            assert f.name in actions, f"EvalConfig.{f.name} has no option"
+            assert not str(actions[f.name].help).startswith("(default"), f.name
+        args = parser.parse_args(["--conditions", "none, v2v2", "--random-start", "0.05",
+                                  "--max-ticks", "9", "--v2v-loss", "kl"])
+        cfg = eval_config_from_args(args)
+        assert cfg.conditions == ("none", "v2v2") and cfg.random_start == 0.05
+        assert cfg.max_ticks == 9 and cfg.v2v_loss == "kl" and cfg.episodes == 3
+        assert cfg.batch == (DEFAULT_BATCH if batch else 1)

@@ -57,7 +57,7 @@ def test_a_clear_gain_is_a_verdict_and_no_gain_is_not_distinguishable(tmp_path: 
 def test_the_pairing_is_by_episode_seed_and_other_episodes_are_refused(tmp_path: Path) -> None:
     folders = [_folder(tmp_path, 0, 5.0), _folder(tmp_path, 1, 5.0, seeds=[1, 2, 3, 4])]
     from trainer.errors import TrainerError
-    from trainer.reporting.seeds import load_results
+    from trainer.reporting.aggregate import load_results
 
     results = [load_results(f) for f in folders]
     with pytest.raises(TrainerError, match="other episode seeds"):

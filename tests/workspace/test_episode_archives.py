@@ -20,7 +20,8 @@ from trainer.reporting.records import episode_key, read_record
 REPO = Path(__file__).resolve().parents[2]
 ARCHIVES = {p.name.split(".")[0]: p
             for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
-#: the seed tables' label of each ``--method`` folder under models/<scenario>/
+#: the seed tables' label of each ``--method`` folder under models/<scenario>_adv_start/ (the
+#: tables of docs/seed_tables are the warm-start runs, every method from the adversarial clone)
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
 #: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss); each table names its variant
 PROTOCOL = {"eps": 0.1, "iterations": 20, "loss": "intent", "max_ticks": None}
@@ -81,7 +82,7 @@ def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
     for folder, label in LABELS.items():
         if label not in normal:
             continue
-        seeds = sorted((REPO / "models" / scenario / folder).glob("seed*.pt"))
+        seeds = sorted((REPO / "models" / f"{scenario}_adv_start" / folder).glob("seed*.pt"))
         assert seeds, f"{label} is in the {scenario} table but has no checkpoint"
 
         def cells(cond: str) -> list[str]:

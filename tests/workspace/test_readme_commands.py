@@ -436,7 +436,7 @@ def test_live_eval_runs_the_five_conditions_by_default(monkeypatch):
 
     args = dry_parse(module_main("trainer.live_eval", monkeypatch),
                      ["--checkpoint", "a.pt", "--out", "x"], "live_eval", monkeypatch)
-    assert args.conditions.split(",") == list(CONDITIONS) and len(CONDITIONS) == 5
+    assert tuple(args.conditions) == tuple(CONDITIONS) and len(CONDITIONS) == 5
     shipped = str(REPO / "agent_node/agent_node/data/default.pt")
     live = LiveEvalConfig(checkpoints=(shipped,), labels=("A",), out="x")
     assert live.evaluation.conditions == tuple(CONDITIONS)

@@ -1,6 +1,6 @@
-"""``python -m trainer.aggregate``: runs :func:`trainer.reporting.seeds.main`."""
+"""``python -m trainer.aggregate``: runs :func:`trainer.reporting.aggregate.main`."""
 
-from trainer.reporting.seeds import main
+from trainer.reporting.aggregate import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

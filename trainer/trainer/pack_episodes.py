@@ -1,6 +1,6 @@
-"""``python -m trainer.pack_episodes``: runs :func:`trainer.reporting.records.main`."""
+"""``python -m trainer.pack_episodes``: runs :func:`trainer.reporting.pack_episodes.main`."""
 
-from trainer.reporting.records import main
+from trainer.reporting.pack_episodes import main
 
 if __name__ == "__main__":
     raise SystemExit(main())

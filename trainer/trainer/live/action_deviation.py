@@ -44,7 +44,7 @@ from attacker_node.bim import DEFAULT_VARIANT
 from rccmarl_common import contract as wire
 from rccmarl_common.processes import ProcessError
 from trainer.bags.bagio import BagError, deserialize, open_bag, stamp_to_ns
-from trainer.cli import add_attack_arguments, existing_file, guarded, prepare_output
+from trainer.cli import add_attack_arguments, existing_file, guarded, load_policy, prepare_output
 from trainer.errors import TrainerError
 from trainer.live.live_eval import (
     AGENT_IDS,
@@ -264,13 +264,9 @@ def write_figure(path: Path, rows: list[list[Any]], episode: int, title: str) ->
 
 def compute(cfg: DeviationConfig) -> dict[str, Any]:
     """Run the whole Fig. 8 pipeline; write the CSV, the figure and the JSON summary."""
-    from agent_node.checkpoint import CheckpointError, load_checkpoint
 
     clean = _read_clean(cfg.bag)
-    try:
-        ck_id = load_checkpoint(cfg.checkpoint).checkpoint_id
-    except CheckpointError as exc:
-        raise TrainerError(f"cannot load checkpoint {cfg.checkpoint}: {exc}") from exc
+    ck_id = load_policy(cfg.checkpoint).checkpoint_id
     theirs = sorted({c.checkpoint_id for c in clean.controls.values()})
     if theirs != [ck_id]:
         raise TrainerError(f"{cfg.bag} was recorded with checkpoint(s) {theirs}, not "

@@ -11,6 +11,14 @@ claimed exactly; ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``), the recorder
 ``none``: frames pass through byte for byte), the three agents (camera remapped to
 ``camera/image_attacked``, the evaluated checkpoint) and last the simulator (``episodes:=N
 seed:=S``; episode ``i`` uses seed ``S + i`` in every condition, as the in-process evaluation).
+A V2V condition (``v2v1``, ``v2v2``, ``v2v3``, ``v2v_all``, ``camera_v2v_all``) adds a second
+attacker node, ``feature_attacker`` (``channel:=features``, the condition's senders as
+targets), in the middle of every ``/vehicle_k/features``, and the agents read their
+neighbours from ``features_attacked`` (``peer_features``); its budget unit is the checkpoint's
+clean feature spread, measured in-process once per checkpoint as the in-process evaluation
+measures it (``--spread-episodes`` from ``--spread-seed``) and written to
+``<out>/spread/<label>.json``.
+
 When the simulator exits it stops the other nodes with SIGTERM, then computes the metrics from
 the recorded bags with :func:`trainer.reporting.evaluate.results_from_bags` and writes the same
 tables, figures and ``results.json`` as ``trainer.reporting.evaluate``
@@ -47,11 +55,12 @@ from rccmarl_common.processes import (
     publisher,
     subscription,
 )
-from trainer.cli import existing_file, guarded, prepare_output, unique_labels
+from trainer.cli import existing_file, guarded, load_policy, prepare_output, unique_labels
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import (
     CONDITIONS,
     V2V_SENDERS,
+    CheckpointRunner,
     EvalConfig,
     add_eval_arguments,
     eval_config_from_args,
@@ -59,8 +68,9 @@ from trainer.reporting.evaluate import (
     write_outputs,
 )
 
-__all__ = ["LiveEvalConfig", "NodeStartError", "agent_ready", "attacker_ready", "node_group",
-           "recorder_ready", "run_live_eval", "main"]
+__all__ = ["LiveEvalConfig", "NodeStartError", "agent_ready", "attacker_ready",
+           "feature_attacker_params", "feature_attacker_ready", "measure_spread_file",
+           "node_group", "recorder_ready", "run_live_eval", "main"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -68,6 +78,8 @@ AGENT_IDS = (1, 2, 3)
 #: Fully qualified names of the nodes whose endpoints mean "ready".
 RECORDER_NODE = "/recorder"
 ATTACKER_NODE = "/attacker"
+#: the node name of the V2V conditions' features man in the middle
+FEATURE_ATTACKER = "feature_attacker"
 
 
 class NodeStartError(TrainerError):
@@ -94,6 +106,13 @@ def attacker_ready(vehicles: Sequence[int] = AGENT_IDS, shadow: bool = False) ->
     return [publisher(wire.vehicle_topic(k, leaf), node=ATTACKER_NODE) for k in vehicles]
 
 
+def feature_attacker_ready(vehicles: Sequence[int] = AGENT_IDS) -> list[Endpoint]:
+    """The features man in the middle is ready when its ``features_attacked`` publishers exist
+    (made once its checkpoint and spread are loaded)."""
+    return [publisher(wire.vehicle_topic(k, wire.LEAF_ATTACKED_FEATURES),
+                      node=f"/{FEATURE_ATTACKER}") for k in vehicles]
+
+
 def agent_ready(vehicle_id: int) -> Endpoint:
     """Agent ``vehicle_id`` is ready when its control publisher exists (made once its
     checkpoint is loaded)."""
@@ -102,17 +121,33 @@ def agent_ready(vehicle_id: int) -> Endpoint:
 
 
 def agent_nodes(group: ProcessGroup, checkpoint: str, prefix: str = "agent",
-                neighbour_timeout_s: float = 5.0,
-                verify_states: bool = True) -> list[ManagedProcess]:
+                neighbour_timeout_s: float = 5.0, verify_states: bool = True,
+                peer_features: str = wire.LEAF_FEATURES) -> list[ManagedProcess]:
     """Start the three agents with their camera remapped to ``camera/image_attacked``
-    (``verify_states`` false: they act on replayed, not freshly signed, states)."""
+    (``verify_states`` false: they act on replayed, not freshly signed, states), reading
+    their neighbours' features from ``/vehicle_j/<peer_features>``."""
     return [group.start(f"{prefix}{k}", "agent_node", "agent",
                         namespace=wire.vehicle_namespace(k),
                         params={"vehicle_id": k, "checkpoint": checkpoint,
                                 "neighbour_timeout_s": neighbour_timeout_s,
-                                "verify_states": verify_states},
+                                "verify_states": verify_states,
+                                "peer_features": peer_features},
                         remaps={wire.LEAF_IMAGE: wire.LEAF_ATTACKED_IMAGE})
             for k in AGENT_IDS]
+
+
+def feature_attacker_params(senders: Sequence[int], checkpoint: str, spread_file: str,
+                            ev: EvalConfig, gather_s: float) -> dict[str, Any]:
+    """Parameters of the features man in the middle for one V2V condition: the in-process
+    evaluation's V2V attack (:meth:`EvalConfig.v2v_attack`) on ``senders``, holding a tick
+    until every vehicle's message is in for at most ``gather_s``."""
+    attack = ev.v2v_attack()
+    return {"channel": "features", "targets": list(senders), "checkpoint": checkpoint,
+            "spread_file": spread_file, "gather_s": float(gather_s),
+            "v2v_eps": float(attack.eps),
+            "v2v_iterations": int(attack.iterations), "loss": attack.loss,
+            "seed": int(attack.seed),
+            "random_start": _random_start_param(attack.random_start)}
 
 
 def attacker_params(targets: Sequence[int], checkpoint: str, eps: float, iterations: int,
@@ -122,7 +157,12 @@ def attacker_params(targets: Sequence[int], checkpoint: str, eps: float, iterati
     loss's default)."""
     return {"targets": list(targets), "eps": float(eps), "iterations": int(iterations),
             "variant": variant, "loss": loss, "checkpoint": checkpoint, "seed": int(seed),
-            "random_start": -1.0 if random_start is None else float(random_start)}
+            "random_start": _random_start_param(random_start)}
+
+
+def _random_start_param(width: float | None) -> float:
+    """The attacker node's ``random_start`` parameter: < 0 for the loss's default (None)."""
+    return -1.0 if width is None else float(width)
 
 
 @dataclass(frozen=True)
@@ -158,28 +198,46 @@ class LiveEvalConfig:
         for path in self.checkpoints:
             if not Path(path).is_file():
                 raise TrainerError(f"checkpoint {path} does not exist")
-        v2v = [c for c in self.evaluation.conditions if c in V2V_SENDERS]
-        if v2v:
-            raise TrainerError(f"conditions {v2v} attack the V2V channel: the live evaluation "
-                               "runs the camera conditions only; run them in-process with "
-                               "python -m trainer.evaluate")
 
     def bag_path(self, label: str, condition: str) -> Path:
         """Where the bag of one method and condition is recorded."""
         return Path(self.out) / "bags" / f"{_safe(label)}_{condition}"
+
+    def spread_path(self, label: str) -> Path:
+        """Where the V2V conditions' feature spread of one method is written."""
+        return Path(self.out) / "spread" / f"{_safe(label)}.json"
 
 
 def _safe(label: str) -> str:
     return "".join(ch if ch.isalnum() or ch in "-_" else "_" for ch in label)
 
 
+def measure_spread_file(cfg: LiveEvalConfig, checkpoint: str, label: str) -> Any:
+    """The checkpoint's clean feature spread (the V2V budget's unit), measured in-process by
+    :class:`trainer.reporting.evaluate.CheckpointRunner` (as the in-process evaluation
+    measures it) and written to :meth:`LiveEvalConfig.spread_path`; returns the
+    :class:`attacker_node.v2v.FeatureSpread`."""
+    ck = load_policy(checkpoint)
+    runner = CheckpointRunner(ck.model, cfg.evaluation)
+    try:
+        spread = runner.feature_spread(ck.checkpoint_id)
+    finally:
+        runner.close()
+    path = cfg.spread_path(label)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    spread.save(path)
+    return spread
+
+
 def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: str,
                   domain: DomainClaim) -> dict[str, Any]:
     """Run one method under one condition through ROS on ``domain``; return its timings
-    (seconds) and the ticks of each episode as the sim logged them."""
+    (seconds) and the ticks of each episode as the sim logged them. A V2V condition needs
+    the method's spread file (:func:`measure_spread_file`) written first."""
     bag = cfg.bag_path(label, condition)
     logs = Path(cfg.out) / "logs" / f"{_safe(label)}_{condition}"
     targets = [i + 1 for i in CONDITIONS[condition]]
+    senders = [i + 1 for i in V2V_SENDERS.get(condition, ())]
     t0 = time.perf_counter()
     with node_group(logs, domain) as group:
         rec = group.start("record", "trainer", "record",
@@ -189,6 +247,18 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                           params=attacker_params(targets, checkpoint, ev.eps, ev.iterations,
                                                  ev.variant, ev.loss, ev.seed,
                                                  ev.random_start))
+        attackers = [att]
+        ready = attacker_ready()
+        if senders:
+            attackers.append(group.start(
+                FEATURE_ATTACKER, "attacker_node", "attacker",
+                # half the agents' wait: a tick missing a message is passed on clean
+                # before its receivers give up on it
+                params=feature_attacker_params(senders, checkpoint,
+                                               str(cfg.spread_path(label)), ev,
+                                               0.5 * cfg.neighbour_timeout_s),
+                remaps={"__node": FEATURE_ATTACKER}))
+            ready += feature_attacker_ready()
         sim_params: dict[str, Any] = {"scenario": ev.scenario, "seed": ev.seed,
                                       "episodes": ev.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
@@ -202,13 +272,15 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
         sim = group.start("sim", "sim_node", "sim", params=sim_params)
         group.wait_ready(recorder_ready([wire.TOPIC_STEP_INFO,
                                          wire.vehicle_topic(3, wire.LEAF_STATE)])
-                         + attacker_ready(), cfg.start_timeout_s, watch=[rec, att, sim])
-        agents = agent_nodes(group, checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s)
+                         + ready, cfg.start_timeout_s, watch=[rec, *attackers, sim])
+        agents = agent_nodes(group, checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s,
+                             peer_features=(wire.LEAF_ATTACKED_FEATURES if senders
+                                            else wire.LEAF_FEATURES))
         group.wait_ready([agent_ready(k) for k in AGENT_IDS], cfg.start_timeout_s,
-                         watch=[rec, att, sim, *agents])
+                         watch=[rec, *attackers, sim, *agents])
         t_sim = time.perf_counter()
         rc = group.wait_exit(sim, cfg.episode_timeout_s * cfg.evaluation.episodes,
-                             watch=[rec, att, *agents])
+                             watch=[rec, *attackers, *agents])
         sim_s = time.perf_counter() - t_sim
         if rc != 0:
             raise NodeStartError(f"sim failed (exit status {rc}); log tail "
@@ -245,8 +317,6 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
 
 def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     """Run every method x condition through ROS; write and return the serialised results."""
-    from agent_node.checkpoint import CheckpointError, load_checkpoint
-
     for label in cfg.labels:
         for cond in cfg.evaluation.conditions:
             if cfg.bag_path(label, cond).exists():
@@ -254,16 +324,19 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
                                    "never overwrites); choose another --out or remove it")
     infos = []
     for path in cfg.checkpoints:
-        try:
-            ck = load_checkpoint(path)
-        except CheckpointError as exc:
-            raise TrainerError(f"cannot load checkpoint {path}: {exc}") from exc
+        ck = load_policy(path)
         infos.append({"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,
                       "method": ck.method})
     timing: dict[str, dict[str, float]] = {}
     groups, labels, conds = [], [], []
+    spreads: dict[str, Any] = {}
     k = 0
     for label, path in zip(cfg.labels, cfg.checkpoints):
+        if any(c in V2V_SENDERS for c in cfg.evaluation.conditions):
+            spreads[label] = measure_spread_file(cfg, path, label)
+            _LOG.info("%s: feature spread of %d clean episodes from seed %d -> %s", label,
+                      cfg.evaluation.spread_episodes, cfg.evaluation.spread_seed,
+                      cfg.spread_path(label))
         for cond in cfg.evaluation.conditions:
             # a domain per condition: consecutive runs never meet each other's late messages
             with claim_domain(None if cfg.domain_id is None else cfg.domain_id + k) as domain:
@@ -276,6 +349,8 @@ def run_live_eval(cfg: LiveEvalConfig) -> dict[str, Any]:
     results = results_from_bags(groups, labels, conds, cfg.evaluation)
     for label, info in zip(cfg.labels, infos):
         results["methods"][label].update(info)
+        if label in spreads:
+            results["methods"][label]["v2v_spread"] = spreads[label].to_json()
     results["seeds"] = cfg.evaluation.episode_seeds()
     results["source"] = "live ROS (bags)"
     results["seconds_per_episode"] = {key: t["episodes_s"] / cfg.evaluation.episodes

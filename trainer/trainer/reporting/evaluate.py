@@ -64,7 +64,8 @@ from attacker_node.bim import DEFAULT_VARIANT
 from attacker_node.errors import AttackError
 from attacker_node.v2v import DEFAULT_V2V_EPS, FeatureSpread, V2VAttackConfig
 from trainer.cli import (
-    add_attack_arguments,
+    add_config_arguments,
+    config_kwargs,
     existing_file,
     guarded,
     positive_int,
@@ -85,6 +86,7 @@ from trainer.reporting.records import RecordFile, record_files
 
 __all__ = [
     "CONDITIONS",
+    "CheckpointRunner",
     "PAPER_CONDITIONS",
     "V2V_SENDERS",
     "EvalConfig",
@@ -148,23 +150,26 @@ DEFAULT_BATCH = 8
 class EvalConfig:
     """Settings of one evaluation run (stored in ``results.json``)."""
 
-    scenario: str = "S1"
-    episodes: int = 50
-    seed: int = 0
-    eps: float = 0.1
-    iterations: int = 20
-    variant: str = DEFAULT_VARIANT
-    loss: str = "intent"
+    scenario: str = "S1"  # the sim's scenario (S1, S2)
+    episodes: int = 50  # episodes per method and condition
+    seed: int = 0  # episode i of every method and condition uses seed + i
+    eps: float = 0.1  # the camera attack's L-inf budget (pixel units in [0, 1])
+    iterations: int = 20  # BIM iterations of the camera attack (0: no attack)
+    variant: str = DEFAULT_VARIANT  # BIM variant: projected (the protocol's) or paper (eq. 6)
+    loss: str = "intent"  # what the camera attack maximises (intent, kl, eq7)
     #: half-width of the attack's uniform random start (pixels); None: the loss's default
     random_start: float | None = None
+    #: the conditions run: none, agent1, agent2, agent3, all (the paper's five, the
+    #: default), v2v1, v2v2, v2v3, v2v_all, camera_v2v_all
     conditions: tuple[str, ...] = PAPER_CONDITIONS
-    max_ticks: int | None = None
-    #: the V2V feature attack (attacker_node.v2v), for the ``v2v*`` conditions
+    max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
+    #: the V2V feature attack's L-inf budget in units of each feature dimension's clean spread
     v2v_eps: float = DEFAULT_V2V_EPS
-    v2v_iterations: int = 10
-    v2v_loss: str = "intent"
-    #: the clean episodes measuring each checkpoint's feature spread (the V2V budget's unit)
+    v2v_iterations: int = 10  # V2V PGD steps
+    v2v_loss: str = "intent"  # what the V2V attack maximises (intent, kl, eq7)
+    #: clean episodes measuring each checkpoint's feature spread (the V2V budget's unit)
     spread_episodes: int = 5
+    #: env seed of the first of them (40000-40009 are reserved for it, docs/protocol.md)
     spread_seed: int = 40000
     #: episodes stepped together (trainer.reporting.episodes): an episode's bits depend on
     #: its seed and this, so it is part of every record's settings where it is not 1
@@ -304,9 +309,10 @@ class EpisodeRecord:
         self.entries[(checkpoint_id, condition, e.seed)] = e
 
 
-class _Runner:
+class CheckpointRunner:
     """The :class:`trainer.reporting.episodes.EpisodeRunner` of one model under ``cfg``, and
-    its V2V budget unit (measured on first use)."""
+    its V2V budget unit (measured on first use): what the evaluation and the benchmarks run
+    episodes with (:meth:`run_condition`)."""
 
     def __init__(self, model: Any, cfg: EvalConfig) -> None:
         from attacker_node.bim import AttackConfig
@@ -333,6 +339,16 @@ class _Runner:
             self.spread = measure_spread(self.episodes.env(0), self.model, checkpoint_id,
                                          self.cfg.spread_episodes, self.cfg.spread_seed)
         return self.spread
+
+    def run_condition(
+        self, cond: str, tasks: list[EpisodeTask], checkpoint_id: str,
+        finished: Callable[[EpisodeMetrics], None] | None = None,
+    ) -> list[EpisodeMetrics]:
+        """The episodes of ``tasks`` under condition ``cond`` (a key of :data:`CONDITIONS`)."""
+        senders = V2V_SENDERS.get(cond, ())
+        return self.episodes.run(
+            tasks, CONDITIONS[cond], senders, cond in DEVIATION_CONDITIONS,
+            self.feature_spread(checkpoint_id) if senders else None, finished)
 
     def close(self) -> None:
         """Release the simulators."""
@@ -402,7 +418,7 @@ def evaluate_checkpoints(
     bar = tqdm(total=total, desc="evaluate", unit="ep", disable=not progress)
     try:
         for label, path, ck in zip(labels, paths, loaded):
-            runner = _Runner(ck.model, cfg)
+            runner = CheckpointRunner(ck.model, cfg)
             per_cond: dict[str, list[EpisodeMetrics]] = {}
             try:
                 for cond in cfg.conditions:
@@ -429,11 +445,7 @@ def evaluate_checkpoints(
                             record.put(ck.checkpoint_id, label, cond, e)
                         bar.update(1)
 
-                    senders = V2V_SENDERS.get(cond, ())
-                    fresh = runner.episodes.run(
-                        tasks, CONDITIONS[cond], senders, cond in DEVIATION_CONDITIONS,
-                        runner.feature_spread(ck.checkpoint_id) if senders else None,
-                        finished)
+                    fresh = runner.run_condition(cond, tasks, ck.checkpoint_id, finished)
                     found.update((e.seed, e) for e in fresh)
                     eps_list = [found[seed] for i, seed in enumerate(seeds)
                                 if i % world.world_size == world.rank]
@@ -752,44 +764,24 @@ def results_from_bags(bag_groups: list[list[str]], labels: list[str],
             "seconds_per_episode": {}, "source": "bags"}
 
 
-def add_eval_arguments(parser: argparse.ArgumentParser, episodes: int) -> None:
-    """The options of :class:`EvalConfig` (the in-process and the live evaluation share them):
-    ``--scenario --episodes --seed --conditions --max-ticks`` and the attack's."""
-    parser.add_argument("--scenario", default="S1")
-    parser.add_argument("--episodes", type=positive_int, default=episodes)
-    parser.add_argument("--seed", type=int, default=0,
-                        help="episode i of every method and condition uses seed + i")
-    parser.add_argument("--conditions", default=",".join(PAPER_CONDITIONS),
-                        help=f"comma-separated subset of {','.join(CONDITIONS)} (default: the "
-                        f"paper's {','.join(PAPER_CONDITIONS)})")
-    parser.add_argument("--max-ticks", type=positive_int, default=None)
-    add_attack_arguments(parser)
-    parser.add_argument("--v2v-eps", type=float, default=DEFAULT_V2V_EPS,
-                        help="V2V feature attack's L-inf budget in units of each feature "
-                        f"dimension's clean spread (default {DEFAULT_V2V_EPS:g})")
-    parser.add_argument("--v2v-iterations", type=int, default=EvalConfig.v2v_iterations,
-                        help="V2V PGD steps (default %(default)s)")
-    parser.add_argument("--v2v-loss", default="intent",
-                        help="V2V attack objective (default intent; also kl, eq7)")
-    parser.add_argument("--spread-episodes", type=positive_int,
-                        default=EvalConfig.spread_episodes,
-                        help="clean episodes measuring each checkpoint's feature spread, the "
-                        "V2V budget's unit (default %(default)s)")
-    parser.add_argument("--spread-seed", type=int, default=EvalConfig.spread_seed,
-                        help="env seed of the first of them (default %(default)s; seeds "
-                        "40000-40009 are reserved for it, docs/protocol.md)")
+def add_eval_arguments(parser: argparse.ArgumentParser, episodes: int,
+                       batch: bool = False) -> None:
+    """Every :class:`EvalConfig` field as an option (the in-process and the live evaluation
+    share them; ``--batch`` only where ``batch``, with :data:`DEFAULT_BATCH` as its default),
+    from the fields' comments (:func:`trainer.cli.add_config_arguments`)."""
+    from attacker_node.bim import VARIANTS
+
+    add_config_arguments(
+        parser, EvalConfig, skip=() if batch else ("batch",),
+        choices={"variant": tuple(VARIANTS)},
+        defaults={"episodes": episodes, "batch": DEFAULT_BATCH},
+        types={name: positive_int for name in ("episodes", "batch", "spread_episodes",
+                                               "max_ticks")})
 
 
 def eval_config_from_args(args: argparse.Namespace) -> EvalConfig:
     """The :class:`EvalConfig` of options added by :func:`add_eval_arguments`."""
-    return EvalConfig(scenario=args.scenario, episodes=args.episodes, seed=args.seed,
-                      eps=args.eps, iterations=args.iterations, variant=args.variant,
-                      loss=args.loss, random_start=args.random_start,
-                      max_ticks=args.max_ticks, v2v_eps=args.v2v_eps,
-                      v2v_iterations=args.v2v_iterations, v2v_loss=args.v2v_loss,
-                      spread_episodes=args.spread_episodes, spread_seed=args.spread_seed,
-                      conditions=tuple(c.strip() for c in args.conditions.split(",")
-                                       if c.strip()))
+    return EvalConfig(**config_kwargs(EvalConfig, args))
 
 
 @guarded("python -m trainer.evaluate")
@@ -807,12 +799,8 @@ def main(argv: list[str] | None = None) -> int:
                         "(repeat per method)")
     parser.add_argument("--bag-conditions", default=None,
                         help="comma-separated condition of each --bags group (default none)")
-    add_eval_arguments(parser, episodes=EvalConfig.episodes)
+    add_eval_arguments(parser, episodes=EvalConfig.episodes, batch=True)
     parser.add_argument("--threads", type=positive_int, default=2)
-    parser.add_argument("--batch", type=positive_int, default=DEFAULT_BATCH,
-                        help="episodes stepped together, one BIM batch over all their "
-                        "targeted frames per tick (default %(default)s; an episode's bits "
-                        "depend on its seed and this, docs/performance.md)")
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--videos", type=int, default=0, metavar="N",
                         help="write a video of each of the first N episodes per method and "
@@ -849,7 +837,7 @@ def main(argv: list[str] | None = None) -> int:
         if len(bag_conds) != len(args.bags):
             raise TrainerError("--bag-conditions needs one condition per --bags group")
         conditions = tuple(dict.fromkeys(bag_conds))
-    cfg = replace(eval_config_from_args(args), conditions=conditions, batch=args.batch)
+    cfg = replace(eval_config_from_args(args), conditions=conditions)
     if args.bags:
         labels = args.labels or [f"bags{i + 1}" for i in range(len(args.bags))]
         results = results_from_bags(args.bags, labels, bag_conds, cfg)

@@ -21,8 +21,7 @@ import numpy as np
 import torch
 
 from attacker_node.v2v import FeatureSpread
-from trainer.cli import existing_file, guarded, positive_int
-from trainer.errors import TrainerError
+from trainer.cli import existing_file, guarded, load_policy, positive_int
 from trainer.rollout.step import commands, observe, policy_step
 
 __all__ = ["SPREAD_EPISODES", "SPREAD_SEED", "clean_features", "measure_spread", "main"]
@@ -74,14 +73,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=SPREAD_SEED)
     parser.add_argument("--max-ticks", type=positive_int, default=None)
     args = parser.parse_args(argv)
-    from agent_node.checkpoint import CheckpointError, load_checkpoint
     from sim_node.core.config import SimConfig
     from sim_node.core.env import IntersectionEnv
 
-    try:
-        ck = load_checkpoint(args.checkpoint)
-    except CheckpointError as exc:
-        raise TrainerError(f"cannot load checkpoint {args.checkpoint}: {exc}") from exc
+    ck = load_policy(args.checkpoint)
     kwargs: dict[str, Any] = {"scenario": args.scenario, "render_images": True}
     if args.max_ticks is not None:
         kwargs["max_ticks"] = args.max_ticks

@@ -3,7 +3,7 @@
 ``python -m trainer.evaluate`` appends every finished episode to ``<out>/episodes.jsonl`` (one
 JSON object a line: ``checkpoint_id``, ``label``, ``condition``, ``settings`` and ``episode``).
 Those folders live under the ignored ``results/``; this module makes their content survive a
-machine change::
+machine change (the command is :mod:`trainer.reporting.pack_episodes`)::
 
     python -m trainer.pack_episodes --out docs/episodes/S1.jsonl.gz results/S1_50_seed0 ...
 
@@ -17,7 +17,6 @@ reads such an archive (or any episode folder) back instead of running those epis
 
 from __future__ import annotations
 
-import argparse
 import gzip
 import json
 import logging
@@ -27,10 +26,9 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
-from trainer.cli import guarded, nonnegative_int
 from trainer.errors import TrainerError
 
-__all__ = ["RecordFile", "episode_key", "main", "pack", "read_record", "record_files",
+__all__ = ["RecordFile", "episode_key", "pack", "read_record", "record_files",
            "unique_records"]
 
 _LOG = logging.getLogger(__name__)
@@ -165,24 +163,3 @@ def pack(sources: list[str | os.PathLike[str]], out: str | os.PathLike[str],
     os.replace(tmp, out_path)
     return {"episodes": len(merged), "duplicates": duplicates,
             "bytes": out_path.stat().st_size}
-
-
-@guarded("python -m trainer.pack_episodes")
-def main(argv: list[str] | None = None) -> int:
-    """CLI entry point; see the module docstring."""
-    parser = argparse.ArgumentParser(
-        prog="python -m trainer.pack_episodes",
-        description="Merge evaluation episode records (folders of `trainer.evaluate`, their "
-        "episodes.jsonl, or archives) into one gzip archive that `trainer.evaluate --reuse` "
-        "reads back.")
-    parser.add_argument("sources", nargs="+", help="evaluation folders or record files")
-    parser.add_argument("--out", required=True,
-                        help="the archive (.jsonl.gz); an existing one is merged in")
-    parser.add_argument("--deviation-decimals", type=nonnegative_int, default=3,
-                        help="decimals kept of Fig. 8's per-tick action deviations")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    counts = pack(args.sources, args.out, args.deviation_decimals)
-    print(f"{args.out}: {counts['episodes']} episodes ({counts['duplicates']} duplicate lines "
-          f"dropped), {counts['bytes']} bytes")
-    return 0

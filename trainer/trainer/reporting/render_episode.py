@@ -1,7 +1,7 @@
 """``python -m trainer.render_episode --bag B --out episode.mp4 [--sheet sheet.png]``.
 
 Renders one episode of a recorded (``ros2 run trainer record``, ``trainer.live.live_eval``) or
-collected (``python -m trainer.collector``) bag as a video, one frame per tick: the bird's-eye
+collected (``python -m trainer.collect``) bag as a video, one frame per tick: the bird's-eye
 view with routes, vehicles, risk and S2's traffic beside each agent's camera (and the attacked
 or adversarial frame when the bag has one), with actions and rewards as text (see
 :mod:`trainer.reporting.video`). ``--episode`` picks an episode of a bag that holds several

@@ -30,9 +30,9 @@ import numpy as np
 
 from trainer.cli import guarded, prepare_output
 from trainer.errors import TrainerError
+from trainer.reporting.aggregate import load_results, shared_conditions
 from trainer.reporting.bootstrap import paired_bootstrap
 from trainer.reporting.evaluate import _CONDITION_TITLES
-from trainer.reporting.seeds import load_results, shared_conditions
 
 __all__ = ["METRICS", "episode_matrix", "verdicts", "write_verdicts", "main"]
 

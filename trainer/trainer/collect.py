@@ -1,4 +1,4 @@
-"""``python -m trainer.collector``: runs :func:`trainer.rollout.collector.main`."""
+"""``python -m trainer.collect``: runs :func:`trainer.rollout.collector.main`."""
 
 from trainer.rollout.collector import main
 

@@ -1,4 +1,4 @@
-"""trainer.reporting.seeds: mean and spread over training seeds of trainer.evaluate outputs."""
+"""trainer.reporting.aggregate: mean and spread over training seeds of trainer.evaluate outputs."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from trainer.reporting.seeds import main
+from trainer.reporting.aggregate import main
 
 pytest.importorskip("matplotlib")
 
