@@ -46,7 +46,7 @@ def main() -> None:
     rows = [t for t in range(0, ep.num_ticks, args.every)]
     print(f"{len(rows)} ticks x {ep.num_agents} agents of one S1 episode (seed {ep.seed}), "
           f"BIM eps {args.eps}, {args.iterations} iterations, loss intent")
-    from trainer.learning.ppo import neighbour_slots
+    from trainer.rollout.step import neighbour_slots
 
     settings = [(v, AttackConfig(eps=args.eps, iterations=args.iterations, variant=v))
                 for v in VARIANTS]

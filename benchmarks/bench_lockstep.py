@@ -161,8 +161,7 @@ def attack_bound(args: argparse.Namespace) -> float:
     from attacker_node.bim import AttackConfig, bim_attack
     from sim_node.core.config import SimConfig
     from sim_node.core.env import IntersectionEnv
-    from trainer.learning.ppo import neighbour_slots
-    from trainer.rollout.step import observe
+    from trainer.rollout.step import neighbour_slots, observe
 
     torch.set_num_threads(args.attacker_threads)
     model = load_checkpoint(default_checkpoint_path()).model.eval()

@@ -16,6 +16,7 @@ from trainer.errors import ConfigError, DataError
 from trainer.learning import losses, ppo
 from trainer.learning.config import METHODS, TrainConfig
 from trainer.learning.methods import get_method, pgd_images
+from trainer.rollout.step import neighbour_slots
 
 TINY_MODEL = ModelConfig(
     feature_dim=16, conv_channels=(4, 4, 4, 4), cnn_hidden=16, neighbour_hidden=16,
@@ -67,11 +68,11 @@ def tiny_config(method: str, **kw: object) -> TrainConfig:
 def test_neighbour_slots_nearest_first_and_masked() -> None:
     pos = np.array([[[0.0, 0.0], [5.0, 0.0], [1.0, 0.0]]])
     alive = np.array([[True, True, True]])
-    idx, mask = ppo.neighbour_slots(pos, alive, 2)
+    idx, mask = neighbour_slots(pos, alive, 2)
     assert idx[0].tolist() == [[2, 1], [2, 0], [0, 1]]
     assert mask.all()
     alive = np.array([[True, True, False]])
-    idx, mask = ppo.neighbour_slots(pos, alive, 2)
+    idx, mask = neighbour_slots(pos, alive, 2)
     assert idx[0, 0, 0] == 1 and mask[0, 0].tolist() == [True, False]
 
 

@@ -9,8 +9,9 @@ import numpy as np
 import torch
 
 from agent_node.model import ModelConfig, UniversalPolicy, images_to_tensor
-from trainer.learning.ppo import forward_frames, neighbour_slots
+from trainer.learning.ppo import forward_frames
 from trainer.rollout import step as rollout
+from trainer.rollout.step import neighbour_slots
 
 TINY = ModelConfig(feature_dim=16, conv_channels=(4, 4, 4, 4), cnn_hidden=16,
                    neighbour_hidden=16, head_hidden=16)

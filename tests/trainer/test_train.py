@@ -407,7 +407,8 @@ def _attacked_nll(model, data, eps: float) -> float:
     """Mean label NLL of ``data`` under a PGD-2 attack on the images (every agent attacked)."""
     from agent_node.model import images_to_tensor
     from trainer.learning.methods import pgd_images
-    from trainer.learning.ppo import forward_frames, neighbour_slots
+    from trainer.learning.ppo import forward_frames
+    from trainer.rollout.step import neighbour_slots
 
     images = np.stack(data.images)
     x = images_to_tensor(images.reshape(-1, *images.shape[2:]))

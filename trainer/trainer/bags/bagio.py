@@ -539,23 +539,8 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
         last = tick == t_rows
         if not last:
             for j, vid in enumerate(vids):
-                bag.write(vehicle_topic(vid, LEAF_IMAGE),
-                          make_image(store, stamp, ep.images[tick, j]), stamp)
-                if ep.adv_images is not None:
-                    bag.write(vehicle_topic(vid, LEAF_ADV_IMAGE),
-                              make_image(store, stamp, ep.adv_images[tick, j]), stamp)
-                num = ep.numeric[tick, j]
-                state = types[T_STATE](
-                    header=_header(store, stamp), vehicle_id=vid,
-                    episode=int(ep.episode), tick=tick,
-                    throttle=float(num[0]), velocity_mps=float(num[1]), steer=float(num[2]),
-                    center_offset_m=float(num[3]), heading_error_rad=float(num[4]),
-                    x_m=float(ep.positions[tick, j, 0]), y_m=float(ep.positions[tick, j, 1]),
-                    yaw_rad=float(yaw[tick, j]), length_m=0.0, width_m=0.0,
-                    goal_x_m=0.0, goal_y_m=0.0, distance_to_goal_m=0.0, route_progress=0.0,
-                    status=int(ep.status[tick - 1, j]) if tick else int(wire.Status.ACTIVE),
-                    done=bool(done_at[tick, j]), auth_tag=np.zeros(0, dtype=np.uint8))
-                bag.write(vehicle_topic(vid, LEAF_STATE), state, stamp)
+                _write_sensors(bag, store, ep, tick, j, vid, stamp, float(yaw[tick, j]),
+                               bool(done_at[tick, j]))
             if traffic is not None:
                 bag.write(TOPIC_TRAFFIC, make_traffic(store, stamp, int(ep.episode), tick,
                                                       traffic[0][tick], traffic[1][tick]),
@@ -581,25 +566,53 @@ def _write_episode(bag: BagWriter, store: Typestore, ep: EpisodeData, t0_ns: int
         if last:
             break
         for j, vid in enumerate(vids):
-            if not ep.alive[tick, j]:
-                continue
-            fvec = (np.zeros(0, np.float32) if feat_arr is None else feat_arr[tick, j])
-            bag.write(vehicle_topic(vid, LEAF_FEATURES), types[T_FEATURES](
-                header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
-                tick=tick, checkpoint_id=checkpoint_id, x_m=float(ep.positions[tick, j, 0]),
-                y_m=float(ep.positions[tick, j, 1]), done=False,
-                features=np.ascontiguousarray(fvec, dtype=np.float32),
-                auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
-            raw = np.asarray(ep.raw_actions[tick, j], dtype=np.float32)
-            steer, throttle = wire.raw_to_command(raw[0], raw[1])
-            bag.write(vehicle_topic(vid, LEAF_CONTROL), types[T_CONTROL](
-                header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
-                tick=tick, steer=float(steer), throttle=float(throttle),
-                raw_action=raw.copy(), log_prob=float(ep.log_probs[tick, j]),
-                value=float(ep.values[tick, j]), safety=float(ep.safety[tick, j]),
-                deterministic=False, neighbours_used=0, neighbours_timed_out=False,
-                checkpoint_id=checkpoint_id, auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
+            if ep.alive[tick, j]:
+                _write_agent(bag, store, ep, tick, j, vid, stamp,
+                             np.zeros(0, np.float32) if feat_arr is None else feat_arr[tick, j],
+                             checkpoint_id)
     return t0_ns + (t_rows + 1) * DT_NS
+
+
+def _write_sensors(bag: BagWriter, store: Typestore, ep: EpisodeData, tick: int, j: int,
+                   vid: int, stamp: int, yaw: float, done: bool) -> None:
+    """Agent ``j``'s camera frame (and stored adversarial frame) and state at ``tick``."""
+    bag.write(vehicle_topic(vid, LEAF_IMAGE), make_image(store, stamp, ep.images[tick, j]),
+              stamp)
+    if ep.adv_images is not None:
+        bag.write(vehicle_topic(vid, LEAF_ADV_IMAGE),
+                  make_image(store, stamp, ep.adv_images[tick, j]), stamp)
+    num = ep.numeric[tick, j]
+    state = store.types[T_STATE](
+        header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode), tick=tick,
+        throttle=float(num[0]), velocity_mps=float(num[1]), steer=float(num[2]),
+        center_offset_m=float(num[3]), heading_error_rad=float(num[4]),
+        x_m=float(ep.positions[tick, j, 0]), y_m=float(ep.positions[tick, j, 1]),
+        yaw_rad=yaw, length_m=0.0, width_m=0.0,
+        goal_x_m=0.0, goal_y_m=0.0, distance_to_goal_m=0.0, route_progress=0.0,
+        status=int(ep.status[tick - 1, j]) if tick else int(wire.Status.ACTIVE),
+        done=done, auth_tag=np.zeros(0, dtype=np.uint8))
+    bag.write(vehicle_topic(vid, LEAF_STATE), state, stamp)
+
+
+def _write_agent(bag: BagWriter, store: Typestore, ep: EpisodeData, tick: int, j: int,
+                 vid: int, stamp: int, fvec: np.ndarray, checkpoint_id: str) -> None:
+    """Live agent ``j``'s shared features and control at ``tick``."""
+    types = store.types
+    bag.write(vehicle_topic(vid, LEAF_FEATURES), types[T_FEATURES](
+        header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
+        tick=tick, checkpoint_id=checkpoint_id, x_m=float(ep.positions[tick, j, 0]),
+        y_m=float(ep.positions[tick, j, 1]), done=False,
+        features=np.ascontiguousarray(fvec, dtype=np.float32),
+        auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
+    raw = np.asarray(ep.raw_actions[tick, j], dtype=np.float32)
+    steer, throttle = wire.raw_to_command(raw[0], raw[1])
+    bag.write(vehicle_topic(vid, LEAF_CONTROL), types[T_CONTROL](
+        header=_header(store, stamp), vehicle_id=vid, episode=int(ep.episode),
+        tick=tick, steer=float(steer), throttle=float(throttle),
+        raw_action=raw.copy(), log_prob=float(ep.log_probs[tick, j]),
+        value=float(ep.values[tick, j]), safety=float(ep.safety[tick, j]),
+        deterministic=False, neighbours_used=0, neighbours_timed_out=False,
+        checkpoint_id=checkpoint_id, auth_tag=np.zeros(0, dtype=np.uint8)), stamp)
 
 
 # --- reading ------------------------------------------------------------------------------------

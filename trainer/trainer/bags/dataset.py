@@ -392,26 +392,8 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
             float(first.p_tot_system)),
     }
     extra.update(_traffic_rows(t, ep, ticks))
-    if t.attacked:
-        attacked = np.zeros((n_t, n, *IMAGE_SHAPE), np.uint8)
-        valid = np.zeros((n_t, n), bool)
-        for i, tick in enumerate(ticks):
-            for j, vid in enumerate(vids):
-                st = t.state[(vid, ep, tick)]
-                frame = t.attacked.get((vid, stamp_to_ns(st.header.stamp)))
-                if frame is not None:
-                    attacked[i, j], valid[i, j] = frame, True
-        if valid.any():
-            extra["attacked_images"], extra["attacked_valid"] = attacked, valid
-    if feat_rows:
-        dims = {v.shape[0] for v in feat_rows.values()}
-        dim = max(dims)
-        feats = np.zeros((n_t, n, dim), np.float32)
-        valid = np.zeros((n_t, n), bool)
-        for (i, j), vec in feat_rows.items():
-            if vec.shape[0] == dim:
-                feats[i, j], valid[i, j] = vec, True
-        extra["features"], extra["features_valid"] = feats, valid
+    extra.update(_attacked_rows(t, ep, vids, ticks))
+    extra.update(_feature_rows(feat_rows, n_t, n))
     data = EpisodeData(
         episode=ep, seed=int(first.seed), scenario=str(first.scenario),
         vehicle_ids=np.asarray(vids, np.int64), images=images, numeric=numeric,
@@ -421,6 +403,38 @@ def _assemble(path: Path, t: _Tables, ep: int, vids: list[int], ticks: range, wi
         extra=extra)
     data.validate()
     return data
+
+
+def _attacked_rows(t: _Tables, ep: int, vids: list[int], ticks: range
+                   ) -> dict[str, np.ndarray]:
+    """``attacked_images`` (T, N, H, W, 3) and ``attacked_valid`` (T, N) of the frames the
+    attacker published for each agent's state, where the bag has any."""
+    if not t.attacked:
+        return {}
+    attacked = np.zeros((len(ticks), len(vids), *IMAGE_SHAPE), np.uint8)
+    valid = np.zeros((len(ticks), len(vids)), bool)
+    for i, tick in enumerate(ticks):
+        for j, vid in enumerate(vids):
+            st = t.state[(vid, ep, tick)]
+            frame = t.attacked.get((vid, stamp_to_ns(st.header.stamp)))
+            if frame is not None:
+                attacked[i, j], valid[i, j] = frame, True
+    return {"attacked_images": attacked, "attacked_valid": valid} if valid.any() else {}
+
+
+def _feature_rows(feat_rows: dict[tuple[int, int], np.ndarray], n_t: int, n: int
+                  ) -> dict[str, np.ndarray]:
+    """``features`` (T, N, F) and ``features_valid`` (T, N) of the shared features found
+    (rows of another width than the widest are left invalid)."""
+    if not feat_rows:
+        return {}
+    dim = max(v.shape[0] for v in feat_rows.values())
+    feats = np.zeros((n_t, n, dim), np.float32)
+    valid = np.zeros((n_t, n), bool)
+    for (i, j), vec in feat_rows.items():
+        if vec.shape[0] == dim:
+            feats[i, j], valid[i, j] = vec, True
+    return {"features": feats, "features_valid": valid}
 
 
 def _traffic_rows(t: _Tables, ep: int, ticks: range) -> dict[str, np.ndarray]:

@@ -48,6 +48,7 @@ from trainer.learning.minibatch import (
     forward_frames,
     frames_to_tensor,
 )
+from trainer.rollout.step import neighbour_slots
 
 __all__ = [
     "Batch",
@@ -55,7 +56,6 @@ __all__ = [
     "build_batch",
     "fit_critic",
     "forward_frames",
-    "neighbour_slots",
     "ppo_update",
     "terminal_safety",
 ]
@@ -120,30 +120,6 @@ class Batch:
         return int(self.valid.sum())
 
 
-def neighbour_slots(
-    positions: npt.NDArray[np.floating], alive: npt.NDArray[np.bool_], max_neighbours: int
-) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
-    """Batched :func:`agent_node.model.order_neighbours`: slots nearest first, done masked.
-
-    ``positions (M, N, 2)``, ``alive (M, N)`` -> ``idx (M, N, K)``, ``mask (M, N, K)``. Agent
-    ``n``'s slots hold the other alive agents of the same tick sorted by distance (a stable
-    sort, so ties keep vehicle order as ``order_neighbours`` does); missing slots are masked.
-    """
-    m, n = alive.shape
-    pos = positions.astype(np.float64)
-    dist = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)  # (M, N, N)
-    dist = np.where(alive[:, None, :], dist, np.inf)
-    dist[:, np.arange(n), np.arange(n)] = np.inf
-    order = np.argsort(dist, axis=-1, kind="stable")
-    k_have = min(max_neighbours, max(n - 1, 0))
-    idx = np.zeros((m, n, max_neighbours), dtype=np.int64)
-    mask = np.zeros((m, n, max_neighbours), dtype=np.bool_)
-    if k_have > 0:
-        idx[:, :, :k_have] = order[:, :, :k_have]
-        mask[:, :, :k_have] = np.isfinite(np.take_along_axis(dist, order[:, :, :k_have], -1))
-    return idx, mask
-
-
 def _episode_terminals(ep: EpisodeData) -> npt.NDArray[np.bool_]:
     """Real terminal transitions: done, except by the time limit (a truncation)."""
     return ep.terminations
@@ -175,6 +151,64 @@ def _next_safety(
     return nxt.astype(np.float32), ok
 
 
+def _as_t(x: npt.NDArray) -> torch.Tensor:
+    return torch.as_tensor(np.asarray(x, dtype=np.float32))
+
+
+def _episode_rows(ep: EpisodeData, cfg: TrainConfig) -> dict[str, npt.NDArray]:
+    """One episode's rows of a :class:`Batch`: its inputs, GAE of the reward, safety-to-go
+    and the CBF signal (C2), each (T, N, ...)."""
+    ep.validate()
+    terminals = _episode_terminals(ep)
+    alive = np.asarray(ep.alive, dtype=bool)
+    status = np.asarray(ep.status)
+    boot_v = ep.extra.get("bootstrap_values")
+    boot_s = ep.extra.get("bootstrap_safety")
+    term_t, alive_t = torch.from_numpy(terminals), torch.from_numpy(alive)
+    rew = losses.gae(
+        _as_t(ep.rewards) * cfg.reward_scale, _as_t(ep.values), term_t, alive_t, cfg.gamma,
+        cfg.gae_lambda, None if boot_v is None else _as_t(boot_v),
+    )
+    absorbing = terminal_safety(status)
+    signal = losses.safety_signal(
+        _as_t(ep.p_tot), _as_t(ep.credit), cfg.gamma, cfg.credit_sign_value, cfg.credit_coef
+    )
+    saf = losses.safety_to_go(
+        signal, _as_t(ep.safety), term_t, alive_t, cfg.gamma, cfg.gae_lambda,
+        torch.from_numpy(absorbing), None if boot_s is None else _as_t(boot_s),
+    )
+    safety = np.asarray(ep.safety, dtype=np.float32)
+    h_next, cbf_ok = _next_safety(
+        safety, alive, terminals, absorbing,
+        None if boot_s is None else np.asarray(boot_s, np.float32),
+    )
+    cbf = losses.cbf_signal(
+        torch.from_numpy(safety), torch.from_numpy(h_next), cfg.dt_s, cfg.omega, cfg.eps_safe,
+    )
+    valid = rew.valid & saf.valid
+    idx, mask = neighbour_slots(np.asarray(ep.positions), alive, cfg.model.max_neighbours)
+    # Rows of done vehicles get a harmless interior action: the Beta log-density of the
+    # stored zeros is -inf, whose gradient would be NaN even when masked out.
+    actions = np.where(alive[..., None], np.asarray(ep.raw_actions, np.float32), 0.5)
+    return {
+        "images": np.asarray(ep.images, dtype=np.uint8),
+        "numeric": np.asarray(ep.numeric, dtype=np.float32),
+        "neigh_idx": idx,
+        "neigh_mask": mask,
+        "actions": actions.astype(np.float32),
+        "logprobs": np.where(alive, np.asarray(ep.log_probs, np.float32), 0.0),
+        "values": np.asarray(ep.values, dtype=np.float32),
+        "safety": safety,
+        "advantages": rew.advantages.numpy(),
+        "returns": rew.returns.numpy(),
+        "safety_advantages": saf.advantages.numpy(),
+        "safety_returns": saf.returns.numpy(),
+        "cbf": cbf.numpy(),
+        "cbf_valid": cbf_ok & valid.numpy(),
+        "valid": valid.numpy(),
+    }
+
+
 def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
     """Turn episodes into one frame-major :class:`Batch` with GAE, safety-to-go and C2.
 
@@ -190,74 +224,22 @@ def build_batch(episodes: list[EpisodeData], cfg: TrainConfig) -> Batch:
     num_agents = {ep.num_agents for ep in episodes}
     if len(num_agents) != 1:
         raise DataError(f"build_batch: episodes mix agent counts {sorted(num_agents)}")
-    k_slots = cfg.model.max_neighbours
     parts: dict[str, list[npt.NDArray]] = {}
     ep_returns: list[float] = []
     ep_success: list[float] = []
     ep_risk: list[float] = []
-
-    def as_t(x: npt.NDArray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x, dtype=np.float32))
-
     with_adv = all(ep.adv_images is not None for ep in episodes)
     for ep in episodes:
-        ep.validate()
-        terminals = _episode_terminals(ep)
-        alive = np.asarray(ep.alive, dtype=bool)
-        status = np.asarray(ep.status)
-        boot_v = ep.extra.get("bootstrap_values")
-        boot_s = ep.extra.get("bootstrap_safety")
-        term_t, alive_t = torch.from_numpy(terminals), torch.from_numpy(alive)
-        rew = losses.gae(
-            as_t(ep.rewards) * cfg.reward_scale, as_t(ep.values), term_t, alive_t, cfg.gamma,
-            cfg.gae_lambda, None if boot_v is None else as_t(boot_v),
-        )
-        absorbing = terminal_safety(status)
-        signal = losses.safety_signal(
-            as_t(ep.p_tot), as_t(ep.credit), cfg.gamma, cfg.credit_sign_value, cfg.credit_coef
-        )
-        saf = losses.safety_to_go(
-            signal, as_t(ep.safety), term_t, alive_t, cfg.gamma, cfg.gae_lambda,
-            torch.from_numpy(absorbing), None if boot_s is None else as_t(boot_s),
-        )
-        safety = np.asarray(ep.safety, dtype=np.float32)
-        h_next, cbf_ok = _next_safety(
-            safety, alive, terminals, absorbing,
-            None if boot_s is None else np.asarray(boot_s, np.float32),
-        )
-        cbf = losses.cbf_signal(
-            torch.from_numpy(safety), torch.from_numpy(h_next), cfg.dt_s, cfg.omega,
-            cfg.eps_safe,
-        )
-        valid = rew.valid & saf.valid
-        idx, mask = neighbour_slots(np.asarray(ep.positions), alive, k_slots)
-        # Rows of done vehicles get a harmless interior action: the Beta log-density of the
-        # stored zeros is -inf, whose gradient would be NaN even when masked out.
-        actions = np.where(alive[..., None], np.asarray(ep.raw_actions, np.float32), 0.5)
+        rows = _episode_rows(ep, cfg)
         if with_adv:
             assert ep.adv_images is not None
-            parts.setdefault("adv_images", []).append(np.asarray(ep.adv_images, np.uint8))
             stored = ep.extra.get("adv_mask")
-            parts.setdefault("adv_mask", []).append(
-                np.ones(ep.num_ticks, bool) if stored is None else np.asarray(stored, bool))
-        for name, value in (
-            ("images", np.asarray(ep.images, dtype=np.uint8)),
-            ("numeric", np.asarray(ep.numeric, dtype=np.float32)),
-            ("neigh_idx", idx),
-            ("neigh_mask", mask),
-            ("actions", actions.astype(np.float32)),
-            ("logprobs", np.where(alive, np.asarray(ep.log_probs, np.float32), 0.0)),
-            ("values", np.asarray(ep.values, dtype=np.float32)),
-            ("safety", safety),
-            ("advantages", rew.advantages.numpy()),
-            ("returns", rew.returns.numpy()),
-            ("safety_advantages", saf.advantages.numpy()),
-            ("safety_returns", saf.returns.numpy()),
-            ("cbf", cbf.numpy()),
-            ("cbf_valid", cbf_ok & valid.numpy()),
-            ("valid", valid.numpy()),
-        ):
+            rows["adv_images"] = np.asarray(ep.adv_images, np.uint8)
+            rows["adv_mask"] = (np.ones(ep.num_ticks, bool) if stored is None
+                                else np.asarray(stored, bool))
+        for name, value in rows.items():
             parts.setdefault(name, []).append(value)
+        alive, status = np.asarray(ep.alive, dtype=bool), np.asarray(ep.status)
         ep_returns.append(float(np.sum(np.asarray(ep.rewards)[alive])))
         ep_success.append(float(np.mean(np.any(status == Status.GOAL, axis=0))))
         ep_risk.append(float(np.mean(np.asarray(ep.p_tot)[alive])) if alive.any() else 0.0)

@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import torch
 from tqdm import tqdm
 
@@ -60,10 +61,10 @@ from trainer.learning.ppo import (
     build_batch,
     fit_critic,
     forward_frames,
-    neighbour_slots,
     ppo_update,
 )
-from trainer.rollout.step import attacked_features, commands, observe, policy_step
+from trainer.rollout.driver import Episode, EpisodeHooks, drive, make_env
+from trainer.rollout.step import attacked_features, neighbour_slots, policy_step
 
 __all__ = ["Trainer", "behaviour_clone", "main"]
 
@@ -467,65 +468,95 @@ def _clone_rollouts(
     agent's camera attacked, as the evaluation attacks it, so that the states an attack leads
     to are labelled too (the labels always come from the clean images).
     """
-    from sim_node.core.autopilot import drive
+    hooks = _CloneHooks(data, data.samples + samples, noise_rng, steer_noise, model, teacher,
+                        drive_attack)
 
-    target = data.samples + samples
-    episodes = goals = ended = 0
-    attacked_goals = attacked_ended = 0
-    while data.samples < target:
-        obs = env.reset(seed=int(seed_rng.integers(0, 2**31 - 1)))
-        vids = sorted(obs)
-        under_attack = model is not None and drive_attack is not None and episodes % 2 == 1
-        episodes += 1
-        while True:
-            tick = observe(obs, vids)
-            alive = tick.alive
-            if teacher is None:
-                labels = drive(env, [v for v, a in zip(vids, alive) if a])
-                raw = np.full((len(vids), 2), 0.5, np.float32)
-                for i, v in enumerate(vids):
-                    if alive[i]:
-                        cmd = labels[v]
-                        raw[i] = command_to_raw(cmd.steer, cmd.throttle)
-            else:
-                raw = policy_step(teacher, tick).out.mean().numpy().astype(np.float32)
-                raw[~alive] = 0.5
-            if model is None:
-                act = raw.copy()
-                act[:, 0] += noise_rng.uniform(-1.0, 1.0, len(vids)) * steer_noise * 0.5
-            elif under_attack and alive.any():
-                sel = np.flatnonzero(alive).tolist()
+    def seeds() -> Any:
+        while data.samples < hooks.target:
+            yield int(seed_rng.integers(0, 2**31 - 1))
 
-                def hook(x: Any, num: Any, clean: Any, idx: Any, mask: Any,
-                         sel: list[int] = sel, model: UniversalPolicy = model) -> Any:
-                    return attacked_features(model, drive_attack, sel, x, num, clean, idx,
-                                             mask)[0]
+    drive(lambda _slot: env, seeds(), hooks)
+    return hooks.counts
 
-                act = policy_step(model, tick, hook).out.mean().numpy()
-            else:
-                act = policy_step(model, tick).out.mean().numpy()
-            steer, throttle = raw_to_command(act[:, 0], act[:, 1])
-            data.images.append(tick.images)
-            data.numeric.append(tick.numeric)
-            data.positions.append(tick.positions)
-            data.alive.append(alive)
-            data.labels.append(raw)
-            data.samples += int(alive.sum())
-            res = env.step(commands(tick, steer, throttle))
-            obs = res.observations
-            if res.info.episode_done or data.samples >= target:
-                # Count every agent that ended, also in an episode cut short by the sample
-                # target: a round rarely finishes its last episode.
-                statuses = np.asarray(res.info.statuses)
-                goals += int(np.sum(statuses == Status.GOAL))
-                ended += int(np.sum(statuses != Status.ACTIVE))
-                if under_attack:
-                    attacked_goals += int(np.sum(statuses == Status.GOAL))
-                    attacked_ended += int(np.sum(statuses != Status.ACTIVE))
-                break
-    return {"episodes": float(episodes), "agents_ended": float(ended), "goals": float(goals),
-            "attacked_agents_ended": float(attacked_ended),
-            "attacked_goals": float(attacked_goals)}
+
+class _CloneHooks(EpisodeHooks):
+    """Behaviour cloning's side of :func:`trainer.rollout.driver.drive`: label each state
+    with the expert's command, act (the expert with steering noise, or the policy, attacked
+    in every second episode with ``drive_attack``), stop at the sample target, count goals."""
+
+    def __init__(self, data: _CloneData, target: int, noise_rng: np.random.Generator,
+                 steer_noise: float, model: UniversalPolicy | None,
+                 teacher: UniversalPolicy | None, drive_attack: Any) -> None:
+        self.data, self.target = data, target
+        self.noise_rng, self.steer_noise = noise_rng, steer_noise
+        self.model, self.teacher, self.drive_attack = model, teacher, drive_attack
+        self.counts = {"episodes": 0.0, "agents_ended": 0.0, "goals": 0.0,
+                       "attacked_agents_ended": 0.0, "attacked_goals": 0.0}
+
+    def start(self, ep: Episode) -> None:
+        # ep.data: this episode is driven under the attack
+        ep.data = (self.model is not None and self.drive_attack is not None
+                   and int(self.counts["episodes"]) % 2 == 1)
+        self.counts["episodes"] += 1
+
+    def _labels(self, ep: Episode) -> npt.NDArray[np.float32]:
+        """The expert's raw action of every live agent (0.5 for the done ones)."""
+        from sim_node.core.autopilot import drive as autopilot
+
+        tick, vids = ep.view, ep.vids
+        if self.teacher is None:
+            labels = autopilot(ep.env, [v for v, a in zip(vids, tick.alive) if a])
+            raw = np.full((len(vids), 2), 0.5, np.float32)
+            for i, v in enumerate(vids):
+                if tick.alive[i]:
+                    cmd = labels[v]
+                    raw[i] = command_to_raw(cmd.steer, cmd.throttle)
+            return raw
+        raw = policy_step(self.teacher, tick).out.mean().numpy().astype(np.float32)
+        raw[~tick.alive] = 0.5
+        return raw
+
+    def act(self, slots: list[Episode | None]) -> list[tuple[Any, Any] | None]:
+        (ep,) = slots
+        assert ep is not None
+        tick, model = ep.view, self.model
+        raw = self._labels(ep)
+        if model is None:
+            act = raw.copy()
+            act[:, 0] += self.noise_rng.uniform(-1.0, 1.0, len(ep.vids)) * self.steer_noise * 0.5
+        elif ep.data and tick.alive.any():
+            sel = np.flatnonzero(tick.alive).tolist()
+
+            def hook(x: Any, num: Any, clean: Any, idx: Any, mask: Any,
+                     sel: list[int] = sel, model: UniversalPolicy = model) -> Any:
+                return attacked_features(model, self.drive_attack, sel, x, num, clean, idx,
+                                         mask)[0]
+
+            act = policy_step(model, tick, hook).out.mean().numpy()
+        else:
+            act = policy_step(model, tick).out.mean().numpy()
+        data = self.data
+        data.images.append(tick.images)
+        data.numeric.append(tick.numeric)
+        data.positions.append(tick.positions)
+        data.alive.append(tick.alive)
+        data.labels.append(raw)
+        data.samples += int(tick.alive.sum())
+        return [raw_to_command(act[:, 0], act[:, 1])]
+
+    def cut(self, ep: Episode) -> bool:
+        return self.data.samples >= self.target
+
+    def end(self, ep: Episode, cut: bool) -> None:
+        # Count every agent that ended, also in an episode cut short by the sample target: a
+        # round rarely finishes its last episode.
+        statuses = np.asarray(ep.info.statuses)
+        goals, ended = int(np.sum(statuses == Status.GOAL)), int(np.sum(statuses != Status.ACTIVE))
+        self.counts["goals"] += goals
+        self.counts["agents_ended"] += ended
+        if ep.data:
+            self.counts["attacked_goals"] += goals
+            self.counts["attacked_agents_ended"] += ended
 
 
 def _clone_fit(
@@ -700,9 +731,6 @@ def behaviour_clone(
     ``bc/mean_abs_error``, ``bc/goal_rate`` over the agents that ended, ``bc/agents_ended``,
     ``bc/samples``) as the PPO runs do under ``<out>/tb``.
     """
-    from sim_node.core.config import SimConfig
-    from sim_node.core.env import IntersectionEnv
-
     cfg = cfg if cfg is not None else BCConfig()
     torch.set_num_threads(cfg.num_threads)
     mcfg = model_config if model_config is not None else ModelConfig()
@@ -712,11 +740,7 @@ def behaviour_clone(
     seed_rng = np.random.Generator(np.random.PCG64(seeds[1]))
     noise_rng = np.random.Generator(np.random.PCG64(seeds[2]))
     shuffle = torch.Generator().manual_seed(int(seeds[3].generate_state(1)[0]))
-    sim_kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
-    if cfg.max_ticks is not None:
-        sim_kwargs["max_ticks"] = cfg.max_ticks
-    sim_kwargs.update(sim_overrides or {})
-    env = IntersectionEnv(SimConfig(**sim_kwargs))
+    env = make_env(cfg.scenario, cfg.max_ticks, sim_overrides)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     drive_attack = None
     if cfg.drive_attack_steps > 0:

@@ -46,14 +46,8 @@ from attacker_node.v2v import FeatureSpread, V2VAttackConfig, v2v_attack
 from rccmarl_common.contract import Status
 from trainer.bags.schema import pre_action_risk
 from trainer.errors import TrainerError
-from trainer.learning.ppo import neighbour_slots
-from trainer.rollout.step import (
-    TickView,
-    attacked_features,
-    commands,
-    in_vehicle_order,
-    observe,
-)
+from trainer.rollout.driver import Episode, EpisodeHooks, drive
+from trainer.rollout.step import TickView, attacked_features, in_vehicle_order, neighbour_slots
 
 __all__ = ["EpisodeMetrics", "EpisodeRunner", "EpisodeTask", "deviation_from_json",
            "episode_from_json", "episode_to_json", "metrics_from_episode"]
@@ -133,59 +127,43 @@ class EpisodeTask:
     video_label: str = ""
 
 
-class _Slot:
-    """One episode in flight: its simulator and its running sums."""
+class _Sums:
+    """One evaluation episode's running sums (the metrics so far) and its video recorder."""
 
-    def __init__(self) -> None:
-        self.env: Any = None
-        self.task: EpisodeTask | None = None
-        self.obs: dict[int, Any] = {}
-        self.vids: list[int] = []
-        self.returns = np.zeros(0)
-        self.risks = np.zeros(0)
+    def __init__(self, ep: Episode, task: EpisodeTask) -> None:
+        n = len(ep.vids)
+        self.returns, self.risks = np.zeros(n), np.zeros(n)
         self.team_risk = 0.0
         self.devs: list[npt.NDArray[np.float64]] = []
-        self.info: Any = None
-        self.ticks = 0
         self.rec: Any = None
-
-    def start(self, task: EpisodeTask, env: Any) -> None:
-        self.env = env
-        self.task = task
-        self.obs = self.env.reset(seed=task.seed)
-        self.vids = sorted(self.obs)
-        n = len(self.vids)
-        self.returns, self.risks = np.zeros(n), np.zeros(n)
-        self.team_risk, self.devs, self.ticks = 0.0, [], 0
-        self.info = self.env.last_info
-        self.rec = None
         if task.video is not None:
             from trainer.reporting.video import EpisodeRecorder
 
-            self.rec = EpisodeRecorder(self.env)
+            self.rec = EpisodeRecorder(ep.env)
+        #: the tick being stepped: the Beta means, the deviation rows, the attacked images
+        self.acted: tuple[Any, Any, Any] = (None, None, None)
+        self.alive = np.zeros(n, bool)  # the agents live in the state being stepped from
 
-    def finished(self) -> bool:
-        return (bool(getattr(self.info, "episode_done", False))
-                or all(self.obs[v].done for v in self.vids))
 
-    def metrics(self, deviation: bool) -> EpisodeMetrics:
-        assert self.task is not None
-        statuses = [int(self.obs[v].status) for v in self.vids]
-        if self.rec is not None and self.task.video is not None:
-            from trainer.reporting.video import write_video
+def _metrics(ep: Episode, deviation: bool) -> EpisodeMetrics:
+    """The metrics of a finished evaluation episode (and its video written, if asked for)."""
+    task, sums = ep.task, ep.data
+    statuses = [int(ep.obs[v].status) for v in ep.vids]
+    if sums.rec is not None and task.video is not None:
+        from trainer.reporting.video import write_video
 
-            write_video(self.rec.episode(), self.task.video, label=self.task.video_label)
-        return EpisodeMetrics(
-            seed=self.task.seed,
-            success=[s == Status.GOAL for s in statuses],
-            returns=[float(r) for r in self.returns],
-            risks=[float(r) for r in self.risks],
-            team_reward=float(self.returns.sum()),
-            team_risk=self.team_risk,
-            ticks=self.ticks,
-            statuses=statuses,
-            deviation=np.stack(self.devs) if deviation else None,
-        )
+        write_video(sums.rec.episode(), task.video, label=task.video_label)
+    return EpisodeMetrics(
+        seed=task.seed,
+        success=[s == Status.GOAL for s in statuses],
+        returns=[float(r) for r in sums.returns],
+        risks=[float(r) for r in sums.risks],
+        team_reward=float(sums.returns.sum()),
+        team_risk=sums.team_risk,
+        ticks=ep.ticks,
+        statuses=statuses,
+        deviation=np.stack(sums.devs) if deviation else None,
+    )
 
 
 def _blank(like: TickView) -> TickView:
@@ -239,121 +217,12 @@ class EpisodeRunner:
         ends (in the order they end); the episodes are returned in the order of ``tasks``."""
         if senders and spread is None:
             raise TrainerError("a V2V attack needs the checkpoint's feature spread")
-        pending = list(tasks)
-        order = {id(t): i for i, t in enumerate(pending)}
-        done: dict[int, EpisodeMetrics] = {}
-        pending.reverse()  # pop() takes them in order
+        tasks = list(tasks)
+        hooks = _Scorer(self, targets, senders, deviation, spread, on_done,
+                        {id(t): i for i, t in enumerate(tasks)})
         # always ``batch`` slots: the tensors' shapes never depend on how many tasks there are
-        slots = [_Slot() for _ in range(self.batch)]
-        for i, slot in enumerate(slots):
-            if pending:
-                slot.start(pending.pop(), self.env(i))
-        while any(s.task is not None for s in slots):
-            self._tick(slots, targets, senders, deviation, spread)
-            for i, slot in enumerate(slots):
-                if slot.task is None or not slot.finished():
-                    continue
-                result = slot.metrics(deviation)
-                done[order[id(slot.task)]] = result
-                if on_done is not None:
-                    on_done(result)
-                slot.task = None
-                if pending:
-                    slot.start(pending.pop(), self.env(i))
-        return [done[i] for i in range(len(done))]
-
-    def _tick(self, slots: list[_Slot], targets: tuple[int, ...], senders: tuple[int, ...],
-              deviation: bool, spread: FeatureSpread | None) -> None:
-        """One tick of every episode in flight: observe, encode, attack, act, step."""
-        from agent_node.model import images_to_tensor, raw_to_command
-
-        model = self.model
-        fixed = self.batch > 1  # fixed-shape batches: every slot's rows, live or not
-        live = [s for s in slots if s.task is not None]
-        views = {id(s): observe(s.obs, s.vids) for s in live}
-        template = views[id(live[0])]
-        rows = slots if fixed else live
-        tick_views = [views.get(id(s)) or _blank(template) for s in rows]
-        offsets = np.cumsum([0] + [len(v.vids) for v in tick_views])
-        k = model.config.max_neighbours
-        idx_parts, mask_parts = [], []
-        for off, v in zip(offsets, tick_views):
-            i, m = neighbour_slots(v.positions[None], v.alive[None], k)
-            idx_parts.append(i[0] + off)
-            mask_parts.append(m[0])
-        idx = torch.from_numpy(np.concatenate(idx_parts))
-        mask = torch.from_numpy(np.concatenate(mask_parts))
-        images = (tick_views[0].images if len(tick_views) == 1
-                  else np.concatenate([v.images for v in tick_views]))
-        x = images_to_tensor(images)
-        num = torch.from_numpy(np.concatenate([v.numeric for v in tick_views]))
-        clean = model.encode(x, num)
-
-        # the camera attack: each slot's live targets, all slots' in one BIM batch
-        sel = [[int(off) + i for i in targets if i < len(v.vids) and v.alive[i]]
-               if v is views.get(id(s)) else []
-               for s, off, v in zip(rows, offsets, tick_views)]
-        attacked: dict[int, npt.NDArray[np.uint8]] = {}
-        used = clean
-        flat = [r for part in sel for r in part]
-        if flat and self.attack.iterations > 0 and self.attack.eps > 0:
-            used, adv_u8 = self._camera(x, num, clean, idx, mask, sel, len(targets) * len(rows)
-                                        if fixed else len(flat))
-            start = 0
-            for s, part, v, off in zip(rows, sel, tick_views, offsets):
-                if part:
-                    img = v.images.copy()
-                    img[[r - int(off) for r in part]] = adv_u8[start:start + len(part)]
-                    attacked[id(s)] = img
-                    start += len(part)
-
-        # the V2V attack: per episode (its PGD's shape is that episode's own)
-        heard = used
-        if senders and self.v2v.active:
-            assert spread is not None  # checked in run()
-            heard = used.clone()
-            for s, off, v in zip(rows, offsets, tick_views):
-                if v is not views.get(id(s)):
-                    continue
-                sending = [i for i in senders if i < len(v.vids) and v.alive[i]]
-                if not sending:
-                    continue
-                lo, hi = int(off), int(off) + len(v.vids)
-                t0 = time.perf_counter()
-                res = v2v_attack(model, used[lo:hi], used[lo:hi], idx[lo:hi] - lo,
-                                 mask[lo:hi], sending, spread, self.v2v)
-                self.attack_s += time.perf_counter() - t0
-                heard[lo:hi] = res.shared
-
-        out = model.heads(used, heard[idx], mask)
-        steer, throttle = raw_to_command(out.mean())
-        if deviation:
-            c_steer, c_throttle = raw_to_command(model.heads(clean, clean[idx], mask).mean())
-            dev = torch.stack(((steer - c_steer).abs(), (throttle - c_throttle).abs()),
-                              1).double().numpy()
-        means = out.mean().double().numpy()
-        for s, off, v in zip(rows, offsets, tick_views):
-            if v is not views.get(id(s)):
-                continue
-            lo, hi = int(off), int(off) + len(v.vids)
-            alive = v.alive
-            if deviation:
-                d_np = dev[lo:hi].copy()
-                d_np[~alive] = np.nan
-                s.devs.append(d_np)
-            if s.info is not None:
-                s.risks -= np.where(alive, in_vehicle_order(s.info, "p_tot", s.vids), 0.0)
-                s.team_risk -= float(s.info.p_tot_system)
-            if s.rec is not None:
-                s.rec.before_step(s.obs, means[lo:hi], attacked.get(id(s)))
-            res_step = s.env.step(commands(v, steer[lo:hi], throttle[lo:hi]))
-            if s.rec is not None:
-                s.rec.after_step(res_step)
-            s.returns += np.array([res_step.rewards.get(vid, 0.0) if alive[i] else 0.0
-                                   for i, vid in enumerate(s.vids)])
-            s.ticks += 1
-            s.info = res_step.info
-            s.obs = res_step.observations
+        drive(self.env, tasks, hooks, self.batch)
+        return [hooks.done[i] for i in range(len(hooks.done))]
 
     def _camera(self, x: torch.Tensor, num: torch.Tensor, clean: torch.Tensor,
                 idx: torch.Tensor, mask: torch.Tensor, sel: list[list[int]],
@@ -373,3 +242,143 @@ class EpisodeRunner:
                                           mask, width, noise)
         self.attack_s += time.perf_counter() - t0
         return feats, adv_u8.numpy()
+
+
+class _Scorer(EpisodeHooks):
+    """The evaluation's side of :func:`trainer.rollout.driver.drive`: one tick of every
+    episode in flight in a few large batches (encode, attack, act), and each episode's
+    metrics summed as it steps."""
+
+    def __init__(self, runner: EpisodeRunner, targets: tuple[int, ...],
+                 senders: tuple[int, ...], deviation: bool, spread: FeatureSpread | None,
+                 on_done: Callable[[EpisodeMetrics], None] | None,
+                 order: dict[int, int]) -> None:
+        self.runner = runner
+        self.targets, self.senders = targets, senders
+        self.deviation, self.spread, self.on_done = deviation, spread, on_done
+        self.order = order
+        self.done: dict[int, EpisodeMetrics] = {}
+
+    def start(self, ep: Episode) -> None:
+        ep.data = _Sums(ep, ep.task)
+
+    def end(self, ep: Episode, cut: bool) -> None:
+        result = _metrics(ep, self.deviation)
+        self.done[self.order[id(ep.task)]] = result
+        if self.on_done is not None:
+            self.on_done(result)
+
+    def before_step(self, ep: Episode) -> None:
+        sums, alive = ep.data, ep.view.alive
+        means, dev, attacked = sums.acted
+        if self.deviation:
+            d_np = dev.copy()
+            d_np[~alive] = np.nan
+            sums.devs.append(d_np)
+        if ep.info is not None:
+            sums.risks -= np.where(alive, in_vehicle_order(ep.info, "p_tot", ep.vids), 0.0)
+            sums.team_risk -= float(ep.info.p_tot_system)
+        if sums.rec is not None:
+            sums.rec.before_step(ep.obs, means, attacked)
+        sums.alive = alive
+
+    def after_step(self, ep: Episode, result: Any) -> None:
+        sums = ep.data
+        alive = sums.alive  # of the state acted in
+        if sums.rec is not None:
+            sums.rec.after_step(result)
+        sums.returns += np.array([result.rewards.get(vid, 0.0) if alive[i] else 0.0
+                                  for i, vid in enumerate(ep.vids)])
+
+    def act(self, slots: list[Episode | None]) -> list[tuple[Any, Any] | None]:
+        """One tick of every episode in flight: observe, encode, attack, act."""
+        from agent_node.model import images_to_tensor, raw_to_command
+
+        runner, model = self.runner, self.runner.model
+        fixed = runner.batch > 1  # fixed-shape batches: every slot's rows, live or not
+        live = [ep for ep in slots if ep is not None]
+        rows: list[Episode | None] = slots if fixed else list(live)
+        tick_views = [ep.view if ep is not None else _blank(live[0].view) for ep in rows]
+        offsets = np.cumsum([0] + [len(v.vids) for v in tick_views])
+        k = model.config.max_neighbours
+        idx_parts, mask_parts = [], []
+        for off, v in zip(offsets, tick_views):
+            i, m = neighbour_slots(v.positions[None], v.alive[None], k)
+            idx_parts.append(i[0] + off)
+            mask_parts.append(m[0])
+        idx = torch.from_numpy(np.concatenate(idx_parts))
+        mask = torch.from_numpy(np.concatenate(mask_parts))
+        images = (tick_views[0].images if len(tick_views) == 1
+                  else np.concatenate([v.images for v in tick_views]))
+        x = images_to_tensor(images)
+        num = torch.from_numpy(np.concatenate([v.numeric for v in tick_views]))
+        clean = model.encode(x, num)
+        used, attacked = self._camera(rows, tick_views, offsets, x, num, clean, idx, mask)
+        heard = self._v2v(rows, tick_views, offsets, used, idx, mask)
+        out = model.heads(used, heard[idx], mask)
+        steer, throttle = raw_to_command(out.mean())
+        dev = None
+        if self.deviation:
+            c_steer, c_throttle = raw_to_command(model.heads(clean, clean[idx], mask).mean())
+            dev = torch.stack(((steer - c_steer).abs(), (throttle - c_throttle).abs()),
+                              1).double().numpy()
+        means = out.mean().double().numpy()
+        commands: dict[int, tuple[Any, Any]] = {}
+        for ep, off, v in zip(rows, offsets, tick_views):
+            if ep is None:
+                continue
+            lo, hi = int(off), int(off) + len(v.vids)
+            ep.data.acted = (means[lo:hi], None if dev is None else dev[lo:hi],
+                             attacked.get(id(ep)))
+            commands[id(ep)] = (steer[lo:hi], throttle[lo:hi])
+        return [None if ep is None else commands[id(ep)] for ep in slots]
+
+    def _camera(self, rows: list[Episode | None], tick_views: list[TickView],
+                offsets: npt.NDArray[Any], x: torch.Tensor, num: torch.Tensor,
+                clean: torch.Tensor, idx: torch.Tensor, mask: torch.Tensor
+                ) -> tuple[torch.Tensor, dict[int, npt.NDArray[np.uint8]]]:
+        """The camera attack: each episode's live targets, all episodes' in one BIM batch.
+        Returns the features as then shared and each attacked episode's images."""
+        runner = self.runner
+        sel = [[int(off) + i for i in self.targets if i < len(v.vids) and v.alive[i]]
+               if ep is not None else []
+               for ep, off, v in zip(rows, offsets, tick_views)]
+        attacked: dict[int, npt.NDArray[np.uint8]] = {}
+        flat = [r for part in sel for r in part]
+        if not (flat and runner.attack.iterations > 0 and runner.attack.eps > 0):
+            return clean, attacked
+        width = len(self.targets) * len(rows) if runner.batch > 1 else len(flat)
+        used, adv_u8 = runner._camera(x, num, clean, idx, mask, sel, width)
+        start = 0
+        for ep, part, v, off in zip(rows, sel, tick_views, offsets):
+            if part:
+                img = v.images.copy()
+                img[[r - int(off) for r in part]] = adv_u8[start:start + len(part)]
+                attacked[id(ep)] = img
+                start += len(part)
+        return used, attacked
+
+    def _v2v(self, rows: list[Episode | None], tick_views: list[TickView],
+             offsets: npt.NDArray[Any], used: torch.Tensor, idx: torch.Tensor,
+             mask: torch.Tensor) -> torch.Tensor:
+        """The V2V attack, per episode (its PGD's shape is that episode's own): what the
+        neighbours hear of ``used``."""
+        runner = self.runner
+        if not (self.senders and runner.v2v.active):
+            return used
+        assert self.spread is not None  # checked in run()
+        heard = used.clone()
+        for ep, off, v in zip(rows, offsets, tick_views):
+            if ep is None:
+                continue
+            sending = [i for i in self.senders if i < len(v.vids) and v.alive[i]]
+            if not sending:
+                continue
+            lo, hi = int(off), int(off) + len(v.vids)
+            t0 = time.perf_counter()
+            res = v2v_attack(runner.model, used[lo:hi], used[lo:hi], idx[lo:hi] - lo,
+                             mask[lo:hi], sending, self.spread, runner.v2v)
+            runner.attack_s += time.perf_counter() - t0
+            heard[lo:hi] = res.shared
+        return heard
+

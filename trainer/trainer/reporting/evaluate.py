@@ -83,6 +83,7 @@ from trainer.reporting.episodes import (
     metrics_from_episode,
 )
 from trainer.reporting.records import RecordFile, record_files
+from trainer.rollout.driver import make_env
 
 __all__ = [
     "CONDITIONS",
@@ -316,19 +317,13 @@ class CheckpointRunner:
 
     def __init__(self, model: Any, cfg: EvalConfig) -> None:
         from attacker_node.bim import AttackConfig
-        from sim_node.core.config import SimConfig
-        from sim_node.core.env import IntersectionEnv
 
         self.model = model
         self.cfg = cfg
-        kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
-        if cfg.max_ticks is not None:
-            kwargs["max_ticks"] = cfg.max_ticks
-        sim = SimConfig(**kwargs)
         attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations, variant=cfg.variant,
                               loss=cfg.loss, seed=cfg.seed, random_start=cfg.random_start)
-        self.episodes = EpisodeRunner(model, lambda: IntersectionEnv(sim), attack,
-                                      cfg.v2v_attack(), cfg.batch)
+        self.episodes = EpisodeRunner(model, lambda: make_env(cfg.scenario, cfg.max_ticks),
+                                      attack, cfg.v2v_attack(), cfg.batch)
         self.spread: FeatureSpread | None = None
 
     def feature_spread(self, checkpoint_id: str) -> FeatureSpread:
@@ -378,6 +373,59 @@ def _load_models(paths: list[str]) -> list[Any]:
     return loaded
 
 
+class _Sweep:
+    """One condition of one checkpoint at a time, for :func:`evaluate_checkpoints`: this
+    rank's share of the seeds, recorded episodes read back, the rest run and recorded, and
+    the ranks' episodes gathered back in seed order."""
+
+    def __init__(self, seeds: list[int], world: Dist, record: EpisodeRecord | None, bar: Any,
+                 videos: int, video_dir: str | os.PathLike[str] | None) -> None:
+        self.seeds, self.world, self.record, self.bar = seeds, world, record, bar
+        self.videos, self.video_dir = videos, video_dir
+
+    def _mine(self) -> list[tuple[int, int]]:
+        """(index, seed) of this rank's episodes: rank r runs i % world_size == r."""
+        w = self.world
+        return [(i, seed) for i, seed in enumerate(self.seeds) if i % w.world_size == w.rank]
+
+    def condition(self, runner: CheckpointRunner, label: str, ck: Any, cond: str
+                  ) -> tuple[list[EpisodeMetrics], float | None]:
+        """The condition's episodes in seed order, and the wall seconds per episode run
+        (None when every episode was read back)."""
+        start = time.perf_counter()
+        record, world = self.record, self.world
+        found: dict[int, EpisodeMetrics] = {}
+        tasks = []
+        self.bar.set_postfix_str(f"{label}/{cond}")
+        for i, seed in self._mine():
+            done = record.get(ck.checkpoint_id, cond, seed, label) if record is not None else None
+            if done is not None:
+                found[seed] = done
+                self.bar.update(1)
+                continue
+            video = (Path(self.video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
+                     if i < self.videos and self.video_dir is not None else None)
+            tasks.append(EpisodeTask(seed, video, f"{label}: {_CONDITION_TITLES[cond]}"))
+
+        def finished(e: EpisodeMetrics) -> None:
+            if record is not None:
+                record.put(ck.checkpoint_id, label, cond, e)
+            self.bar.update(1)
+
+        fresh = runner.run_condition(cond, tasks, ck.checkpoint_id, finished)
+        found.update((e.seed, e) for e in fresh)
+        eps_list = [found[seed] for _, seed in self._mine()]
+        ran = len(fresh)
+        if world.active:
+            # rank r holds episodes r, r + W, ...: interleave them back in order
+            parts = world.gather(eps_list)
+            eps_list = [parts[i % world.world_size][i // world.world_size]
+                        for i in range(len(self.seeds))]
+            ran = sum(n for (n,) in world.gather([ran]))
+        # wall time over the episodes run (not read back), all ranks
+        return eps_list, ((time.perf_counter() - start) / ran if ran else None)
+
+
 def evaluate_checkpoints(
     paths: list[str], labels: list[str], cfg: EvalConfig, progress: bool = True,
     videos: int = 0, video_dir: str | os.PathLike[str] | None = None,
@@ -414,51 +462,18 @@ def evaluate_checkpoints(
     seeds = cfg.episode_seeds()
     methods: dict[str, Any] = {}
     timing: dict[str, float] = {}
-    total = len(paths) * len(cfg.conditions) * len(seeds)
-    bar = tqdm(total=total, desc="evaluate", unit="ep", disable=not progress)
+    bar = tqdm(total=len(paths) * len(cfg.conditions) * len(seeds), desc="evaluate",
+               unit="ep", disable=not progress)
+    sweep = _Sweep(seeds, world, record, bar, videos, video_dir)
     try:
         for label, path, ck in zip(labels, paths, loaded):
             runner = CheckpointRunner(ck.model, cfg)
             per_cond: dict[str, list[EpisodeMetrics]] = {}
             try:
                 for cond in cfg.conditions:
-                    start = time.perf_counter()
-                    found: dict[int, EpisodeMetrics] = {}
-                    tasks = []
-                    bar.set_postfix_str(f"{label}/{cond}")
-                    for i, seed in enumerate(seeds):
-                        if i % world.world_size != world.rank:
-                            continue
-                        done = (record.get(ck.checkpoint_id, cond, seed, label)
-                                if record is not None else None)
-                        if done is not None:
-                            found[seed] = done
-                            bar.update(1)
-                            continue
-                        video = (Path(video_dir) / f"{_safe(label)}_{cond}_seed{seed}.mp4"
-                                 if i < videos and video_dir is not None else None)
-                        tasks.append(EpisodeTask(seed, video,
-                                                 f"{label}: {_CONDITION_TITLES[cond]}"))
-
-                    def finished(e: EpisodeMetrics, cond: str = cond) -> None:
-                        if record is not None:
-                            record.put(ck.checkpoint_id, label, cond, e)
-                        bar.update(1)
-
-                    fresh = runner.run_condition(cond, tasks, ck.checkpoint_id, finished)
-                    found.update((e.seed, e) for e in fresh)
-                    eps_list = [found[seed] for i, seed in enumerate(seeds)
-                                if i % world.world_size == world.rank]
-                    ran = len(fresh)
-                    if world.active:
-                        # rank r holds episodes r, r + W, ...: interleave them back in order
-                        parts = world.gather(eps_list)
-                        eps_list = [parts[i % world.world_size][i // world.world_size]
-                                    for i in range(len(seeds))]
-                        ran = sum(n for (n,) in world.gather([ran]))
-                    per_cond[cond] = eps_list
-                    if ran:  # wall time over the episodes run (not read back), all ranks
-                        timing[f"{label}/{cond}"] = (time.perf_counter() - start) / ran
+                    per_cond[cond], seconds = sweep.condition(runner, label, ck, cond)
+                    if seconds is not None:
+                        timing[f"{label}/{cond}"] = seconds
             finally:
                 runner.close()
             methods[label] = {"checkpoint": str(path), "checkpoint_id": ck.checkpoint_id,

@@ -22,7 +22,8 @@ import torch
 
 from attacker_node.v2v import FeatureSpread
 from trainer.cli import existing_file, guarded, load_policy, positive_int
-from trainer.rollout.step import commands, observe, policy_step
+from trainer.rollout.driver import Episode, EpisodeHooks, drive, make_env
+from trainer.rollout.step import policy_step
 
 __all__ = ["SPREAD_EPISODES", "SPREAD_SEED", "clean_features", "measure_spread", "main"]
 
@@ -31,25 +32,30 @@ SPREAD_EPISODES = 5
 SPREAD_SEED = 40000
 
 
+class _SharedFeatures(EpisodeHooks):
+    """Clean episodes, every agent acting with its Beta mean; keeps what the live agents
+    shared."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+        self.rows: list[np.ndarray] = []
+
+    def act(self, slots: list[Episode | None]) -> list[tuple[Any, Any] | None]:
+        from agent_node.model import raw_to_command
+
+        (ep,) = slots
+        assert ep is not None
+        step = policy_step(self.model, ep.view)
+        self.rows.append(step.features[torch.from_numpy(ep.view.alive)].double().numpy())
+        return [raw_to_command(step.out.mean())]
+
+
 @torch.no_grad()
 def clean_features(env: Any, model: Any, seeds: list[int]) -> np.ndarray:
     """(T, F): the features every live agent shared at every tick of clean episodes."""
-    from agent_node.model import raw_to_command
-
-    rows = []
-    for seed in seeds:
-        obs = env.reset(seed=seed)
-        vids = sorted(obs)
-        while True:
-            tick = observe(obs, vids)
-            step = policy_step(model, tick)
-            rows.append(step.features[torch.from_numpy(tick.alive)].double().numpy())
-            steer, throttle = raw_to_command(step.out.mean())
-            res = env.step(commands(tick, steer, throttle))
-            obs = res.observations
-            if bool(getattr(res.info, "episode_done", False)) or all(obs[v].done for v in vids):
-                break
-    return np.concatenate(rows, axis=0)
+    hooks = _SharedFeatures(model)
+    drive(lambda _slot: env, seeds, hooks)
+    return np.concatenate(hooks.rows, axis=0)
 
 
 def measure_spread(env: Any, model: Any, checkpoint_id: str, episodes: int = SPREAD_EPISODES,
@@ -73,14 +79,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=SPREAD_SEED)
     parser.add_argument("--max-ticks", type=positive_int, default=None)
     args = parser.parse_args(argv)
-    from sim_node.core.config import SimConfig
-    from sim_node.core.env import IntersectionEnv
-
     ck = load_policy(args.checkpoint)
-    kwargs: dict[str, Any] = {"scenario": args.scenario, "render_images": True}
-    if args.max_ticks is not None:
-        kwargs["max_ticks"] = args.max_ticks
-    env = IntersectionEnv(SimConfig(**kwargs))
+    env = make_env(args.scenario, args.max_ticks)
     try:
         spread = measure_spread(env, ck.model, ck.checkpoint_id, args.episodes, args.seed)
     finally:

@@ -27,7 +27,8 @@ import dataclasses
 import logging
 import os
 import time
-from dataclasses import dataclass
+from collections.abc import Iterator
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -38,7 +39,8 @@ from agent_node.model import UniversalPolicy, raw_to_command
 from trainer.bags.schema import EpisodeData, initial_risk_extra
 from trainer.cli import existing_file, guarded, nonnegative_int, positive_int, prepare_output
 from trainer.learning.config import TrainConfig
-from trainer.rollout.step import commands, in_vehicle_order, observe, policy_step, vehicle_order
+from trainer.rollout.driver import Episode, EpisodeHooks, drive, sim_config
+from trainer.rollout.step import in_vehicle_order, policy_step, vehicle_order
 
 __all__ = ["CollectStats", "Collector", "write_bag", "main"]
 
@@ -91,17 +93,12 @@ class Collector:
     ) -> None:
         # Imported here so the rest of the trainer (offline learning from bags) does not
         # need pybullet.
-        from sim_node.core.config import SimConfig
         from sim_node.core.env import IntersectionEnv
 
         self.model = model
         self.cfg = cfg
         self.generate_adv = generate_adv
-        sim_kwargs: dict[str, Any] = {"scenario": cfg.scenario, "render_images": True}
-        if cfg.max_ticks is not None:
-            sim_kwargs["max_ticks"] = cfg.max_ticks
-        sim_kwargs.update(sim_overrides or {})
-        self.sim_config = SimConfig(**sim_kwargs)
+        self.sim_config = sim_config(cfg.scenario, cfg.max_ticks, sim_overrides)
         self.env = IntersectionEnv(self.sim_config)
         # Two streams so that changing the attack or the number of ticks never shifts the
         # episode seeds (and vice versa).
@@ -143,21 +140,16 @@ class Collector:
         """
         stats = CollectStats()
         start = time.perf_counter()
-        out: list[EpisodeData] = []
+        recorder = _Recorder(self, stats, max_samples)
         was_training = self.model.training
         self.model.eval()
         try:
-            for _ in range(episodes):
-                budget = None if max_samples is None else max_samples - stats.samples
-                if budget is not None and budget <= 0:
-                    break
-                ep = self._run_episode(budget, stats)
-                out.append(ep)
-                stats.episodes += 1
+            with torch.no_grad():
+                drive(lambda _slot: self.env, recorder.seeds(episodes), recorder)
         finally:
             self.model.train(was_training)
         stats.wall_s = time.perf_counter() - start
-        return out, stats
+        return recorder.episodes, stats
 
     def _attack_config(self, loss: str | None) -> Any:
         from attacker_node.bim import AttackConfig
@@ -170,160 +162,167 @@ class Collector:
             seed=self.cfg.seed,
         )
 
-    @torch.no_grad()
-    def _run_episode(self, budget: int | None, stats: CollectStats) -> EpisodeData:
-        cfg = self.cfg
-        seed = int(self.seed_rng.integers(0, 2**31 - 1))
-        obs = self.env.reset(seed=seed)
-        vids = sorted(obs)
-        info = self.env.last_info  # the step info of the state at hand (tick 0: the reset)
-        p0, credit0, p_sys0 = _risk_of(info, vids)
-        rows: dict[str, list[npt.NDArray[Any]]] = {}
-        adv_rows: list[npt.NDArray[np.uint8]] = []
-        adv_mask: list[bool] = []
-        # what the episode videos show (trainer.reporting.render_episode) and the bag carries
-        view: dict[str, list[npt.NDArray[Any]]] = {"yaw_rad": [], "pairwise_risk": [],
-                                                   "traffic_ids": [], "traffic_pose": []}
-        traffic_fn = getattr(self.env, "traffic", None)
-        geometry = int(getattr(info, "geometry", 0))
-        truncated = False
-        tick = 0
-        samples = 0
-        final_obs = obs
-        while True:
-            view_now = observe(obs, vids)
-            images, numeric, positions = view_now.images, view_now.numeric, view_now.positions
-            alive = view_now.alive
-            step = policy_step(self.model, view_now)
-            out, x, num, neigh, mask = step.out, step.x, step.numeric, step.neighbours, step.mask
-            alpha, beta = out.alpha.double().numpy(), out.beta.double().numpy()
-            if cfg.deterministic_actions:
-                raw = alpha / (alpha + beta)
-            else:
-                raw = self.action_rng.beta(alpha, beta)
-            raw_t = torch.from_numpy(np.clip(raw, _RAW_EPS, 1.0 - _RAW_EPS).astype(np.float32))
-            logprob = out.distribution().log_prob(raw_t)
-            raw_t = torch.where(torch.from_numpy(alive)[:, None], raw_t, 0.0)
-            logprob = torch.where(torch.from_numpy(alive), logprob, 0.0)
-
-            if self.generate_adv:
-                adv_now = tick % cfg.adv_every_k_ticks == 0 and bool(alive.any())
-                adv_rows.append(self._adversarial(x, num, neigh, mask, alive, images, adv_now,
-                                                  stats))
-                adv_mask.append(adv_now)
-
-            steer, throttle = raw_to_command(raw_t)
-            view["yaw_rad"].append(view_now.yaw_rad)
-            view["pairwise_risk"].append(_pairwise_of(info, vids))  # of s_t, as the sim's
-            ids, pose = _traffic_of(traffic_fn)
-            view["traffic_ids"].append(ids)
-            view["traffic_pose"].append(pose)
-            res = self.env.step(commands(view_now, steer, throttle))
-            next_obs = res.observations
-            p_tot, credit, p_sys = _risk_of(res.info, vids)  # of s_{t+1}: depends on a_t
-            rows.setdefault("images", []).append(images)
-            rows.setdefault("numeric", []).append(numeric)
-            rows.setdefault("positions", []).append(positions)
-            rows.setdefault("raw_actions", []).append(raw_t.numpy())
-            rows.setdefault("log_probs", []).append(logprob.numpy().astype(np.float32))
-            rows.setdefault("values", []).append(
-                torch.where(torch.from_numpy(alive), out.value, 0.0).numpy()
-            )
-            rows.setdefault("safety", []).append(
-                torch.where(torch.from_numpy(alive), out.safety, 0.0).numpy()
-            )
-            rows.setdefault("rewards", []).append(
-                np.array([res.rewards.get(v, 0.0) if alive[i] else 0.0
-                          for i, v in enumerate(vids)], np.float32)
-            )
-            rows.setdefault("dones", []).append(
-                np.array([bool(res.dones.get(v, False)) and alive[i]
-                          for i, v in enumerate(vids)])
-            )
-            rows.setdefault("truncations", []).append(
-                np.array([bool(res.truncations.get(v, False)) and alive[i]
-                          for i, v in enumerate(vids)])
-            )
-            rows.setdefault("alive", []).append(alive)
-            rows.setdefault("p_tot", []).append(p_tot)
-            rows.setdefault("credit", []).append(credit)
-            rows.setdefault("p_tot_system", []).append(np.asarray(p_sys, np.float32))
-            rows.setdefault("status", []).append(
-                np.array([int(next_obs[v].status) for v in vids], np.uint8)
-            )
-            samples += int(alive.sum())
-            tick += 1
-            info = res.info
-            obs = final_obs = next_obs
-            all_done = bool(getattr(res.info, "episode_done", False)) or all(
-                next_obs[v].done for v in vids
-            )
-            if all_done:
-                # A time-limit end is a truncation (bootstrapped), not a terminal state.
-                truncated = any(res.truncations.get(v, False) for v in vids)
-                break
-            if budget is not None and samples >= budget:
-                truncated = True
-                break
-
-        stats.ticks += tick
-        stats.samples += samples
-        arrays = {k: np.stack(v) for k, v in rows.items()}
-        # Value and safety of the state after the last row: bootstrap of a truncated end.
-        # (a vehicle at its time limit is bootstrapped as alive)
-        f_view = observe(final_obs, vids)
-        f_alive = f_view.alive | arrays["truncations"][-1]
-        f_out = policy_step(self.model, dataclasses.replace(f_view, alive=f_alive)).out
-        extra: dict[str, npt.NDArray[Any]] = {
-            "bootstrap_values": f_out.value.numpy().astype(np.float32),
-            "bootstrap_safety": f_out.safety.numpy().astype(np.float32),
-            **initial_risk_extra(p0, credit0, p_sys0),
-        }
-        if self.generate_adv:
-            extra["adv_mask"] = np.array(adv_mask, dtype=bool)
-        extra["geometry"] = np.asarray(geometry)
-        extra["yaw_rad"] = np.stack(view["yaw_rad"])
-        extra["pairwise_risk"] = np.stack(view["pairwise_risk"])
-        if traffic_fn is not None:
-            width = max(len(r) for r in view["traffic_ids"])
-            extra["traffic_ids"] = np.stack([np.pad(r, (0, width - len(r)))
-                                             for r in view["traffic_ids"]])
-            extra["traffic_pose"] = np.stack([np.pad(r, ((0, width - len(r)), (0, 0)))
-                                              for r in view["traffic_pose"]])
-        ep = EpisodeData(
-            episode=self.episodes_done,
-            seed=seed,
-            scenario=self.cfg.scenario,
-            vehicle_ids=np.array(vids, dtype=np.int64),
-            adv_images=np.stack(adv_rows) if self.generate_adv else None,
-            truncated=truncated,
-            source="collector",
-            extra=extra,
-            **arrays,
-        )
-        ep.validate()
-        self.episodes_done += 1
-        return ep
-
-    def _adversarial(
-        self, x: torch.Tensor, num: torch.Tensor, neigh: torch.Tensor, mask: torch.Tensor,
-        alive: npt.NDArray[np.bool_], images: npt.NDArray[np.uint8], adv_now: bool,
-        stats: CollectStats,
-    ) -> npt.NDArray[np.uint8]:
-        """Adversarial frames (N, H, W, 3) uint8 of the alive agents (clean copies elsewhere)."""
+    def adversarial(self, step: Any, alive: npt.NDArray[np.bool_],
+                    images: npt.NDArray[np.uint8], stats: CollectStats
+                    ) -> npt.NDArray[np.uint8]:
+        """BIM frames (N, H, W, 3) uint8 of the alive agents of a tick's ``step`` (a
+        :class:`~trainer.rollout.step.PolicyStep`), the clean images elsewhere."""
         from attacker_node.bim import bim_attack, quantize_to_uint8
 
         adv = images.copy()
-        if not adv_now:
-            return adv
         start = time.perf_counter()
         sel = torch.from_numpy(np.flatnonzero(alive))
-        res = bim_attack(self.model, x[sel], num[sel], neigh[sel], mask[sel], self.attack_config)
+        res = bim_attack(self.model, step.x[sel], step.numeric[sel], step.neighbours[sel],
+                         step.mask[sel], self.attack_config)
         eps = self.attack_config.eps if self.attack_config.variant == "projected" else None
-        adv[sel.numpy()] = quantize_to_uint8(res.adv_images, x[sel], eps).numpy()
+        adv[sel.numpy()] = quantize_to_uint8(res.adv_images, step.x[sel], eps).numpy()
         stats.attack_s += time.perf_counter() - start
         stats.adv_frames += int(sel.numel())
         return adv
+
+
+@dataclass
+class _Rows:
+    """One collected episode as it runs: its rows so far and what its last tick acted with."""
+
+    initial_risk: dict[str, npt.NDArray[Any]]
+    geometry: int
+    rows: dict[str, list[npt.NDArray[Any]]] = field(default_factory=dict)
+    adv_rows: list[npt.NDArray[np.uint8]] = field(default_factory=list)
+    adv_mask: list[bool] = field(default_factory=list)
+    #: what the episode videos show (trainer.reporting.render_episode) and the bag carries
+    view: dict[str, list[npt.NDArray[Any]]] = field(default_factory=lambda: {
+        "yaw_rad": [], "pairwise_risk": [], "traffic_ids": [], "traffic_pose": []})
+    samples: int = 0
+    #: the tick being stepped: its view, policy output, raw actions and log-probabilities
+    acted: tuple[Any, Any, torch.Tensor, torch.Tensor] | None = None
+
+    def add(self, **row: npt.NDArray[Any]) -> None:
+        for key, value in row.items():
+            self.rows.setdefault(key, []).append(value)
+
+
+class _Recorder(EpisodeHooks):
+    """The collector's side of :func:`trainer.rollout.driver.drive`: it acts (a seeded Beta
+    sample, or the mean), stores the BIM frames, records every row, cuts the episode at the
+    sample budget and assembles the :class:`EpisodeData`."""
+
+    def __init__(self, collector: Collector, stats: CollectStats,
+                 max_samples: int | None) -> None:
+        self.col = collector
+        self.stats = stats
+        self.max_samples = max_samples
+        self.budget: int | None = None  # the samples the running episode may still take
+        self.episodes: list[EpisodeData] = []
+
+    def seeds(self, episodes: int) -> Iterator[int]:
+        """Each episode's env seed, drawn as it starts, while the sample budget lasts."""
+        for _ in range(episodes):
+            self.budget = (None if self.max_samples is None
+                           else self.max_samples - self.stats.samples)
+            if self.budget is not None and self.budget <= 0:
+                return
+            yield int(self.col.seed_rng.integers(0, 2**31 - 1))
+
+    def start(self, ep: Episode) -> None:
+        ep.data = _Rows(initial_risk_extra(*_risk_of(ep.info, ep.vids)),
+                        int(getattr(ep.info, "geometry", 0)))
+
+    def act(self, slots: list[Episode | None]) -> list[tuple[Any, Any] | None]:
+        (ep,) = slots
+        assert ep is not None
+        col, d, view_now = self.col, ep.data, ep.view
+        alive = view_now.alive
+        step = policy_step(col.model, view_now)
+        out = step.out
+        alpha, beta = out.alpha.double().numpy(), out.beta.double().numpy()
+        if col.cfg.deterministic_actions:
+            raw = alpha / (alpha + beta)
+        else:
+            raw = col.action_rng.beta(alpha, beta)
+        raw_t = torch.from_numpy(np.clip(raw, _RAW_EPS, 1.0 - _RAW_EPS).astype(np.float32))
+        logprob = out.distribution().log_prob(raw_t)
+        raw_t = torch.where(torch.from_numpy(alive)[:, None], raw_t, 0.0)
+        logprob = torch.where(torch.from_numpy(alive), logprob, 0.0)
+        if col.generate_adv:
+            adv_now = ep.ticks % col.cfg.adv_every_k_ticks == 0 and bool(alive.any())
+            d.adv_rows.append(col.adversarial(step, alive, view_now.images, self.stats)
+                              if adv_now else view_now.images.copy())
+            d.adv_mask.append(adv_now)
+        d.view["yaw_rad"].append(view_now.yaw_rad)
+        d.view["pairwise_risk"].append(_pairwise_of(ep.info, ep.vids))  # of s_t, as the sim's
+        ids, pose = _traffic_of(getattr(ep.env, "traffic", None))
+        d.view["traffic_ids"].append(ids)
+        d.view["traffic_pose"].append(pose)
+        d.acted = (view_now, out, raw_t, logprob)
+        return [raw_to_command(raw_t)]
+
+    def after_step(self, ep: Episode, result: Any) -> None:
+        d, vids = ep.data, ep.vids
+        assert d.acted is not None
+        view_now, out, raw_t, logprob = d.acted
+        alive = view_now.alive
+        alive_t = torch.from_numpy(alive)
+        p_tot, credit, p_sys = _risk_of(result.info, vids)  # of s_{t+1}: depends on a_t
+        d.add(images=view_now.images, numeric=view_now.numeric, positions=view_now.positions,
+              raw_actions=raw_t.numpy(), log_probs=logprob.numpy().astype(np.float32),
+              values=torch.where(alive_t, out.value, 0.0).numpy(),
+              safety=torch.where(alive_t, out.safety, 0.0).numpy(),
+              rewards=np.array([result.rewards.get(v, 0.0) if alive[i] else 0.0
+                                for i, v in enumerate(vids)], np.float32),
+              dones=np.array([bool(result.dones.get(v, False)) and alive[i]
+                              for i, v in enumerate(vids)]),
+              truncations=np.array([bool(result.truncations.get(v, False)) and alive[i]
+                                    for i, v in enumerate(vids)]),
+              alive=alive, p_tot=p_tot, credit=credit,
+              p_tot_system=np.asarray(p_sys, np.float32),
+              status=np.array([int(result.observations[v].status) for v in vids], np.uint8))
+        d.samples += int(alive.sum())
+
+    def cut(self, ep: Episode) -> bool:
+        return self.budget is not None and ep.data.samples >= self.budget
+
+    def end(self, ep: Episode, cut: bool) -> None:
+        # A time-limit end is a truncation (bootstrapped), not a terminal state; so is a cut.
+        truncated = cut or any(ep.last.truncations.get(v, False) for v in ep.vids)
+        self.stats.ticks += ep.ticks
+        self.stats.samples += ep.data.samples
+        self.episodes.append(self._assemble(ep, truncated))
+        self.stats.episodes += 1
+        self.col.episodes_done += 1
+
+    def _assemble(self, ep: Episode, truncated: bool) -> EpisodeData:
+        col, d, vids = self.col, ep.data, ep.vids
+        arrays = {k: np.stack(v) for k, v in d.rows.items()}
+        # Value and safety of the state after the last row: bootstrap of a truncated end.
+        # (a vehicle at its time limit is bootstrapped as alive)
+        f_view = ep.view
+        f_alive = f_view.alive | arrays["truncations"][-1]
+        f_out = policy_step(col.model, dataclasses.replace(f_view, alive=f_alive)).out
+        extra: dict[str, npt.NDArray[Any]] = {
+            "bootstrap_values": f_out.value.numpy().astype(np.float32),
+            "bootstrap_safety": f_out.safety.numpy().astype(np.float32),
+            **d.initial_risk,
+        }
+        if col.generate_adv:
+            extra["adv_mask"] = np.array(d.adv_mask, dtype=bool)
+        extra["geometry"] = np.asarray(d.geometry)
+        extra["yaw_rad"] = np.stack(d.view["yaw_rad"])
+        extra["pairwise_risk"] = np.stack(d.view["pairwise_risk"])
+        if getattr(ep.env, "traffic", None) is not None:
+            width = max(len(r) for r in d.view["traffic_ids"])
+            extra["traffic_ids"] = np.stack([np.pad(r, (0, width - len(r)))
+                                             for r in d.view["traffic_ids"]])
+            extra["traffic_pose"] = np.stack([np.pad(r, ((0, width - len(r)), (0, 0)))
+                                              for r in d.view["traffic_pose"]])
+        episode = EpisodeData(
+            episode=col.episodes_done, seed=ep.seed, scenario=col.cfg.scenario,
+            vehicle_ids=np.array(vids, dtype=np.int64),
+            adv_images=np.stack(d.adv_rows) if col.generate_adv else None,
+            truncated=truncated, source="collector", extra=extra, **arrays,
+        )
+        episode.validate()
+        return episode
 
 
 def _risk_of(

@@ -23,10 +23,34 @@ import numpy.typing as npt
 import torch
 
 from agent_node.model import PolicyOutput, UniversalPolicy, images_to_tensor
-from trainer.learning.ppo import neighbour_slots
 
 __all__ = ["FeaturesHook", "PolicyStep", "SharedHook", "TickView", "attacked_features",
-           "commands", "in_vehicle_order", "observe", "policy_step", "vehicle_order"]
+           "commands", "in_vehicle_order", "neighbour_slots", "observe", "policy_step",
+           "vehicle_order"]
+
+
+def neighbour_slots(
+    positions: npt.NDArray[np.floating], alive: npt.NDArray[np.bool_], max_neighbours: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.bool_]]:
+    """Batched :func:`agent_node.model.order_neighbours`: slots nearest first, done masked.
+
+    ``positions (M, N, 2)``, ``alive (M, N)`` -> ``idx (M, N, K)``, ``mask (M, N, K)``. Agent
+    ``n``'s slots hold the other alive agents of the same tick sorted by distance (a stable
+    sort, so ties keep vehicle order as ``order_neighbours`` does); missing slots are masked.
+    """
+    m, n = alive.shape
+    pos = positions.astype(np.float64)
+    dist = np.linalg.norm(pos[:, :, None, :] - pos[:, None, :, :], axis=-1)  # (M, N, N)
+    dist = np.where(alive[:, None, :], dist, np.inf)
+    dist[:, np.arange(n), np.arange(n)] = np.inf
+    order = np.argsort(dist, axis=-1, kind="stable")
+    k_have = min(max_neighbours, max(n - 1, 0))
+    idx = np.zeros((m, n, max_neighbours), dtype=np.int64)
+    mask = np.zeros((m, n, max_neighbours), dtype=np.bool_)
+    if k_have > 0:
+        idx[:, :, :k_have] = order[:, :, :k_have]
+        mask[:, :, :k_have] = np.isfinite(np.take_along_axis(dist, order[:, :, :k_have], -1))
+    return idx, mask
 
 
 @dataclass(frozen=True)
