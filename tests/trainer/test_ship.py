@@ -30,6 +30,12 @@ def test_ships_a_finished_run(tmp_path: Path) -> None:
     assert ck.checkpoint_id == load_checkpoint(run / "ckpt_last.pt").checkpoint_id
     assert (out / "seed3.csv").read_text() == (run / "curves.csv").read_text()
     assert (out / "curves.png").stat().st_size > 10_000
+    # its making travels with it: the run's start and lineage
+    run_meta = load_checkpoint(run / "ckpt_last.pt").meta
+    assert ck.meta["lineage"] == run_meta["lineage"]
+    assert ck.meta["lineage"][-1]["method"] == "risk_only"
+    assert ck.meta["lineage"][-1]["iterations"] == 2
+    assert "init_checkpoint_id" in ck.meta
 
 
 def test_unfinished_run_needs_resumable(tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -58,6 +64,7 @@ def test_policy_of_a_stopped_run(tmp_path: Path, capsys: pytest.CaptureFixture[s
     assert "trainer_state" not in policy.meta
     assert policy.meta["iteration"] == 2 and policy.meta["iterations"] == 3
     assert policy.checkpoint_id == load_checkpoint(ckpt).checkpoint_id
+    assert policy.meta["lineage"] == load_checkpoint(ckpt).meta["lineage"]
     # a policy without trainer state is refused, with the reason on one line
     assert main(["--policy-of", str(out), "--out", str(tmp_path / "again.pt")]) == 2
     assert "carries no trainer state" in capsys.readouterr().err

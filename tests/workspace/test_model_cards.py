@@ -50,3 +50,32 @@ def test_every_card_says_what_where_from_how_made_and_what_it_measured():
         body = text.split(f"### `{path}`", 1)[1].split("\n### ", 1)[0].split("\n## ", 1)[0]
         for field in ("**What:**", "**Lineage:**", "**Made**", "**Figures"):
             assert field in body, f"models/README.md, card of {path}: no {field}"
+
+
+#: docs/protocol.md: every method of the comparison starts from its scenario's clean clone
+PROTOCOL_METHODS = ("mappo", "risk_only", "rccmarl", "ernie")
+
+
+def test_the_protocol_checkpoints_say_their_making_and_start_from_the_clean_clone():
+    from agent_node.checkpoint import load_checkpoint
+
+    checked = 0
+    for scenario in ("S1", "S2"):
+        clone = REPO / "models" / scenario / "bc" / "clone_seed0.pt"
+        files = [REPO / f for f in sorted(shipped())
+                 if re.fullmatch(rf"models/{scenario}/({'|'.join(PROTOCOL_METHODS)})/seed\d+\.pt",
+                                 f)]
+        if not files:
+            continue
+        clone_id = load_checkpoint(clone).checkpoint_id
+        for path in files:
+            ck = load_checkpoint(path)
+            lineage = ck.meta.get("lineage")
+            assert isinstance(lineage, list) and lineage, f"{path}: no lineage in the file"
+            own = lineage[-1]
+            assert own["method"] == ck.method, path
+            assert own["iterations"] == ck.meta["iteration"] == ck.meta["iterations"], path
+            assert own["init"] == ck.meta["init_checkpoint_id"] == clone_id, (
+                f"{path} started from {own['init']}, not the clean clone {clone_id}")
+            checked += 1
+    assert checked >= 1

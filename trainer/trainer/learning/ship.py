@@ -49,12 +49,18 @@ def _trainer_state(loaded: LoadedCheckpoint, path: str | Path) -> dict[str, Any]
     return state
 
 
-def _run_facts(state: dict[str, Any], shipped_from: str) -> dict[str, Any]:
-    """The shipped policy's ``extra``: where its run stood, and where it came from."""
+def _run_facts(loaded: LoadedCheckpoint, state: dict[str, Any], shipped_from: str
+               ) -> dict[str, Any]:
+    """The shipped policy's ``extra``: where its run stood, where it came from, and its
+    making (``init_checkpoint_id`` and ``lineage``, trainer.learning.lineage)."""
     cfg = state["train_config"]
-    return {"iteration": int(state["iteration"]), "iterations": int(cfg["iterations"]),
-            "seed": int(cfg["seed"]), "scenario": str(cfg["scenario"]),
-            "shipped_from": shipped_from}
+    facts = {"iteration": int(state["iteration"]), "iterations": int(cfg["iterations"]),
+             "seed": int(cfg["seed"]), "scenario": str(cfg["scenario"]),
+             "shipped_from": shipped_from}
+    for key in ("init_checkpoint_id", "lineage"):
+        if key in loaded.meta:
+            facts[key] = loaded.meta[key]
+    return facts
 
 
 def ship_run(run: str | Path, seed: int, models: str | Path = "models",
@@ -76,7 +82,7 @@ def ship_run(run: str | Path, seed: int, models: str | Path = "models",
     out_dir = Path(models) / str(cfg["scenario"]) / loaded.method
     out_dir.mkdir(parents=True, exist_ok=True)
     out = out_dir / f"seed{seed}.pt"
-    extra = _run_facts(state, str(run))
+    extra = _run_facts(loaded, state, str(run))
     if resumable:
         extra["trainer_state"] = state
     save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
@@ -92,7 +98,7 @@ def ship_policy(checkpoint: str | Path, out: str | Path) -> str:
     """Write the policy of trainer checkpoint ``checkpoint`` to ``out``; return its id."""
     loaded = load_checkpoint(checkpoint)
     state = _trainer_state(loaded, checkpoint)
-    extra = _run_facts(state, str(loaded.meta.get("shipped_from", checkpoint)))
+    extra = _run_facts(loaded, state, str(loaded.meta.get("shipped_from", checkpoint)))
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     return save_checkpoint(out, loaded.model, method=loaded.method, extra=extra)
 
