@@ -25,6 +25,8 @@ setup(
             "record = trainer.nodes.record:main",
             "replay = trainer.nodes.replay:main",
             "train = trainer.learning.train:main",
+            "ship = trainer.learning.ship:main",
+            "curves = trainer.learning.curves:main",
             "collect = trainer.rollout.collector:main",
             "evaluate = trainer.reporting.evaluate:main",
             "aggregate = trainer.reporting.aggregate:main",
@@ -37,7 +39,7 @@ setup(
             "render_episode = trainer.reporting.render_episode:main",
             "feature_spread = trainer.reporting.feature_spread:main",
             "verdicts = trainer.reporting.verdicts:main",
-            "cbf_threshold = trainer.cbf_threshold:main",
+            "cbf_threshold = trainer.learning.cbf_threshold:main",
         ],
     },
 )

@@ -10,7 +10,7 @@ import pytest
 from test_cli_errors import one_line_error, run
 from test_ppo import TINY_MODEL, tiny_config
 
-from trainer.cbf_threshold import measure_margins
+from trainer.learning.cbf_threshold import measure_margins
 from trainer.learning.ppo import build_batch
 from trainer.learning.train import _seeded_model
 from trainer.rollout.collector import Collector

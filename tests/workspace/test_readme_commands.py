@@ -440,3 +440,18 @@ def test_live_eval_runs_the_five_conditions_by_default(monkeypatch):
     shipped = str(REPO / "agent_node/agent_node/data/default.pt")
     live = LiveEvalConfig(checkpoints=(shipped,), labels=("A",), out="x")
     assert live.evaluation.conditions == tuple(CONDITIONS)
+
+
+def test_every_trainer_executable_is_also_python_m_trainer_of_the_same_name() -> None:
+    """``ros2 run trainer X`` and ``python -m trainer.X`` run the same function, for every
+    executable; and every top-level wrapper module is one of them (issue 33 item 5)."""
+    scripts = console_scripts("trainer")
+    for name, target in scripts.items():
+        module, func = target.split(":")
+        wrapper = importlib.import_module(f"trainer.{name}")
+        assert getattr(wrapper, "main") is getattr(importlib.import_module(module), func), name
+    plain = {"__init__", "cli", "errors"}  # the package and its shared helpers
+    wrappers = {p.stem for p in (REPO / "trainer" / "trainer").glob("*.py")} - plain
+    assert wrappers == set(scripts), (
+        f"wrappers without an executable: {sorted(wrappers - set(scripts))}; executables "
+        f"without a wrapper: {sorted(set(scripts) - wrappers)}")
