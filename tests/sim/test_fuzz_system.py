@@ -265,9 +265,13 @@ def test_a_flooded_episode_finishes_and_every_node_survives(ros_system, tmp_path
         ros_system.wait_for_subscribers(f"/vehicle_{k}/camera/image_attacked", subscribers=3,
                                         timeout_s=90)
     # recorders: the recorder started first can be discovered by the sim after the agents;
-    # under the flood it was, and ticks 0-3 went out before it had matched the sim's writers
+    # under the flood it was, and ticks 0-3 went out before it had matched the sim's writers.
+    # step_info_subscribers: the recorder's and this test's (the flood starts at the first
+    # step info it sees): without it the sim ran its whole episode on a loaded CI machine
+    # (2026-12-24) before the probe had discovered it.
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 3,
-                                                      "max_ticks": TICKS, "recorders": 1})
+                                                      "max_ticks": TICKS, "recorders": 1,
+                                                      "step_info_subscribers": 2})
     ros_system.wait_for_topic("/sim/step_info", timeout_s=90)
     infos.wait_for(1, timeout_s=120)  # a live episode: the flood starts at its first tick
     fuzzer.thread.start()
