@@ -14,8 +14,11 @@
 #   bash scripts/protocol_eval.sh S1          # MAPPO, risk-only, R-CCMARL, ERNIE
 #   bash scripts/protocol_eval.sh S2          # R-CCMARL, ERNIE
 #
-# Options through the environment: SEEDS ("0 1 2"), THREADS (1), BATCH (8: the protocol's),
-# OUT (results/protocol). Needs `source ros_ws/env.sh`.
+# Options through the environment: SEEDS ("0 1 2"), ATTACKS ("paper bim50_kl eps0.15": which of
+# the three to run, e.g. the cheap ones first: the KL attack rarely ends an episode early, so
+# its episodes run to the time limit, about 60 s each on one core against 1-2 s for the
+# others), THREADS (1), BATCH (8: the protocol's), OUT (results/protocol). Needs `source
+# ros_ws/env.sh`.
 set -euo pipefail
 
 scenario="${1:?usage: protocol_eval.sh S1|S2 [--dry-run]}"
@@ -23,7 +26,8 @@ dry=0
 [[ "${2:-}" == "--dry-run" ]] && dry=1
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
-: "${SEEDS:=0 1 2}" "${THREADS:=1}" "${BATCH:=8}" "${OUT:=results/protocol}"
+: "${SEEDS:=0 1 2}" "${ATTACKS:=paper bim50_kl eps0.15}" "${THREADS:=1}" "${BATCH:=8}"
+: "${OUT:=results/protocol}"
 case "$scenario" in
   S1) methods=(mappo risk_only rccmarl ernie); labels=(MAPPO risk-only R-CCMARL ERNIE)
       pairs=(R-CCMARL:MAPPO R-CCMARL:risk-only risk-only:MAPPO R-CCMARL:ERNIE) ;;
@@ -53,7 +57,8 @@ for k in $SEEDS; do
     fi
     ckpts+=("$path")
   done
-  for name in paper bim50_kl eps0.15; do
+  for name in $ATTACKS; do
+    [[ -n "${attack[$name]:-}" ]] || { echo "protocol_eval: unknown attack '$name' in ATTACKS" >&2; exit 2; }
     out="$OUT/$scenario/$name/seed$k"
     resume=()
     [[ -d "$out" ]] && resume=(--resume)
@@ -63,7 +68,7 @@ for k in $SEEDS; do
       --batch "$BATCH" --threads "$THREADS" --no-progress --out "$out" "${resume[@]}"
   done
 done
-for name in paper bim50_kl eps0.15; do
+for name in $ATTACKS; do
   results=()
   for k in $SEEDS; do results+=("$OUT/$scenario/$name/seed$k"); done
   run python -m trainer.aggregate --results "${results[@]}" \
