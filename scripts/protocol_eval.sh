@@ -17,8 +17,9 @@
 # Options through the environment: SEEDS ("0 1 2"), ATTACKS ("paper bim50_kl eps0.15": which of
 # the three to run, e.g. the cheap ones first: the KL attack rarely ends an episode early, so
 # its episodes run to the time limit, about 60 s each on one core against 1-2 s for the
-# others), THREADS (1), BATCH (8: the protocol's), OUT (results/protocol). Needs `source
-# ros_ws/env.sh`.
+# others), REUSE (an episode archive, e.g. docs/episodes/S1.jsonl.gz: episodes it holds are read
+# back instead of run, so the committed tables come back without running one), THREADS (1),
+# BATCH (8: the protocol's), OUT (results/protocol). Needs `source ros_ws/env.sh`.
 set -euo pipefail
 
 scenario="${1:?usage: protocol_eval.sh S1|S2 [--dry-run]}"
@@ -27,7 +28,7 @@ dry=0
 repo="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 cd "$repo"
 : "${SEEDS:=0 1 2}" "${ATTACKS:=paper bim50_kl eps0.15}" "${THREADS:=1}" "${BATCH:=8}"
-: "${OUT:=results/protocol}"
+: "${OUT:=results/protocol}" "${REUSE:=}"
 case "$scenario" in
   S1) methods=(mappo risk_only rccmarl ernie); labels=(MAPPO risk-only R-CCMARL ERNIE)
       pairs=(R-CCMARL:MAPPO R-CCMARL:risk-only risk-only:MAPPO R-CCMARL:ERNIE) ;;
@@ -62,6 +63,7 @@ for k in $SEEDS; do
     out="$OUT/$scenario/$name/seed$k"
     resume=()
     [[ -d "$out" ]] && resume=(--resume)
+    [[ -n "$REUSE" ]] && resume+=(--reuse "$REUSE")
     # shellcheck disable=SC2086  # the attack's options are words on purpose
     run python -m trainer.evaluate --checkpoints "${ckpts[@]}" --labels "${labels[@]}" \
       --scenario "$scenario" --episodes "$episodes" --seed "$test_seed" ${attack[$name]} \

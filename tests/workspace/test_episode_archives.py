@@ -1,8 +1,9 @@
 """The committed episode archives (``docs/episodes/*.jsonl.gz``, ``trainer.pack_episodes``) read
 back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
-tables (``trainer.aggregate``): ``docs/seed_tables/<scenario>/`` over 10 episodes per seed and
-``docs/seed_tables/S1_50/`` over the protocol's 50 (``S1_50_paper/``: the same with the printed
-eq. 6 attack)."""
+tables (``trainer.aggregate``): the warm-start runs' ``docs/seed_tables/<scenario>/`` over 10
+episodes per seed and ``docs/seed_tables/S1_50/`` over 50 (``S1_50_paper/``: the same with the
+printed eq. 6 attack), and the protocol's test evaluation ``docs/seed_tables/S1_protocol*/``
+(docs/protocol.md: every method from the clean clone, the test seeds, ``--batch 8``)."""
 
 from __future__ import annotations
 
@@ -20,18 +21,32 @@ from trainer.reporting.records import episode_key, read_record
 REPO = Path(__file__).resolve().parents[2]
 ARCHIVES = {p.name.split(".")[0]: p
             for p in sorted((REPO / "docs" / "episodes").glob("*.jsonl.gz"))}
-#: the seed tables' label of each ``--method`` folder under models/<scenario>_adv_start/ (the
-#: tables of docs/seed_tables are the warm-start runs, every method from the adversarial clone)
+#: the seed tables' label of each ``--method`` folder under a table's models folder
 LABELS = {"mappo": "MAPPO", "risk_only": "risk-only", "rccmarl": "R-CCMARL", "ernie": "ERNIE"}
-#: the seed tables' protocol: BIM-20 at eps 0.1 (intent loss); each table names its variant
-PROTOCOL = {"eps": 0.1, "iterations": 20, "loss": "intent", "max_ticks": None}
-#: the attacked conditions of every table, in its column order
+#: the paper's attack: BIM-20 at eps 0.1 (intent loss); each table names its variant
+PAPER_ATTACK = {"eps": 0.1, "iterations": 20, "loss": "intent", "max_ticks": None}
+#: the attacked conditions of a five-condition table, in its column order
 CONDITIONS = ("agent1", "agent2", "agent3", "all")
-#: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, attack variant)
-TABLES = {"S1": ("S1", range(1000, 1010), "projected"),
-          "S2": ("S2", range(1000, 1010), "projected"),
-          "S1_50": ("S1", range(1000, 1050), "projected"),
-          "S1_50_paper": ("S1", range(1000, 1050), "paper")}
+#: seed table folder under docs/seed_tables/ -> (scenario, episode seeds, the models folder of
+#: its checkpoints (models/<folder>/<method>/seed*.pt), the episodes' settings besides the
+#: scenario, its attacked conditions)
+TABLES = {
+    # the warm-start runs: every method from the adversarial clone, validation seeds
+    "S1": ("S1", range(1000, 1010), "S1_adv_start", {**PAPER_ATTACK, "variant": "projected"},
+           CONDITIONS),
+    "S2": ("S2", range(1000, 1010), "S2_adv_start", {**PAPER_ATTACK, "variant": "projected"},
+           CONDITIONS),
+    "S1_50": ("S1", range(1000, 1050), "S1_adv_start", {**PAPER_ATTACK, "variant": "projected"},
+              CONDITIONS),
+    "S1_50_paper": ("S1", range(1000, 1050), "S1_adv_start", {**PAPER_ATTACK, "variant": "paper"},
+                    CONDITIONS),
+    # the protocol's test evaluation: every method from the clean clone, the test seeds
+    "S1_protocol": ("S1", range(30000, 30050), "S1",
+                    {**PAPER_ATTACK, "variant": "projected", "batch": 8}, CONDITIONS),
+    "S1_protocol_eps0.15": ("S1", range(30000, 30050), "S1",
+                            {**PAPER_ATTACK, "eps": 0.15, "variant": "projected", "batch": 8},
+                            ("all",)),
+}
 
 
 @cache
@@ -68,21 +83,24 @@ def _table_success(path: Path) -> dict[str, list[str]]:
 
 @pytest.mark.parametrize("table", sorted(TABLES))
 def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
-    scenario, seeds_run, variant = TABLES[table]
+    scenario, seeds_run, models, settings, conditions = TABLES[table]
     ids = {p: i for i, p in committed().items()}
     per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
-    want_settings = {"scenario": scenario, **PROTOCOL, "variant": variant}
+    want_settings = {"scenario": scenario, **settings}
     for e in read_record([ARCHIVES[scenario]]):
         if e["settings"] == want_settings and e["episode"]["seed"] in seeds_run:
             per[(e["checkpoint_id"], e["condition"])].append(
                 [float(s) for s in e["episode"]["success"]])
-    normal = _table_success(REPO / "docs" / "seed_tables" / table / "table_normal.md")
-    attacks = _table_success(REPO / "docs" / "seed_tables" / table / "table_attacks.md")
-    assert set(normal) == set(attacks) and normal
+    folder_path = REPO / "docs" / "seed_tables" / table
+    attacks = _table_success(folder_path / "table_attacks.md")
+    # a table of attacked conditions only (a held-out attack) has no clean table
+    normal = (_table_success(folder_path / "table_normal.md")
+              if (folder_path / "table_normal.md").exists() else None)
+    assert attacks and (normal is None or set(normal) == set(attacks))
     for folder, label in LABELS.items():
-        if label not in normal:
+        if label not in attacks:
             continue
-        seeds = sorted((REPO / "models" / f"{scenario}_adv_start" / folder).glob("seed*.pt"))
+        seeds = sorted((REPO / "models" / models / folder).glob("seed*.pt"))
         assert seeds, f"{label} is in the {scenario} table but has no checkpoint"
 
         def cells(cond: str) -> list[str]:
@@ -98,6 +116,7 @@ def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
                            f"{mean:.2f} ± {statistics.stdev(agent):.2f}")
             return out
 
-        assert normal[label] == cells("none"), f"{table} {label}: no attack"
-        assert attacks[label] == [c for cond in CONDITIONS for c in cells(cond)], \
+        if normal is not None:
+            assert normal[label] == cells("none"), f"{table} {label}: no attack"
+        assert attacks[label] == [c for cond in conditions for c in cells(cond)], \
             f"{table} {label}: attacks"
