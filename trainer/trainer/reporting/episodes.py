@@ -130,19 +130,18 @@ class EpisodeTask:
 class _Sums:
     """One evaluation episode's running sums (the metrics so far) and its video recorder."""
 
-    def __init__(self, ep: Episode, task: EpisodeTask) -> None:
+    def __init__(self, ep: Episode) -> None:
         n = len(ep.vids)
         self.returns, self.risks = np.zeros(n), np.zeros(n)
         self.team_risk = 0.0
         self.devs: list[npt.NDArray[np.float64]] = []
         self.rec: Any = None
-        if task.video is not None:
+        if ep.task.video is not None:
             from trainer.reporting.video import EpisodeRecorder
 
             self.rec = EpisodeRecorder(ep.env)
         #: the tick being stepped: the Beta means, the deviation rows, the attacked images
         self.acted: tuple[Any, Any, Any] = (None, None, None)
-        self.alive = np.zeros(n, bool)  # the agents live in the state being stepped from
 
 
 def _metrics(ep: Episode, deviation: bool) -> EpisodeMetrics:
@@ -260,7 +259,7 @@ class _Scorer(EpisodeHooks):
         self.done: dict[int, EpisodeMetrics] = {}
 
     def start(self, ep: Episode) -> None:
-        ep.data = _Sums(ep, ep.task)
+        ep.data = _Sums(ep)
 
     def end(self, ep: Episode, cut: bool) -> None:
         result = _metrics(ep, self.deviation)
@@ -280,11 +279,10 @@ class _Scorer(EpisodeHooks):
             sums.team_risk -= float(ep.info.p_tot_system)
         if sums.rec is not None:
             sums.rec.before_step(ep.obs, means, attacked)
-        sums.alive = alive
 
     def after_step(self, ep: Episode, result: Any) -> None:
-        sums = ep.data
-        alive = sums.alive  # of the state acted in
+        assert ep.acted_view is not None
+        sums, alive = ep.data, ep.acted_view.alive  # of the state acted in
         if sums.rec is not None:
             sums.rec.after_step(result)
         sums.returns += np.array([result.rewards.get(vid, 0.0) if alive[i] else 0.0

@@ -194,8 +194,8 @@ class _Rows:
     view: dict[str, list[npt.NDArray[Any]]] = field(default_factory=lambda: {
         "yaw_rad": [], "pairwise_risk": [], "traffic_ids": [], "traffic_pose": []})
     samples: int = 0
-    #: the tick being stepped: its view, policy output, raw actions and log-probabilities
-    acted: tuple[Any, Any, torch.Tensor, torch.Tensor] | None = None
+    #: the tick being stepped: its policy output, raw actions and log-probabilities
+    acted: tuple[Any, torch.Tensor, torch.Tensor] | None = None
 
     def add(self, **row: npt.NDArray[Any]) -> None:
         for key, value in row.items():
@@ -254,13 +254,14 @@ class _Recorder(EpisodeHooks):
         ids, pose = _traffic_of(getattr(ep.env, "traffic", None))
         d.view["traffic_ids"].append(ids)
         d.view["traffic_pose"].append(pose)
-        d.acted = (view_now, out, raw_t, logprob)
+        d.acted = (out, raw_t, logprob)
         return [raw_to_command(raw_t)]
 
     def after_step(self, ep: Episode, result: Any) -> None:
         d, vids = ep.data, ep.vids
-        assert d.acted is not None
-        view_now, out, raw_t, logprob = d.acted
+        assert d.acted is not None and ep.acted_view is not None
+        view_now = ep.acted_view
+        out, raw_t, logprob = d.acted
         alive = view_now.alive
         alive_t = torch.from_numpy(alive)
         p_tot, credit, p_sys = _risk_of(result.info, vids)  # of s_{t+1}: depends on a_t

@@ -76,6 +76,8 @@ class Episode:
         self.info: Any = env.last_info
         self.ticks = 0
         self.last: Any = None  # the last StepResult
+        #: the view the last step acted on (for ``after_step``: the state it stepped from)
+        self.acted_view: TickView | None = None
         self.data: Any = None
         self._view: TickView | None = None
 
@@ -92,7 +94,8 @@ class Episode:
 
     def step(self, steer: Any, throttle: Any) -> Any:
         """Drive every live vehicle with its row of ``steer``/``throttle``; the StepResult."""
-        res = self.env.step(commands(self.view, steer, throttle))
+        self.acted_view = self.view
+        res = self.env.step(commands(self.acted_view, steer, throttle))
         self.last, self.obs, self.info = res, res.observations, res.info
         self.ticks += 1
         self._view = None
