@@ -223,25 +223,6 @@ class EpisodeRunner:
         drive(self.env, tasks, hooks, self.batch)
         return [hooks.done[i] for i in range(len(hooks.done))]
 
-    def _camera(self, x: torch.Tensor, num: torch.Tensor, clean: torch.Tensor,
-                idx: torch.Tensor, mask: torch.Tensor, sel: list[list[int]],
-                width: int) -> tuple[torch.Tensor, npt.NDArray[np.uint8]]:
-        """BIM on the rows ``sel`` (one list per slot), padded to ``width`` rows; each attack
-        against its neighbours' clean features, quantised to uint8 as the attacker node
-        publishes it. Returns every row's features as then shared (the targets' from their
-        attacked images) and the targets' attacked images, in the order of ``sel``."""
-        flat = [r for part in sel for r in part]
-        noise = None
-        if self.attack.resolved_random_start() > 0:
-            # each slot's targets start from the draw the attack makes for them alone
-            h, w = x.shape[2], x.shape[3]
-            noise = torch.cat([start_noise(len(p), h, w, self.attack.seed) for p in sel if p])
-        t0 = time.perf_counter()
-        feats, adv_u8 = attacked_features(self.model, self.attack, flat, x, num, clean, idx,
-                                          mask, width, noise)
-        self.attack_s += time.perf_counter() - t0
-        return feats, adv_u8.numpy()
-
 
 class _Scorer(EpisodeHooks):
     """The evaluation's side of :func:`trainer.rollout.driver.drive`: one tick of every
@@ -346,7 +327,7 @@ class _Scorer(EpisodeHooks):
         if not (flat and runner.attack.iterations > 0 and runner.attack.eps > 0):
             return clean, attacked
         width = len(self.targets) * len(rows) if runner.batch > 1 else len(flat)
-        used, adv_u8 = runner._camera(x, num, clean, idx, mask, sel, width)
+        used, adv_u8 = self._bim(x, num, clean, idx, mask, sel, width)
         start = 0
         for ep, part, v, off in zip(rows, sel, tick_views, offsets):
             if part:
@@ -380,3 +361,22 @@ class _Scorer(EpisodeHooks):
             heard[lo:hi] = res.shared
         return heard
 
+    def _bim(self, x: torch.Tensor, num: torch.Tensor, clean: torch.Tensor,
+             idx: torch.Tensor, mask: torch.Tensor, sel: list[list[int]],
+             width: int) -> tuple[torch.Tensor, npt.NDArray[np.uint8]]:
+        """BIM on the rows ``sel`` (one list per slot), padded to ``width`` rows; each attack
+        against its neighbours' clean features, quantised to uint8 as the attacker node
+        publishes it. Returns every row's features as then shared (the targets' from their
+        attacked images) and the targets' attacked images, in the order of ``sel``."""
+        runner, attack = self.runner, self.runner.attack
+        flat = [r for part in sel for r in part]
+        noise = None
+        if attack.resolved_random_start() > 0:
+            # each slot's targets start from the draw the attack makes for them alone
+            h, w = x.shape[2], x.shape[3]
+            noise = torch.cat([start_noise(len(p), h, w, attack.seed) for p in sel if p])
+        t0 = time.perf_counter()
+        feats, adv_u8 = attacked_features(runner.model, attack, flat, x, num, clean, idx, mask,
+                                          width, noise)
+        runner.attack_s += time.perf_counter() - t0
+        return feats, adv_u8.numpy()
