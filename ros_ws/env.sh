@@ -66,7 +66,8 @@ if [ -z "${ROS_DOMAIN_ID:-}" ]; then
   export ROS_DOMAIN_ID
 fi
 # Fast DDS runs with its defaults (shared memory + UDP on loopback) but for the writers'
-# heartbeat: each node writes its own profile at start (rccmarl_common/fastdds.py) unless
+# heartbeat, the participants' announcement period and the UDP receive buffer: each process
+# writes its own profile at start (rccmarl_common/fastdds.py) unless
 # FASTRTPS_DEFAULT_PROFILES_FILE (the variable Fast DDS 2.14 reads) names one, which is then used
 # unchanged. Profiles that changed the shared-memory segment or used UDP only were tried on
 # 2026-12-16 and broke the live attack and `ros2 topic hz` tests in CI (docs/architecture.md).

@@ -235,9 +235,15 @@ class GraphProbe:
 
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"  # the network rule
         self._rclpy = rclpy
+        from rccmarl_common import fastdds
+
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node(name, context=self.context)
+        profile = fastdds.use_profile()  # as the nodes (read at a process's first participant)
+        try:
+            rclpy.init(context=self.context, domain_id=domain_id)
+            self.node = rclpy.create_node(name, context=self.context)
+        finally:
+            fastdds.release(profile)
 
     def count(self, endpoint: Endpoint) -> int:
         """How many of ``endpoint`` the graph shows now."""

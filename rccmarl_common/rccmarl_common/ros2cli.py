@@ -55,10 +55,11 @@ __all__ = ["RunRequest", "add_verbs", "Graph"]
 QUIET_S = 1.0
 #: longest wait for a named node, topic or service to appear in the graph
 FIND_TIMEOUT_S = 5.0
-#: listings wait at least this long for discovery (``--spin-time``): one announcement period
-#: of Fast DDS (its default, 3 s). A running participant often answers a new one only with its
-#: next periodic announcement: under load, a fresh participant saw the last of four nodes
-#: 1.6-2.9 s after its start in 5 of 10 tries (gaps between arrivals up to 2 s)
+#: listings wait at least this long for discovery (``--spin-time``). With Fast DDS's defaults
+#: a fresh participant lost part of a busy graph's discovery burst and saw the last node only
+#: at the sender's next announcement (up to 3.4 s, 2 of 10 joins over 3 s); with the project's
+#: profile (fastdds.py) within 1.4 s (benchmarks/bench_discovery.py): the spin time keeps a
+#: margin of two over that, for a user's ros2 with Fast DDS's defaults it is one period
 SPIN_TIME_S = 3.0
 #: a listing waits at most this long for the graph to settle: then it reports what it has
 EMPTY_WAIT_S = 8.0
@@ -108,11 +109,19 @@ class Graph:
         import rclpy
         from rclpy.signals import SignalHandlerOptions
 
+        from rccmarl_common import fastdds
+
         self._rclpy = rclpy
-        # Ctrl-C raises KeyboardInterrupt in the main thread, so every verb ends cleanly
-        rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
         self.name = f"_ros2cli_{os.getpid()}"
-        self.node = rclpy.create_node(self.name, start_parameter_services=False)
+        # the project's profile: a listing joins a running graph, and with Fast DDS's defaults
+        # it lost part of the graph's discovery burst and missed nodes (fastdds.py)
+        profile = fastdds.use_profile()
+        try:
+            # Ctrl-C raises KeyboardInterrupt in the main thread, so every verb ends cleanly
+            rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
+            self.node = rclpy.create_node(self.name, start_parameter_services=False)
+        finally:
+            fastdds.release(profile)
 
     def close(self) -> None:
         """Destroy the node and shut rclpy down."""

@@ -52,3 +52,62 @@ def test_a_profile_named_by_the_user_is_left_alone(tmp_path, monkeypatch):
     fastdds.release(None)
     assert os.environ[fastdds.PROFILES_ENV] == str(theirs) and theirs.exists()
     assert list(tmp_path.iterdir()) == [theirs]
+
+
+def test_the_profile_sets_the_participants_announcements_and_receive_buffer():
+    root = ET.fromstring(fastdds.profile_xml())
+    (participant,) = root.findall("p:participant", NS)
+    assert participant.get("is_default_profile") == "true"
+    period = participant.find("p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement", NS)
+    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
+        "0", "500000000")
+    assert participant.find("p:rtps/p:useBuiltinTransports", NS).text == "false"
+    used = [t.text for t in participant.findall("p:rtps/p:userTransports/p:transport_id", NS)]
+    described = {d.find("p:transport_id", NS).text: d
+                 for d in root.findall("p:transport_descriptors/p:transport_descriptor", NS)}
+    assert sorted(used) == sorted(described)
+    assert sorted(d.find("p:type", NS).text for d in described.values()) == ["SHM", "UDPv4"]
+    (udp,) = [d for d in described.values() if d.find("p:type", NS).text == "UDPv4"]
+    assert int(udp.find("p:receiveBufferSize", NS).text) == fastdds.RECEIVE_BUFFER_BYTES
+    assert root.findall("p:participant", NS) != [] and ET.fromstring(
+        fastdds.profile_xml(discovery=False)).findall("p:participant", NS) == []
+
+
+#: a process that makes a participant with the project's profile and prints its UDP sockets'
+#: receive buffers
+_SOCKETS = """
+import os, socket, rclpy
+from rccmarl_common import fastdds
+profile = fastdds.use_profile()
+rclpy.init()
+node = rclpy.create_node('_fastdds_probe')
+sizes = []
+for fd in os.listdir('/proc/self/fd'):
+    try:
+        s = socket.socket(fileno=os.dup(int(fd)))
+    except OSError:
+        continue
+    if s.type == socket.SOCK_DGRAM:
+        sizes.append(s.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF))
+    s.detach()
+print(*sorted(sizes))
+fastdds.release(profile)
+"""
+
+
+@pytest.mark.system
+def test_a_participant_made_with_the_profile_has_the_bigger_receive_buffer(ros_system):
+    """Fast DDS takes the profile: the UDP sockets it opens get the buffer asked for (Linux
+    doubles the request, capped at twice net.core.rmem_max)."""
+    import subprocess
+    import sys
+
+    env = dict(ros_system.env)
+    env.pop(fastdds.PROFILES_ENV, None)
+    out = subprocess.run([sys.executable, "-c", _SOCKETS], env=env, capture_output=True,
+                         text=True, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    sizes = [int(v) for v in out.stdout.split()]
+    with open("/proc/sys/net/core/rmem_max") as f:
+        granted = 2 * min(fastdds.RECEIVE_BUFFER_BYTES, int(f.read()))
+    assert granted in sizes, (sizes, granted)
