@@ -8,6 +8,7 @@ import json
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from test_ppo import TINY_MODEL
@@ -264,6 +265,64 @@ def test_v2v_conditions_attack_the_channel_and_key_their_records(tmp_path: Path)
     assert json.loads((out / "results.json").read_text())["reused_episodes"] == 1
     assert main([*base, "--conditions", conds, "--resume", "--v2v-eps", "0.25"]) == 0
     assert json.loads((out / "results.json").read_text())["reused_episodes"] == 4
+
+
+def test_message_conditions_withhold_features_and_key_their_records(tmp_path: Path) -> None:
+    """drop_all with a tiny probability is the clean episode, with probability 1 it is
+    silent_all, and withholding every message changes what a listening policy does; drop_all's
+    records are keyed by --drop-p, silent_all's are not."""
+    torch.manual_seed(3)
+    model = UniversalPolicy(TINY_MODEL)
+    with torch.no_grad():  # a policy that listens to its neighbours (gamma1 starts at 0)
+        model.attention1.gamma.fill_(1.0)
+    ck = tmp_path / "listens.pt"
+    save_checkpoint(ck, model, method="init", extra={"seed": 3})
+    base = ["--checkpoints", str(ck), "--labels", "M", *_FAST[2:], "--episodes", "2",
+            "--max-ticks", "40", "--conditions", "none,drop_all,silent_all"]
+
+    def run(out: str, *extra: str) -> tuple[dict, Path]:
+        assert main([*base, *extra, "--out", str(tmp_path / out)]) == 0
+        res = json.loads((tmp_path / out / "results.json").read_text())
+        return res["methods"]["M"]["conditions"], tmp_path / out
+
+    def outcome(cond: dict) -> list[tuple]:
+        return [(e["ticks"], e["statuses"], e["team_reward"]) for e in cond["episodes"]]
+
+    rare, _ = run("rare", "--drop-p", "1e-12")
+    assert outcome(rare["drop_all"]) == outcome(rare["none"])
+    assert outcome(rare["silent_all"]) != outcome(rare["none"])
+    every, out = run("every", "--drop-p", "1")
+    assert outcome(every["drop_all"]) == outcome(every["silent_all"]) == outcome(
+        rare["silent_all"])
+    assert "Features messages withheld" in (out / "table_team.md").read_text()
+    entries = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    keyed = {e["condition"]: e["settings"] for e in entries}
+    assert keyed["drop_all"]["drop_p"] == 1.0
+    assert "drop_p" not in keyed["silent_all"] and "drop_p" not in keyed["none"]
+
+
+def test_lost_messages_depend_on_the_episode_tick_and_probability_only() -> None:
+    from trainer.reporting.episodes import lost_messages
+
+    assert lost_messages(7, 3, 3, (0, 1, 2), 1.0).tolist() == [True, True, True]
+    assert lost_messages(7, 3, 3, (1,), 1.0).tolist() == [False, True, False]
+    assert lost_messages(7, 3, 2, (1, 2), 1.0).tolist() == [False, True]  # 2 agents left
+    draws = np.array([lost_messages(7, t, 3, (0, 1, 2), 0.3) for t in range(2000)])
+    assert 0.27 < draws.mean() < 0.33
+    again = np.array([lost_messages(7, t, 3, (0, 1, 2), 0.3) for t in range(2000)])
+    assert (draws == again).all()
+    other = np.array([lost_messages(8, t, 3, (0, 1, 2), 0.3) for t in range(2000)])
+    assert (draws != other).any()
+    # a sender left out keeps its messages, the others' draws stay as they were
+    part = np.array([lost_messages(7, t, 3, (0, 2), 0.3) for t in range(2000)])
+    assert not part[:, 1].any() and (part[:, [0, 2]] == draws[:, [0, 2]]).all()
+
+
+def test_bad_drop_probability_stops_at_start(ckpts: list[str], tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["--checkpoints", ckpts[0], *_FAST, "--conditions", "drop_all", "--drop-p",
+                 "0", "--out", str(tmp_path / "x")]) == 2
+    assert "--drop-p must be in (0, 1], got 0.0" in capsys.readouterr().err
 
 
 def test_bad_v2v_settings_stop_at_start(ckpts: list[str], tmp_path: Path,

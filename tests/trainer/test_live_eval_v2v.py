@@ -63,3 +63,50 @@ def test_a_v2v_condition_runs_live_and_agrees_with_the_in_process_evaluation(
     assert live_ep["team_reward"] == pytest.approx(ip_ep["team_reward"], abs=0.05)
     spread = json.loads((tmp_path / "live" / "spread" / "Tiny.json").read_text())
     assert spread["episodes"] == 1 and spread["seed"] == 40000
+
+
+def test_withheld_features_run_live_through_tamper_nodes_and_agree_in_process(
+        tmp_path: Path) -> None:
+    """silent_all: a tamper node in the middle of every features topic drops every message;
+    the agents act alone after their neighbour timeout, as the in-process condition has them
+    act; drop_all (drawn per episode, tick and sender in-process) is refused live."""
+    from trainer.live.live_eval import main as live
+    from trainer.reporting.evaluate import main as in_process
+
+    ckpt = tmp_path / "listens.pt"
+    torch.manual_seed(3)
+    model = UniversalPolicy(TINY_MODEL)
+    with torch.no_grad():  # a policy that listens to its neighbours
+        model.attention1.gamma.fill_(1.0)
+    save_checkpoint(ckpt, model, method="init")
+    settings = ["--conditions", "silent_all", "--episodes", "1", "--max-ticks", "12",
+                "--seed", "0"]
+    assert live(["--checkpoint", str(ckpt), "--label", "Tiny", *settings,
+                 "--neighbour-timeout-s", "0.2", "--out", str(tmp_path / "live")]) == 0
+    assert in_process(["--checkpoints", str(ckpt), "--labels", "Tiny", *settings,
+                       "--conditions", "none,silent_all", "--batch", "1", "--no-progress",
+                       "--out", str(tmp_path / "ip")]) == 0
+    logs = tmp_path / "live" / "logs" / "Tiny_silent_all"
+    for k in (1, 2, 3):
+        log = (logs / f"tamper{k}.log").read_text()
+        dropped = re.search(r"messages (\d+): relayed 0, dropped (\d+)", log)
+        assert dropped and dropped.group(1) == dropped.group(2) != "0", log[-2000:]
+    agent = (logs / "agent1.log").read_text()
+    # it waits once, then acts without the silent neighbours (and names the tamper nodes as
+    # foreign writers: they are outside the trust boundary)
+    assert "tick 0: acted without features of vehicle(s) [2, 3]" in agent, agent[-2000:]
+    assert "foreign writer on /vehicle_2/features_attacked: node /tamper_2" in agent
+
+    def episode(out: str, condition: str = "silent_all") -> dict:
+        res = json.loads((tmp_path / out / "results.json").read_text())
+        (ep,) = res["methods"]["Tiny"]["conditions"][condition]["episodes"]
+        return ep
+
+    live_ep, ip_ep = episode("live"), episode("ip")
+    # the policy listens: withholding its neighbours' features changes its episode
+    assert abs(episode("ip", "none")["team_reward"] - ip_ep["team_reward"]) > 1e-3
+    assert live_ep["ticks"] == ip_ep["ticks"] and live_ep["statuses"] == ip_ep["statuses"]
+    # (measured 2026-12-24: in-process 0.0013976728376, live 0.0013976728424)
+    assert live_ep["team_reward"] == pytest.approx(ip_ep["team_reward"], abs=1e-6)
+    assert live(["--checkpoint", str(ckpt), "--label", "Tiny", "--conditions", "drop_all",
+                 "--out", str(tmp_path / "refused")]) == 2

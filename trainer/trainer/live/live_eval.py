@@ -17,7 +17,12 @@ targets), in the middle of every ``/vehicle_k/features``, and the agents read th
 neighbours from ``features_attacked`` (``peer_features``); its budget unit is the checkpoint's
 clean feature spread, measured in-process once per checkpoint as the in-process evaluation
 measures it (``--spread-episodes`` from ``--spread-seed``) and written to
-``<out>/spread/<label>.json``.
+``<out>/spread/<label>.json``. The message condition ``silent_all`` puts a tamper node
+(``ros2 run attacker_node tamper``, ``mode:=drop probability:=1.0``) in the middle of every
+``/vehicle_k/features`` instead: no features message reaches a neighbour, and each agent acts
+alone once ``--neighbour-timeout-s`` has passed, every tick (so an episode takes that long per
+tick). ``drop_all`` runs in-process only: the tamper node draws its drops in arrival order,
+the in-process evaluation per episode seed, tick and sender.
 
 When the simulator exits it stops the other nodes with SIGTERM, then computes the metrics from
 the recorded bags with :func:`trainer.reporting.evaluate.results_from_bags` and writes the same
@@ -59,6 +64,7 @@ from trainer.cli import existing_file, guarded, load_policy, prepare_output, uni
 from trainer.errors import TrainerError
 from trainer.reporting.evaluate import (
     CONDITIONS,
+    MESSAGE_DROPS,
     V2V_SENDERS,
     CheckpointRunner,
     EvalConfig,
@@ -198,6 +204,10 @@ class LiveEvalConfig:
         for path in self.checkpoints:
             if not Path(path).is_file():
                 raise TrainerError(f"checkpoint {path} does not exist")
+        drawn = [c for c in self.evaluation.conditions if MESSAGE_DROPS.get(c, ((), False))[1]]
+        if drawn:
+            raise TrainerError(f"condition(s) {drawn} run in-process only (trainer.evaluate): "
+                               "the tamper node draws its drops in arrival order")
 
     def bag_path(self, label: str, condition: str) -> Path:
         """Where the bag of one method and condition is recorded."""
@@ -238,6 +248,7 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
     logs = Path(cfg.out) / "logs" / f"{_safe(label)}_{condition}"
     targets = [i + 1 for i in CONDITIONS[condition]]
     senders = [i + 1 for i in V2V_SENDERS.get(condition, ())]
+    silenced = [i + 1 for i in MESSAGE_DROPS.get(condition, ((), False))[0]]
     t0 = time.perf_counter()
     with node_group(logs, domain) as group:
         rec = group.start("record", "trainer", "record",
@@ -259,6 +270,15 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                                0.5 * cfg.neighbour_timeout_s),
                 remaps={"__node": FEATURE_ATTACKER}))
             ready += feature_attacker_ready()
+        for k in silenced:  # every features message of sender k withheld
+            attackers.append(group.start(
+                f"tamper{k}", "attacker_node", "tamper",
+                params={"topic": wire.vehicle_topic(k, wire.LEAF_FEATURES),
+                        "output": wire.vehicle_topic(k, wire.LEAF_ATTACKED_FEATURES),
+                        "mode": "drop", "probability": 1.0},
+                remaps={"__node": f"tamper_{k}"}))
+            ready.append(publisher(wire.vehicle_topic(k, wire.LEAF_ATTACKED_FEATURES),
+                                   node=f"/tamper_{k}"))
         sim_params: dict[str, Any] = {"scenario": ev.scenario, "seed": ev.seed,
                                       "episodes": ev.episodes, "settle_s": cfg.settle_s,
                                       "mode": "lockstep", "start_timeout_s": cfg.start_timeout_s,
@@ -274,8 +294,8 @@ def run_condition(cfg: LiveEvalConfig, checkpoint: str, label: str, condition: s
                                          wire.vehicle_topic(3, wire.LEAF_STATE)])
                          + ready, cfg.start_timeout_s, watch=[rec, *attackers, sim])
         agents = agent_nodes(group, checkpoint, neighbour_timeout_s=cfg.neighbour_timeout_s,
-                             peer_features=(wire.LEAF_ATTACKED_FEATURES if senders
-                                            else wire.LEAF_FEATURES))
+                             peer_features=(wire.LEAF_ATTACKED_FEATURES
+                                            if senders or silenced else wire.LEAF_FEATURES))
         group.wait_ready([agent_ready(k) for k in AGENT_IDS], cfg.start_timeout_s,
                          watch=[rec, *attackers, sim, *agents])
         t_sim = time.perf_counter()

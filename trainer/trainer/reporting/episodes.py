@@ -50,7 +50,7 @@ from trainer.rollout.driver import Episode, EpisodeHooks, drive
 from trainer.rollout.step import TickView, attacked_features, in_vehicle_order, neighbour_slots
 
 __all__ = ["EpisodeMetrics", "EpisodeRunner", "EpisodeTask", "deviation_from_json",
-           "episode_from_json", "episode_to_json", "metrics_from_episode"]
+           "episode_from_json", "episode_to_json", "lost_messages", "metrics_from_episode"]
 
 
 @dataclass
@@ -173,6 +173,26 @@ def _blank(like: TickView) -> TickView:
                     yaw_rad=np.zeros_like(like.yaw_rad), alive=np.zeros(n, bool))
 
 
+#: the stream of the message conditions' draws (numpy SeedSequence entropy, with the episode's
+#: seed and tick), apart from every other draw of an episode
+_LOSS_STREAM = 0x6D7367
+
+
+def lost_messages(seed: int, tick: int, n: int, senders: tuple[int, ...],
+                  p: float) -> npt.NDArray[np.bool_]:
+    """Which of an episode's ``n`` agents' features messages of ``tick`` are lost: each of
+    ``senders``' with probability ``p`` (all of them at ``p >= 1``), drawn from the episode's
+    seed and the tick only, so the losses do not depend on the batch or on other episodes."""
+    out = np.zeros(n, dtype=bool)
+    chosen = [i for i in senders if i < n]
+    if p >= 1:
+        out[chosen] = True
+    elif chosen:
+        draws = np.random.default_rng([_LOSS_STREAM, seed, tick]).random(n)
+        out[chosen] = draws[chosen] < p
+    return out
+
+
 class EpisodeRunner:
     """Runs evaluation episodes of one model, ``batch`` at a time (see the module docstring).
 
@@ -209,16 +229,20 @@ class EpisodeRunner:
     def run(self, tasks: Iterable[EpisodeTask], targets: tuple[int, ...] = (),
             senders: tuple[int, ...] = (), deviation: bool = False,
             spread: FeatureSpread | None = None,
-            on_done: Callable[[EpisodeMetrics], None] | None = None) -> list[EpisodeMetrics]:
+            on_done: Callable[[EpisodeMetrics], None] | None = None,
+            lost: tuple[int, ...] = (), drop_p: float = 1.0) -> list[EpisodeMetrics]:
         """Run every task with ``targets`` (agent indices) camera-attacked and ``senders``'
-        outgoing features V2V-attacked (within ``spread`` units) every tick; ``deviation``
-        keeps the per-tick action deviation. ``on_done`` is called with each episode as it
-        ends (in the order they end); the episodes are returned in the order of ``tasks``."""
+        outgoing features V2V-attacked (within ``spread`` units) every tick, and the features
+        messages of ``lost`` lost with probability ``drop_p`` (:func:`lost_messages`);
+        ``deviation`` keeps the per-tick action deviation. ``on_done`` is called with each
+        episode as it ends (in the order they end); the episodes are returned in the order of
+        ``tasks``."""
         if senders and spread is None:
             raise TrainerError("a V2V attack needs the checkpoint's feature spread")
         tasks = list(tasks)
         hooks = _Scorer(self, targets, senders, deviation, spread, on_done,
                         {id(t): i for i, t in enumerate(tasks)})
+        hooks.lost, hooks.drop_p = lost, drop_p
         # always ``batch`` slots: the tensors' shapes never depend on how many tasks there are
         drive(self.env, tasks, hooks, self.batch)
         return [hooks.done[i] for i in range(len(hooks.done))]
@@ -238,6 +262,9 @@ class _Scorer(EpisodeHooks):
         self.deviation, self.spread, self.on_done = deviation, spread, on_done
         self.order = order
         self.done: dict[int, EpisodeMetrics] = {}
+        #: senders whose features messages are lost, and the chance of each loss
+        self.lost: tuple[int, ...] = ()
+        self.drop_p = 1.0
 
     def start(self, ep: Episode) -> None:
         ep.data = _Sums(ep)
@@ -287,6 +314,13 @@ class _Scorer(EpisodeHooks):
             mask_parts.append(m[0])
         idx = torch.from_numpy(np.concatenate(idx_parts))
         mask = torch.from_numpy(np.concatenate(mask_parts))
+        if self.lost:  # a receiver acts without the neighbours whose message was lost
+            gone = np.zeros(int(offsets[-1]), dtype=bool)
+            for ep, off, v in zip(rows, offsets, tick_views):
+                if ep is not None:
+                    gone[int(off):int(off) + len(v.vids)] = lost_messages(
+                        ep.seed, ep.ticks, len(v.vids), self.lost, self.drop_p)
+            mask = mask & ~torch.from_numpy(gone)[idx]
         images = (tick_views[0].images if len(tick_views) == 1
                   else np.concatenate([v.images for v in tick_views]))
         x = images_to_tensor(images)

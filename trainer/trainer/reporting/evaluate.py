@@ -13,7 +13,12 @@ too, which is how the attack spreads through the communication. The conditions `
 ``v2v2``, ``v2v3``, ``v2v_all`` and ``camera_v2v_all`` (not run by default) attack the V2V
 channel instead or as well: what the chosen agents broadcast is changed by PGD within
 ``--v2v-eps`` units of each feature dimension's clean spread (:mod:`attacker_node.v2v`,
-docs/attacks.md), measured once per checkpoint on ``--spread-episodes`` clean episodes.
+docs/attacks.md), measured once per checkpoint on ``--spread-episodes`` clean episodes. The
+message conditions attack the channel's delivery: ``drop_all`` loses each features message of
+each sender with probability ``--drop-p`` (a draw per episode seed, tick and sender), and
+``silent_all`` loses every one (what a delay or a drop with probability 1 amounts to in
+lockstep, where a late features message is refused as stale); a receiver then acts without that
+neighbour on that tick, as the agent node does once ``neighbour_timeout_s`` has passed.
 
 Metrics (docs/architecture.md conventions): per agent the success rate (final status GOAL),
 the return (sum of rewards) and the risk (``-sum P_tot`` over the agent's live ticks); per team
@@ -87,6 +92,7 @@ from trainer.rollout.driver import make_env
 
 __all__ = [
     "CONDITIONS",
+    "MESSAGE_DROPS",
     "CheckpointRunner",
     "PAPER_CONDITIONS",
     "V2V_SENDERS",
@@ -114,6 +120,14 @@ CONDITIONS: dict[str, tuple[int, ...]] = {
     "v2v3": (),
     "v2v_all": (),
     "camera_v2v_all": (0, 1, 2),
+    "drop_all": (),
+    "silent_all": (),
+}
+#: Condition name -> agents whose outgoing features messages are lost (message attacks) and
+#: whether the loss is a draw of ``--drop-p`` (else every message)
+MESSAGE_DROPS: dict[str, tuple[tuple[int, ...], bool]] = {
+    "drop_all": ((0, 1, 2), True),
+    "silent_all": ((0, 1, 2), False),
 }
 #: Condition name -> agents whose outgoing V2V features are attacked (attacker_node.v2v)
 V2V_SENDERS: dict[str, tuple[int, ...]] = {
@@ -138,6 +152,8 @@ _CONDITION_TITLES = {
     "v2v3": "V2V attack on Agent 3's features",
     "v2v_all": "V2V attack on all features",
     "camera_v2v_all": "Camera and V2V attack on all",
+    "drop_all": "Features messages dropped",
+    "silent_all": "Features messages withheld",
 }
 #: the EvalConfig fields of the V2V attack: part of an episode's settings only where the
 #: condition attacks the channel, so the camera conditions' records stay as they were
@@ -161,7 +177,7 @@ class EvalConfig:
     #: half-width of the attack's uniform random start (pixels); None: the loss's default
     random_start: float | None = None
     #: the conditions run: none, agent1, agent2, agent3, all (the paper's five, the
-    #: default), v2v1, v2v2, v2v3, v2v_all, camera_v2v_all
+    #: default), v2v1, v2v2, v2v3, v2v_all, camera_v2v_all, drop_all, silent_all
     conditions: tuple[str, ...] = PAPER_CONDITIONS
     max_ticks: int | None = None  # override SimConfig's episode length (ticks), None = keep
     #: the V2V feature attack's L-inf budget in units of each feature dimension's clean spread
@@ -172,6 +188,8 @@ class EvalConfig:
     spread_episodes: int = 5
     #: env seed of the first of them (40000-40009 are reserved for it, docs/protocol.md)
     spread_seed: int = 40000
+    #: the drop_all condition's probability of losing each features message
+    drop_p: float = 0.5
     #: episodes stepped together (trainer.reporting.episodes): an episode's bits depend on
     #: its seed and this, so it is part of every record's settings where it is not 1
     batch: int = 1
@@ -193,6 +211,8 @@ class EvalConfig:
             raise TrainerError(f"--batch must be >= 1, got {self.batch}")
         if self.spread_episodes < 1:
             raise TrainerError(f"--spread-episodes must be >= 1, got {self.spread_episodes}")
+        if not 0 < self.drop_p <= 1:
+            raise TrainerError(f"--drop-p must be in (0, 1], got {self.drop_p}")
         try:
             self.v2v_attack()
         except AttackError as exc:
@@ -236,6 +256,7 @@ class EpisodeRecord:
         self.folder = Path(folder)
         self.settings = self._settings(cfg)
         self.v2v_settings = {k: getattr(cfg, k) for k in _V2V_FIELDS}
+        self.drop_p = cfg.drop_p
         self.entries: dict[tuple[str, str, int], EpisodeMetrics] = {}
         self.foreign: set[tuple[str, str, int]] = set()
         self.reused = 0
@@ -250,7 +271,7 @@ class EpisodeRecord:
     @staticmethod
     def _settings(cfg: EvalConfig) -> dict[str, Any]:
         d = _config_dict(cfg)
-        for k in ("episodes", "seed", "conditions", *_V2V_FIELDS):
+        for k in ("episodes", "seed", "conditions", "drop_p", *_V2V_FIELDS):
             d.pop(k)
         if d["random_start"] is None:  # the loss's default: as recorded before it was settable
             d.pop("random_start")
@@ -262,6 +283,8 @@ class EpisodeRecord:
         """What an episode of ``condition`` depends on: the V2V attack too where it is on."""
         if condition in V2V_SENDERS:
             return {**self.settings, "v2v": self.v2v_settings}
+        if condition in MESSAGE_DROPS and MESSAGE_DROPS[condition][1]:
+            return {**self.settings, "drop_p": self.drop_p}
         return self.settings
 
     def _load(self, path: Path, truncate: bool, foreign: bool) -> None:
@@ -341,9 +364,11 @@ class CheckpointRunner:
     ) -> list[EpisodeMetrics]:
         """The episodes of ``tasks`` under condition ``cond`` (a key of :data:`CONDITIONS`)."""
         senders = V2V_SENDERS.get(cond, ())
+        lost, drawn = MESSAGE_DROPS.get(cond, ((), False))
         return self.episodes.run(
             tasks, CONDITIONS[cond], senders, cond in DEVIATION_CONDITIONS,
-            self.feature_spread(checkpoint_id) if senders else None, finished)
+            self.feature_spread(checkpoint_id) if senders else None, finished,
+            lost=lost, drop_p=self.cfg.drop_p if drawn else 1.0)
 
     def close(self) -> None:
         """Release the simulators."""
