@@ -7,6 +7,8 @@
 #     "attack on all"                            -> results/protocol/<SCENARIO>/bim50_kl/seed<k>
 #   - held-out 2: BIM-20 (intent) at eps 0.15 on "attack on all"
 #                                                -> results/protocol/<SCENARIO>/eps0.15/seed<k>
+#   - only with ATTACKS=channel: the V2V and message attacks (amendment of 2026-12-24)
+#                                                -> results/protocol/<SCENARIO>/channel/seed<k>
 # then the mean and spread over seeds (trainer.aggregate) and the comparison rule's verdicts
 # (trainer.verdicts) of each attack. Every evaluation resumes where it stopped (--resume), so
 # the script can be stopped and started again; `--dry-run` prints the commands only.
@@ -42,6 +44,9 @@ declare -A attack=(
   [paper]="--conditions none,agent1,agent2,agent3,all --iterations 20 --eps 0.1 --loss intent"
   [bim50_kl]="--conditions all --iterations 50 --eps 0.1 --loss kl --random-start 0.1"
   [eps0.15]="--conditions all --iterations 20 --eps 0.15 --loss intent"
+  # not the comparison's: the V2V and message attacks (docs/protocol.md, amendment of
+  # 2026-12-24), run with ATTACKS=channel; its camera attack (camera_v2v_all) is the paper's
+  [channel]="--conditions none,v2v1,v2v2,v2v3,v2v_all,camera_v2v_all,drop_all,silent_all --iterations 20 --eps 0.1 --loss intent --v2v-eps 0.5 --v2v-iterations 10 --v2v-loss intent --drop-p 0.5"
 )
 
 run() {
