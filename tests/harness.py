@@ -120,10 +120,16 @@ class Probe:
         from rclpy.context import Context
         from rclpy.executors import SingleThreadedExecutor
 
+        from rccmarl_common import fastdds
+
         self._rclpy = rclpy
         self.context = Context()
-        rclpy.init(context=self.context, domain_id=domain_id)
-        self.node = rclpy.create_node("harness_probe", context=self.context)
+        profile = fastdds.use_profile()  # as the nodes (read at a process's first participant)
+        try:
+            rclpy.init(context=self.context, domain_id=domain_id)
+            self.node = rclpy.create_node("harness_probe", context=self.context)
+        finally:
+            fastdds.release(profile)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -172,6 +178,11 @@ class RosSystem:
         self._probe: Probe | None = None
         self._subscriptions: dict[str, list[Any]] = {}
         self._names = itertools.count()
+        #: collect(hold_start=True): subscriptions that hold the sim's start until matched
+        self._held: list[Any] = []
+        self._pending_marker: Any = None
+        self._hold_timer: Any = None
+        self._hold_lock = threading.Lock()
 
     def auth(self) -> Any:
         """An :class:`rccmarl_common.auth.Authenticator` with the test's key (to sign as the
@@ -309,15 +320,49 @@ class RosSystem:
             raise HarnessError(f"service {name} not available within {timeout_s:.0f} s")
         return self.wait_future(client.call_async(request), timeout_s)
 
-    def collect(self, topic: str, msg_type: Any, depth: int = 1000) -> TopicMessages:
-        """Subscribe the probe to ``topic`` (reliable, deep history) and collect messages."""
+    def collect(self, topic: str, msg_type: Any, depth: int = 1000,
+                hold_start: bool = False) -> TopicMessages:
+        """Subscribe the probe to ``topic`` (reliable, deep history) and collect messages.
+
+        ``hold_start``: the probe counts as a recorder that is still matching (the sim's
+        ``recorder/pending`` graph marker, as ``ros2 run trainer record`` holds it) until
+        this subscription has matched a publisher, so a lockstep sim holds tick 0 until then.
+        Without it, a publisher that appears late (a node started after the call) may send
+        its first messages before the probe's reader has matched it, and those are lost:
+        under load a whole 30-tick episode of an agent's features was (CI, 2026-12-24).
+        """
         from rclpy.qos import QoSProfile, ReliabilityPolicy
 
         collector = TopicMessages(topic)
         qos = QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
         sub = self.probe.node.create_subscription(msg_type, topic, collector._cb, qos)
         self._subscriptions.setdefault(topic, []).append(sub)
+        if hold_start:
+            self._hold(sub)
         return collector
+
+    def _hold(self, sub: Any) -> None:
+        """Hold the ``recorder/pending`` marker until ``sub`` (and every earlier held one)
+        has matched a publisher; a probe timer lets it go."""
+        from std_msgs.msg import Empty
+
+        from rccmarl_common import contract as wire
+
+        with self._hold_lock:
+            self._held.append(sub)
+            if self._pending_marker is None:
+                self._pending_marker = self.probe.node.create_subscription(
+                    Empty, wire.RECORDER_PENDING, lambda _m: None, 1)
+            if self._hold_timer is None:
+                self._hold_timer = self.probe.node.create_timer(0.02, self._release_hold)
+
+    def _release_hold(self) -> None:
+        with self._hold_lock:
+            if self._pending_marker is None or any(
+                    s.get_publisher_count() == 0 for s in self._held):
+                return
+            self.probe.node.destroy_subscription(self._pending_marker)
+            self._pending_marker = None
 
     def publisher(self, topic: str, msg_type: Any, depth: int = 100, wait_for: int = 0,
                   timeout_s: float = 30.0) -> Any:

@@ -34,8 +34,10 @@ def run_recorded_episode(ros_system, bag, load: int) -> str:
     from rccmarl_msgs.msg import EncodedFeatures
 
     # the agents answer the sim's last tick after the sim has exited: under load agent 3's last
-    # features came more than 1 s later (30 of 31 recorded), so wait for them, not for a time
-    features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in IDS}
+    # features came more than 1 s later (30 of 31 recorded), so wait for them, not for a time;
+    # the sim holds tick 0 until the probe has matched every agent's features publisher
+    features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures,
+                                      hold_start=True) for k in IDS}
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 5,
                                                       "max_ticks": TICKS, "recorders": 1})
     agents = [ros_system.start("agent_node", "agent", name=f"agent{k}",
