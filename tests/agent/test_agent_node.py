@@ -37,8 +37,11 @@ def start_sim(ros_system, **params):
 
 def collect_all(ros_system):
     from rccmarl_msgs.msg import EncodedFeatures, StepInfo, VehicleControl
-    feats = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in (1, 2, 3)}
-    ctls = {k: ros_system.collect(f"/vehicle_{k}/control", VehicleControl) for k in (1, 2, 3)}
+    # the sim holds tick 0 until the probe has matched every agent's features and control
+    feats = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures, hold_start=True)
+             for k in (1, 2, 3)}
+    ctls = {k: ros_system.collect(f"/vehicle_{k}/control", VehicleControl, hold_start=True)
+            for k in (1, 2, 3)}
     return feats, ctls, ros_system.collect("/sim/step_info", StepInfo)
 
 

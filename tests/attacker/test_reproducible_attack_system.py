@@ -52,7 +52,8 @@ def attacked_episode(ros_system, bag, load: int) -> None:
               for k in IDS]
     ros_system.wait_ready([*attacker_ready(IDS), *(agent_ready(k) for k in IDS)],
                           timeout_s=120.0, watch=[attacker, *agents])
-    features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures) for k in IDS}
+    features = {k: ros_system.collect(f"/vehicle_{k}/features", EncodedFeatures,
+                                      hold_start=True) for k in IDS}
     sim = ros_system.start("sim_node", "sim", params={"scenario": "S1", "seed": 5,
                                                       "max_ticks": TICKS, "recorders": 1,
                                                       **GUARDS_SIM})
