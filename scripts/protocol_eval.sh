@@ -82,4 +82,10 @@ for name in $ATTACKS; do
     --out "$OUT/$scenario/$name/aggregate" --overwrite
   run python -m trainer.verdicts --results "${results[@]}" --pairs "${pairs[@]}" \
     --out "$OUT/$scenario/$name/verdicts" --overwrite
+  if [[ "$name" == channel ]]; then  # each method against itself: clean, and no channel
+    for base in none silent_all; do
+      run python -m trainer.verdicts --results "${results[@]}" --effects-of "$base" \
+        --out "$OUT/$scenario/$name/effects_$base" --overwrite
+    done
+  fi
 done

@@ -81,3 +81,30 @@ def test_bad_input_is_one_line(tmp_path: Path, capsys: pytest.CaptureFixture[str
         status = exc.code
     assert status == 2
     assert expect in capsys.readouterr().err
+
+
+def test_effects_compare_each_method_with_its_own_baseline_condition(tmp_path: Path) -> None:
+    """In every folder A's "all" episodes are B's plus 30 and their "none" episodes equal, so
+    A's effect of "all" against "none" is B's plus 30."""
+    folders = [_folder(tmp_path, k, shift_all=30.0) for k in range(3)]
+    out = tmp_path / "e"
+    assert main(["--results", *map(str, folders), "--effects-of", "none", "--metrics",
+                 "team_reward", "--out", str(out)]) == 0
+    rows = {r["label"]: r for r in json.loads((out / "effects.json").read_text())["rows"]}
+    assert set(rows) == {"A", "B"} and all(r["condition"] == "all" for r in rows.values())
+    assert rows["A"]["difference"] == pytest.approx(rows["B"]["difference"] + 30.0)
+    for r in rows.values():
+        assert r["low"] <= r["difference"] <= r["high"] and (r["seeds"], r["episodes"]) == (3, 4)
+        assert r["verdict"] in ("all higher", "none higher", "not distinguishable")
+    assert not (out / "verdicts.json").exists()
+    assert "| A | Attack on all | team_reward |" in (out / "table_effects.md").read_text()
+    assert main(["--results", *map(str, folders), "--effects-of", "agent1", "--out",
+                 str(tmp_path / "bad")]) == 2
+
+
+def test_verdicts_need_pairs_or_effects(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--results", str(_folder(tmp_path, 0, 1.0)), "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    assert "give --pairs A:B ..., --effects-of BASELINE or both" in capsys.readouterr().err

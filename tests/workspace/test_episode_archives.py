@@ -46,7 +46,19 @@ TABLES = {
     "S1_protocol_eps0.15": ("S1", range(30000, 30050), "S1",
                             {**PAPER_ATTACK, "eps": 0.15, "variant": "projected", "batch": 8},
                             ("all",)),
+    # the channel evaluation (docs/protocol.md, 2026-12-24): V2V and message attacks
+    "S1_channel": ("S1", range(30000, 30050), "S1",
+                   {**PAPER_ATTACK, "variant": "projected", "batch": 8},
+                   ("v2v1", "v2v2", "v2v3", "v2v_all", "camera_v2v_all", "drop_all",
+                    "silent_all")),
 }
+#: the V2V attack's settings as the channel evaluation recorded them (its defaults)
+_V2V = {"v2v": {"v2v_eps": 0.5, "v2v_iterations": 10, "v2v_loss": "intent",
+                "spread_episodes": 5, "spread_seed": 40000}}
+#: what a condition's episodes depend on besides the table's settings
+CONDITION_SETTINGS = {**{c: _V2V for c in ("v2v1", "v2v2", "v2v3", "v2v_all",
+                                           "camera_v2v_all")},
+                      "drop_all": {"drop_p": 0.5}}
 
 
 @cache
@@ -88,7 +100,9 @@ def test_the_seed_tables_come_back_from_the_archive(table: str) -> None:
     per: dict[tuple[str, str], list[list[float]]] = defaultdict(list)
     want_settings = {"scenario": scenario, **settings}
     for e in read_record([ARCHIVES[scenario]]):
-        if e["settings"] == want_settings and e["episode"]["seed"] in seeds_run:
+        extra = CONDITION_SETTINGS.get(e["condition"], {})
+        if (e["settings"] == {**want_settings, **extra}
+                and e["episode"]["seed"] in seeds_run):
             per[(e["checkpoint_id"], e["condition"])].append(
                 [float(s) for s in e["episode"]["success"]])
     folder_path = REPO / "docs" / "seed_tables" / table

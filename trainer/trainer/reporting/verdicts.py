@@ -15,6 +15,12 @@ rule"): ``A ahead``, ``B ahead`` or ``not distinguishable``. Metrics: ``team_rew
 episode's agents that reached their goal).
 
 Outputs under ``--out``: ``table_verdicts.{md,csv}`` and ``verdicts.json``.
+
+``--effects-of BASELINE`` (instead of, or besides, ``--pairs``) compares each method with
+itself: for every label and every other shared condition C, the per-episode values under C
+against those under BASELINE on the same training seeds and episode seeds (what an attack does
+to a method, e.g. ``--effects-of none``), into ``table_effects.{md,csv}`` and
+``effects.json``; the verdict says which condition is higher or ``not distinguishable``.
 """
 
 from __future__ import annotations
@@ -34,7 +40,8 @@ from trainer.reporting.aggregate import load_results, shared_conditions
 from trainer.reporting.bootstrap import paired_bootstrap
 from trainer.reporting.evaluate import _CONDITION_TITLES
 
-__all__ = ["METRICS", "episode_matrix", "verdicts", "write_verdicts", "main"]
+__all__ = ["METRICS", "effects", "episode_matrix", "verdicts", "write_effects", "write_verdicts",
+           "main"]
 
 _LOG = logging.getLogger(__name__)
 
@@ -98,10 +105,62 @@ def verdicts(results: list[dict[str, Any]], names: list[str], pairs: list[tuple[
     return {"folders": names, "level": 0.95, "rows": rows}
 
 
+def effects(results: list[dict[str, Any]], names: list[str], baseline: str,
+            metrics: list[str]) -> dict[str, Any]:
+    """Every label x shared condition other than ``baseline`` x metric: the paired bootstrap
+    interval of mean(condition) - mean(baseline) for that label, and its verdict."""
+    shared = shared_conditions(results, names)
+    if baseline not in shared:
+        raise TrainerError(f"condition {baseline!r} is not in every --results folder (shared: "
+                           f"{shared})")
+    labels = sorted(set.intersection(*(set(r["methods"]) for r in results)),
+                    key=list(results[0]["methods"]).index)
+    rows = []
+    for label in labels:
+        for cond in (c for c in shared if c != baseline):
+            for metric in metrics:
+                va, seeds = episode_matrix(results, names, label, cond, metric)
+                vb, seeds_b = episode_matrix(results, names, label, baseline, metric)
+                if seeds != seeds_b:
+                    raise TrainerError(f"{label} ran other episodes under {cond} than under "
+                                       f"{baseline}; the comparison pairs them by episode seed")
+                c = paired_bootstrap(va, vb)
+                rows.append({"label": label, "condition": cond, "baseline": baseline,
+                             "metric": metric, "mean": float(va.mean()),
+                             "baseline_mean": float(vb.mean()), "difference": c.mean,
+                             "low": c.low, "high": c.high,
+                             "verdict": {"A ahead": f"{cond} higher",
+                                         "B ahead": f"{baseline} higher"}
+                             .get(c.verdict, c.verdict),
+                             "seeds": int(va.shape[0]), "episodes": int(va.shape[1])})
+    return {"folders": names, "level": 0.95, "baseline": baseline, "rows": rows}
+
+
+def write_effects(out: str | Path, result: dict[str, Any]) -> None:
+    """``table_effects.{md,csv}`` and ``effects.json`` under ``out``."""
+    base = _CONDITION_TITLES.get(result["baseline"], result["baseline"])
+    header = ["Method", "Condition", "Metric", "Mean", f"{base}: mean", "Difference",
+              "95 % interval", "Verdict", "Seeds x episodes"]
+    table = [[r["label"], _CONDITION_TITLES.get(r["condition"], r["condition"]), r["metric"],
+              f"{r['mean']:.3f}", f"{r['baseline_mean']:.3f}", f"{r['difference']:+.3f}",
+              f"[{r['low']:+.3f}, {r['high']:+.3f}]", r["verdict"],
+              f"{r['seeds']} x {r['episodes']}"] for r in result["rows"]]
+    _write_table(Path(out), "effects", header, table, result)
+
+
+def _write_table(out: Path, name: str, header: list[str], table: list[list[str]],
+                 result: dict[str, Any]) -> None:
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"table_{name}.csv", "w", newline="") as fh:
+        csv.writer(fh).writerows([header, *table])
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(row) + " |" for row in table]
+    (out / f"table_{name}.md").write_text("\n".join(lines) + "\n")
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
 def write_verdicts(out: str | Path, result: dict[str, Any]) -> None:
     """``table_verdicts.{md,csv}`` and ``verdicts.json`` under ``out``."""
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     header = ["A", "B", "Condition", "Metric", "A mean", "B mean", "A - B", "95 % interval",
               "Verdict", "Seeds x episodes"]
     table = []
@@ -110,12 +169,7 @@ def write_verdicts(out: str | Path, result: dict[str, Any]) -> None:
                       r["metric"], f"{r['a_mean']:.3f}", f"{r['b_mean']:.3f}",
                       f"{r['difference']:+.3f}", f"[{r['low']:+.3f}, {r['high']:+.3f}]",
                       r["verdict"], f"{r['seeds']} x {r['episodes']}"])
-    with open(out / "table_verdicts.csv", "w", newline="") as fh:
-        csv.writer(fh).writerows([header, *table])
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(row) + " |" for row in table]
-    (out / "table_verdicts.md").write_text("\n".join(lines) + "\n")
-    (out / "verdicts.json").write_text(json.dumps(result, indent=1) + "\n")
+    _write_table(Path(out), "verdicts", header, table, result)
 
 
 def _pair(text: str) -> tuple[str, str]:
@@ -135,7 +189,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--results", nargs="+", required=True,
                         help="evaluation folders, one per training seed, the same order for "
                         "every method")
-    parser.add_argument("--pairs", nargs="+", type=_pair, required=True, metavar="A:B")
+    parser.add_argument("--pairs", nargs="+", type=_pair, default=[], metavar="A:B")
+    parser.add_argument("--effects-of", default=None, metavar="BASELINE",
+                        help="also compare each method's conditions with its own BASELINE "
+                        "condition (e.g. none): table_effects")
     parser.add_argument("--metrics", default=",".join(METRICS),
                         help=f"comma-separated subset of {','.join(METRICS)} (default: all)")
     parser.add_argument("--conditions", default=None,
@@ -143,18 +200,28 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True)
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
+    if not args.pairs and args.effects_of is None:
+        parser.error("give --pairs A:B ..., --effects-of BASELINE or both")
     prepare_output(args.out, overwrite=args.overwrite)
     results = [load_results(f) for f in args.results]
     conds = ([c.strip() for c in args.conditions.split(",") if c.strip()]
              if args.conditions else None)
-    result = verdicts(results, list(args.results), args.pairs,
-                      [m.strip() for m in args.metrics.split(",") if m.strip()], conds)
-    write_verdicts(args.out, result)
+    metrics = [m.strip() for m in args.metrics.split(",") if m.strip()]
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    for r in result["rows"]:
-        _LOG.info("%s vs %s, %s, %s: %+.3f [%+.3f, %+.3f] -> %s", r["a"], r["b"],
-                  r["condition"], r["metric"], r["difference"], r["low"], r["high"],
-                  r["verdict"])
+    if args.pairs:
+        result = verdicts(results, list(args.results), args.pairs, metrics, conds)
+        write_verdicts(args.out, result)
+        for r in result["rows"]:
+            _LOG.info("%s vs %s, %s, %s: %+.3f [%+.3f, %+.3f] -> %s", r["a"], r["b"],
+                      r["condition"], r["metric"], r["difference"], r["low"], r["high"],
+                      r["verdict"])
+    if args.effects_of is not None:
+        result = effects(results, list(args.results), args.effects_of, metrics)
+        write_effects(args.out, result)
+        for r in result["rows"]:
+            _LOG.info("%s, %s vs %s, %s: %+.3f [%+.3f, %+.3f] -> %s", r["label"],
+                      r["condition"], r["baseline"], r["metric"], r["difference"], r["low"],
+                      r["high"], r["verdict"])
     return 0
 
 
