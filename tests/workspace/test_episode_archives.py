@@ -3,7 +3,8 @@ back cleanly, hold only episodes of committed checkpoints, and give back the com
 tables (``trainer.aggregate``): the warm-start runs' ``docs/seed_tables/<scenario>/`` over 10
 episodes per seed and ``docs/seed_tables/S1_50/`` over 50 (``S1_50_paper/``: the same with the
 printed eq. 6 attack), and the protocol's test evaluation ``docs/seed_tables/S1_protocol*/``
-(docs/protocol.md: every method from the clean clone, the test seeds, ``--batch 8``)."""
+(docs/protocol.md: every method from the clean clone, the test seeds, ``--batch 8``), with
+its channel evaluation ``docs/seed_tables/S1_channel/`` (the V2V and message attacks)."""
 
 from __future__ import annotations
 
