@@ -124,12 +124,9 @@ class Probe:
 
         self._rclpy = rclpy
         self.context = Context()
-        profile = fastdds.use_profile()  # as the nodes (read at a process's first participant)
-        try:
+        with fastdds.loaded():  # as the nodes (read at a process's first participant)
             rclpy.init(context=self.context, domain_id=domain_id)
             self.node = rclpy.create_node("harness_probe", context=self.context)
-        finally:
-            fastdds.release(profile)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
         self._thread = threading.Thread(target=self._spin, daemon=True)
@@ -355,6 +352,8 @@ class RosSystem:
                     Empty, wire.RECORDER_PENDING, lambda _m: None, 1)
             if self._hold_timer is None:
                 self._hold_timer = self.probe.node.create_timer(0.02, self._release_hold)
+            else:
+                self._hold_timer.reset()
 
     def _release_hold(self) -> None:
         with self._hold_lock:
@@ -363,6 +362,7 @@ class RosSystem:
                 return
             self.probe.node.destroy_subscription(self._pending_marker)
             self._pending_marker = None
+            self._hold_timer.cancel()  # until the next hold
 
     def publisher(self, topic: str, msg_type: Any, depth: int = 100, wait_for: int = 0,
                   timeout_s: float = 30.0) -> Any:

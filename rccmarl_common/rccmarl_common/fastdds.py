@@ -34,9 +34,10 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 
 __all__ = ["ANNOUNCEMENT_PERIOD_S", "HEARTBEAT_PERIOD_S", "PROFILES_ENV", "RECEIVE_BUFFER_BYTES",
-           "profile_xml", "release", "use_profile"]
+           "loaded", "profile_xml", "release", "use_profile"]
 
 #: the environment variable Fast DDS 2.14 (Jazzy) reads its XML profiles from (not
 #: FASTDDS_DEFAULT_PROFILES_FILE, which later releases read)
@@ -150,3 +151,14 @@ def release(path: str | None) -> None:
         del os.environ[PROFILES_ENV]
     with contextlib.suppress(OSError):
         os.unlink(path)
+
+
+@contextlib.contextmanager
+def loaded(reader_max_samples: int | None = None) -> Iterator[None]:
+    """:func:`use_profile` for the block that makes the process's participants (``rclpy.init``
+    and the first node; Fast DDS reads the file once, then), :func:`release` after it."""
+    path = use_profile(reader_max_samples)
+    try:
+        yield
+    finally:
+        release(path)

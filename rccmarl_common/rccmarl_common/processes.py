@@ -238,12 +238,9 @@ class GraphProbe:
         from rccmarl_common import fastdds
 
         self.context = Context()
-        profile = fastdds.use_profile()  # as the nodes (read at a process's first participant)
-        try:
+        with fastdds.loaded():  # as the nodes (read at a process's first participant)
             rclpy.init(context=self.context, domain_id=domain_id)
             self.node = rclpy.create_node(name, context=self.context)
-        finally:
-            fastdds.release(profile)
 
     def count(self, endpoint: Endpoint) -> int:
         """How many of ``endpoint`` the graph shows now."""

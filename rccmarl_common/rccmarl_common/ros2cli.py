@@ -115,13 +115,10 @@ class Graph:
         self.name = f"_ros2cli_{os.getpid()}"
         # the project's profile: a listing joins a running graph, and with Fast DDS's defaults
         # it lost part of the graph's discovery burst and missed nodes (fastdds.py)
-        profile = fastdds.use_profile()
-        try:
+        with fastdds.loaded():
             # Ctrl-C raises KeyboardInterrupt in the main thread, so every verb ends cleanly
             rclpy.init(args=[], signal_handler_options=SignalHandlerOptions.NO)
             self.node = rclpy.create_node(self.name, start_parameter_services=False)
-        finally:
-            fastdds.release(profile)
 
     def close(self) -> None:
         """Destroy the node and shut rclpy down."""

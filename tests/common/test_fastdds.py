@@ -17,18 +17,19 @@ from rccmarl_common import fastdds
 NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
 
+def _duration(element) -> tuple[str, str]:
+    return element.find("p:sec", NS).text, element.find("p:nanosec", NS).text
+
+
 def test_the_profile_sets_the_writer_heartbeat_and_optionally_the_reader_limits():
     root = ET.fromstring(fastdds.profile_xml())
     (writer,) = root.findall("p:data_writer", NS)
     assert writer.get("is_default_profile") == "true"
-    period = writer.find("p:times/p:heartbeatPeriod", NS)
-    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
-        "0", "100000000")
+    assert _duration(writer.find("p:times/p:heartbeatPeriod", NS)) == ("0", "100000000")
     assert root.findall("p:data_reader", NS) == []
     root = ET.fromstring(fastdds.profile_xml(reader_max_samples=7, heartbeat_period_s=2.5))
     assert root.find("p:data_reader/p:topic/p:resourceLimitsQos/p:max_samples", NS).text == "7"
-    period = root.find("p:data_writer/p:times/p:heartbeatPeriod", NS)
-    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
+    assert _duration(root.find("p:data_writer/p:times/p:heartbeatPeriod", NS)) == (
         "2", "500000000")
     with pytest.raises(ValueError, match="heartbeat_period_s must be > 0"):
         fastdds.profile_xml(heartbeat_period_s=0)
@@ -58,9 +59,8 @@ def test_the_profile_sets_the_participants_announcements_and_receive_buffer():
     root = ET.fromstring(fastdds.profile_xml())
     (participant,) = root.findall("p:participant", NS)
     assert participant.get("is_default_profile") == "true"
-    period = participant.find("p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement", NS)
-    assert (period.find("p:sec", NS).text, period.find("p:nanosec", NS).text) == (
-        "0", "500000000")
+    assert _duration(participant.find(
+        "p:rtps/p:builtin/p:discovery_config/p:leaseAnnouncement", NS)) == ("0", "500000000")
     assert participant.find("p:rtps/p:useBuiltinTransports", NS).text == "false"
     used = [t.text for t in participant.findall("p:rtps/p:userTransports/p:transport_id", NS)]
     described = {d.find("p:transport_id", NS).text: d
@@ -69,8 +69,8 @@ def test_the_profile_sets_the_participants_announcements_and_receive_buffer():
     assert sorted(d.find("p:type", NS).text for d in described.values()) == ["SHM", "UDPv4"]
     (udp,) = [d for d in described.values() if d.find("p:type", NS).text == "UDPv4"]
     assert int(udp.find("p:receiveBufferSize", NS).text) == fastdds.RECEIVE_BUFFER_BYTES
-    assert root.findall("p:participant", NS) != [] and ET.fromstring(
-        fastdds.profile_xml(discovery=False)).findall("p:participant", NS) == []
+    assert ET.fromstring(fastdds.profile_xml(discovery=False)).findall(
+        "p:participant", NS) == []
 
 
 #: a process that makes a participant with the project's profile and prints its UDP sockets'

@@ -32,6 +32,16 @@ def _ckpt(path: Path, seed: int, config: ModelConfig = TINY_MODEL) -> str:
     return str(path)
 
 
+def listening_checkpoint(path: Path) -> Path:
+    """A tiny policy that listens to its neighbours (its gamma1 starts at 0 otherwise)."""
+    torch.manual_seed(3)
+    model = UniversalPolicy(TINY_MODEL)
+    with torch.no_grad():
+        model.attention1.gamma.fill_(1.0)
+    save_checkpoint(path, model, method="init", extra={"seed": 3})
+    return path
+
+
 @pytest.fixture(scope="module")
 def ckpts(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
     d = tmp_path_factory.mktemp("ck")
@@ -240,12 +250,7 @@ def test_reuse_reads_other_folders_and_packed_archives(ckpts: list[str], full_ru
 
 
 def test_v2v_conditions_attack_the_channel_and_key_their_records(tmp_path: Path) -> None:
-    torch.manual_seed(3)
-    model = UniversalPolicy(TINY_MODEL)
-    with torch.no_grad():  # a policy that listens to its neighbours (gamma1 starts at 0)
-        model.attention1.gamma.fill_(1.0)
-    ck = tmp_path / "listens.pt"
-    save_checkpoint(ck, model, method="init", extra={"seed": 3})
+    ck = listening_checkpoint(tmp_path / "listens.pt")
     out = tmp_path / "v2v"
     base = ["--checkpoints", str(ck), "--labels", "M", *_FAST[2:], "--episodes", "1",
             "--spread-episodes", "1", "--out", str(out)]
@@ -271,12 +276,7 @@ def test_message_conditions_withhold_features_and_key_their_records(tmp_path: Pa
     """drop_all with a tiny probability is the clean episode, with probability 1 it is
     silent_all, and withholding every message changes what a listening policy does; drop_all's
     records are keyed by --drop-p, silent_all's are not."""
-    torch.manual_seed(3)
-    model = UniversalPolicy(TINY_MODEL)
-    with torch.no_grad():  # a policy that listens to its neighbours (gamma1 starts at 0)
-        model.attention1.gamma.fill_(1.0)
-    ck = tmp_path / "listens.pt"
-    save_checkpoint(ck, model, method="init", extra={"seed": 3})
+    ck = listening_checkpoint(tmp_path / "listens.pt")
     base = ["--checkpoints", str(ck), "--labels", "M", *_FAST[2:], "--episodes", "2",
             "--max-ticks", "40", "--conditions", "none,drop_all,silent_all"]
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_evaluate import listening_checkpoint
 from test_ppo import TINY_MODEL
 
 from agent_node.checkpoint import save_checkpoint
@@ -73,12 +74,7 @@ def test_withheld_features_run_live_through_tamper_nodes_and_agree_in_process(
     from trainer.live.live_eval import main as live
     from trainer.reporting.evaluate import main as in_process
 
-    ckpt = tmp_path / "listens.pt"
-    torch.manual_seed(3)
-    model = UniversalPolicy(TINY_MODEL)
-    with torch.no_grad():  # a policy that listens to its neighbours
-        model.attention1.gamma.fill_(1.0)
-    save_checkpoint(ckpt, model, method="init")
+    ckpt = listening_checkpoint(tmp_path / "listens.pt")
     settings = ["--conditions", "silent_all", "--episodes", "1", "--max-ticks", "12",
                 "--seed", "0"]
     assert live(["--checkpoint", str(ckpt), "--label", "Tiny", *settings,

@@ -241,8 +241,7 @@ class EpisodeRunner:
             raise TrainerError("a V2V attack needs the checkpoint's feature spread")
         tasks = list(tasks)
         hooks = _Scorer(self, targets, senders, deviation, spread, on_done,
-                        {id(t): i for i, t in enumerate(tasks)})
-        hooks.lost, hooks.drop_p = lost, drop_p
+                        {id(t): i for i, t in enumerate(tasks)}, lost, drop_p)
         # always ``batch`` slots: the tensors' shapes never depend on how many tasks there are
         drive(self.env, tasks, hooks, self.batch)
         return [hooks.done[i] for i in range(len(hooks.done))]
@@ -256,15 +255,15 @@ class _Scorer(EpisodeHooks):
     def __init__(self, runner: EpisodeRunner, targets: tuple[int, ...],
                  senders: tuple[int, ...], deviation: bool, spread: FeatureSpread | None,
                  on_done: Callable[[EpisodeMetrics], None] | None,
-                 order: dict[int, int]) -> None:
+                 order: dict[int, int], lost: tuple[int, ...] = (),
+                 drop_p: float = 1.0) -> None:
         self.runner = runner
         self.targets, self.senders = targets, senders
         self.deviation, self.spread, self.on_done = deviation, spread, on_done
         self.order = order
         self.done: dict[int, EpisodeMetrics] = {}
         #: senders whose features messages are lost, and the chance of each loss
-        self.lost: tuple[int, ...] = ()
-        self.drop_p = 1.0
+        self.lost, self.drop_p = lost, drop_p
 
     def start(self, ep: Episode) -> None:
         ep.data = _Sums(ep)
