@@ -3,9 +3,13 @@
 Run from the repository root::
 
     PYTHONPATH=agent_node python benchmarks/bench_model.py [--threads 2] [--device cpu|cuda]
+        [--compile]
 
 Prints per-call median / p90 for ``encode`` and the full forward at agent batch sizes (1, 3)
 under inference mode, and forward+backward of a PPO-style minibatch (default 64).
+``--compile`` also times the same calls through ``torch.compile`` (inductor) in the same run,
+after a warm-up that compiles each shape (its seconds printed), and ends with one
+``compiled/eager`` ratio per call (below 1: compiling pays).
 """
 
 from __future__ import annotations
@@ -24,6 +28,8 @@ def main() -> int:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--minibatch", type=int, default=64)
+    parser.add_argument("--compile", action="store_true",
+                        help="also time torch.compile (inductor) of each call")
     args = parser.parse_args()
 
     torch.set_num_threads(args.threads)
@@ -43,35 +49,59 @@ def main() -> int:
             torch.ones(batch, cfg.max_neighbours, dtype=torch.bool, device=device),
         )
 
-    model.eval()
-    for batch in (1, 3):
-        images, numeric, neigh, mask = inputs(batch)
+    variants = [("eager", model)]
+    if args.compile:
+        import time
 
-        def encode() -> object:
-            with torch.inference_mode():
-                return model.encode(images, numeric)
+        variants.append(("compiled", torch.compile(model)))
+    times: dict[tuple[str, str], float] = {}
 
-        def forward() -> object:
-            with torch.inference_mode():
-                return model(images, numeric, neigh, mask)
+    def timed(label: str, name: str, fn) -> None:
+        if label == "compiled":
+            t0 = time.perf_counter()
+            fn()  # compiles this shape
+            print(f"  (compiling {name}: {time.perf_counter() - t0:.1f} s)")
+        med, p90 = time_ms(fn, args.repeats if "bwd" not in name else max(5, args.repeats // 5),
+                           sync)
+        times[(label, name)] = med
+        print(f"{label:<8} {name:<16}: median {med:7.2f} ms  p90 {p90:7.2f} ms")
 
-        for name, fn in (("encode", encode), ("forward", forward)):
-            med, p90 = time_ms(fn, args.repeats, sync)
-            print(f"{name:<8} batch={batch:<3}: median {med:6.2f} ms  p90 {p90:6.2f} ms")
+    for label, net in variants:
+        model.eval()
+        for batch in (1, 3, 24):
+            images, numeric, neigh, mask = inputs(batch)
 
-    model.train()
-    images, numeric, neigh, mask = inputs(args.minibatch)
-    actions = torch.rand(args.minibatch, 2, device=device).clamp(0.01, 0.99)
+            def encode(images=images, numeric=numeric) -> object:
+                with torch.inference_mode():
+                    return model.encode(images, numeric)
 
-    def train_step() -> object:
-        out = model(images, numeric, neigh, mask)
-        loss = -out.distribution().log_prob(actions).mean() + out.value.pow(2).mean()
-        model.zero_grad(set_to_none=True)
-        loss.backward()
-        return loss
+            def forward(net=net, images=images, numeric=numeric, neigh=neigh,
+                        mask=mask) -> object:
+                with torch.no_grad():
+                    return net(images, numeric, neigh, mask)
 
-    med, p90 = time_ms(train_step, max(5, args.repeats // 5), sync)
-    print(f"fwd+bwd  batch={args.minibatch:<3}: median {med:6.2f} ms  p90 {p90:6.2f} ms")
+            if net is model:
+                timed(label, f"encode b={batch}", encode)
+            timed(label, f"forward b={batch}", forward)
+
+        model.train()
+        images, numeric, neigh, mask = inputs(args.minibatch)
+        actions = torch.rand(args.minibatch, 2, device=device).clamp(0.01, 0.99)
+
+        def train_step(net=net, images=images, numeric=numeric, neigh=neigh, mask=mask,
+                       actions=actions) -> object:
+            out = net(images, numeric, neigh, mask)
+            loss = -out.distribution().log_prob(actions).mean() + out.value.pow(2).mean()
+            model.zero_grad(set_to_none=True)
+            loss.backward()
+            return loss
+
+        timed(label, f"fwd+bwd b={args.minibatch}", train_step)
+
+    if args.compile:
+        for (label, name), med in times.items():
+            if label == "compiled":
+                print(f"compiled/eager, {name}: {med / times[('eager', name)]:.2f}")
     return 0
 
 

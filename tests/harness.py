@@ -236,10 +236,7 @@ class RosSystem:
     def shutdown(self) -> list[str]:
         """Stop everything still running, release an own domain; return the problems found."""
         try:
-            for node in self.processes:
-                if node.is_running():
-                    self.stop(node)
-            self.group.close()
+            self.group.close()  # every process at once: they wind down in parallel
         finally:
             if self._probe is not None:
                 self._probe.close()

@@ -108,9 +108,16 @@ def test_a_killed_agent_is_braked_and_the_others_go_on_at_full_pace(ros_system):
 
 
 def test_a_killed_attacker_starves_its_agent_which_says_so_and_the_episode_finishes(ros_system):
+    from sensor_msgs.msg import Image
+
     from rccmarl_msgs.msg import StepInfo
 
     infos = ros_system.collect("/sim/step_info", StepInfo)
+    # the attacker subscribes to the cameras once every output topic has a reader (or after
+    # its output_wait_s, 30 s); agents 1 and 3 read their raw cameras, so the probe reads
+    # their relayed frames
+    for k in (1, 3):
+        ros_system.collect(f"/vehicle_{k}/camera/image_attacked", Image)
     attacker = ros_system.start("attacker_node", "attacker", params={"targets": []})
     attacker.wait_for_log("targets none", timeout_s=60)
     sim, agents = start_system(ros_system, remap2=True)
@@ -130,6 +137,7 @@ def test_a_killed_attacker_starves_its_agent_which_says_so_and_the_episode_finis
     others_never_dropped_for_good(steps)
     agents[2].wait_for_log("camera topic is silent", timeout_s=10)
     outcomes_logged(sim)
+    assert "relaying anyway" not in attacker.log(), "it had a reader on every output"
 
 
 def test_an_intruder_answering_each_tick_changes_nothing_and_is_reported(ros_system):

@@ -88,12 +88,11 @@ def test_node_ignoring_sigint_is_reported_and_killed(pytester, tmp_path, monkeyp
     result = _run_inner(pytester, monkeypatch, f'''
         import sys
         import harness
-        def test_stubborn(ros_system, monkeypatch):
+        def test_stubborn(ros_system):
             p = ros_system.start_command([sys.executable, "-c", {stubborn!r}, "PIDFILE"],
                                          name="stubborn")
             p.wait_for_log("up")
-            orig = ros_system.stop
-            monkeypatch.setattr(ros_system, "stop", lambda n, timeout_s=1.0: orig(n, 1.0))
+            ros_system.group.stop_timeout_s = 1.0  # the teardown's SIGINT waits 1 s, not 10
     ''', pidfile)
     result.assert_outcomes(passed=1, errors=1)
     result.stdout.fnmatch_lines(["*stubborn did not stop on SIGINT*"])

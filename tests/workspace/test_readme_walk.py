@@ -2,10 +2,12 @@
 
 The five commands of "A full episode by hand" (with the sim line the README gives to keep the
 graph up, ``-p episodes:=0``), then every command of "Looking at the running graph", top to
-bottom, each in a shell on the graph's private domain. Paths the README names relative to the
-checkout (``models/...``, ``agent_node/...``) are the checkout's; the bags it writes go to the
-test's folder. Commands the README says to stop with Ctrl-C (``topic hz``, ``bag record``) get
-a SIGINT after a few seconds.
+bottom, each in a shell on the graph's private domain (a run of commands that only read the
+graph, listings and ``param get``, is started at once; the others one by one, in order).
+Paths the README names relative to the checkout (``models/...``, ``agent_node/...``) are the
+checkout's; the bags it writes go to the test's folder. Commands the README says to stop with
+Ctrl-C (``topic hz``, ``bag record``) get a SIGINT once their output shows they did their work
+(a rate printed; the recorder ready and three more ticks published).
 
 Besides each command's exit status it checks what a newcomer tripped over (issue 34): the
 graph listings see every node, ``param get ... checkpoint`` names the file in use (the shipped
@@ -20,8 +22,11 @@ import re
 import shlex
 import signal
 import subprocess
+import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -32,8 +37,10 @@ pytestmark = [pytest.mark.system, pytest.mark.slow]
 
 REPO = Path(__file__).resolve().parents[2]
 README = (REPO / "README.md").read_text(encoding="utf8")
-#: commands the README says to stop with Ctrl-C: how long they run here first
-INTERRUPTED_AFTER_S = {("topic", "hz"): 6.0, ("bag", "record"): 6.0}
+#: commands the README says to stop with Ctrl-C, and what each prints once it has done its
+#: work (then it gets the SIGINT): a rate, or the recorder matched to every publisher
+INTERRUPT_WHEN = {("topic", "hz"): "average rate:",
+                  ("bag", "record"): "matched every publisher to record: ready"}
 
 
 def section_blocks(title: str) -> list[list[str]]:
@@ -83,7 +90,9 @@ def test_the_readme_by_hand_sections_in_order(tmp_path):
         system.wait_ready([publisher("/sim/step_info", node="/sim")], timeout_s=120.0,
                           watch=list(procs.values()))
         ticks.wait_for(1, timeout_s=120)  # every agent is up: the episodes run
-        outputs = [_run(system, localise(c, bags)) for c in walk]
+        outputs: list[subprocess.CompletedProcess[str]] = []
+        for group in _reading_groups(walk):  # a run of commands that only read, at once
+            outputs += _run_all(system, [localise(c, bags) for c in group], ticks.snapshot)
         for command, out in zip(walk, outputs):
             assert out.returncode in (0, 130) and "Traceback" not in out.stderr, (
                 f"{command}: exit {out.returncode}\n{out.stdout[-2000:]}\n{out.stderr[-2000:]}")
@@ -134,19 +143,87 @@ def test_the_readme_by_hand_sections_in_order(tmp_path):
     assert not problems, problems
 
 
-def _run(system: RosSystem, words: list[str], timeout_s: float = 120.0
-         ) -> subprocess.CompletedProcess[str]:
-    """One README command in the graph's environment; the Ctrl-C ones get their SIGINT."""
+#: the README commands that only read the graph (a run of them is started at once: nothing one
+#: of them does changes what another sees)
+READING = {("node", "list"), ("topic", "list"), ("topic", "info"), ("topic", "echo"),
+           ("topic", "hz"), ("service", "list"), ("param", "get"), ("param", "list")}
+
+
+def _reading_groups(commands: list[str]) -> list[list[str]]:
+    """The commands in order, consecutive reading ones (:data:`READING`) grouped together, every
+    other command alone."""
+    groups: list[list[str]] = []
+    after_reading = False
+    for command in commands:
+        reads = tuple(shlex.split(command)[1:3]) in READING
+        if reads and after_reading:
+            groups[-1].append(command)
+        else:
+            groups.append([command])
+        after_reading = reads
+    return groups
+
+
+def _run_all(system: RosSystem, commands: list[list[str]],
+             ticks: Callable[[], list] | None = None) -> list[subprocess.CompletedProcess[str]]:
+    """:func:`_run` of each command, all at once; their outputs in order."""
+    if len(commands) == 1:
+        return [_run(system, commands[0], ticks)]
+    results: list[subprocess.CompletedProcess[str] | None] = [None] * len(commands)
+
+    def one(i: int) -> None:
+        results[i] = _run(system, commands[i], ticks)
+
+    threads = [threading.Thread(target=one, args=(i,)) for i in range(len(commands))]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert all(r is not None for r in results)
+    return [r for r in results if r is not None]
+
+
+def _run(system: RosSystem, words: list[str], ticks: Callable[[], list] | None = None,
+         timeout_s: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """One README command in the graph's environment. A Ctrl-C one gets its SIGINT once its
+    output shows :data:`INTERRUPT_WHEN`'s text (a recorder also waits for three ticks published
+    after it was ready, so its bag holds messages); ``timeout_s`` is only the last guard."""
     proc = subprocess.Popen(words, env=system.env, cwd=system.workdir, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
-    wait = INTERRUPTED_AFTER_S.get(tuple(words[1:3]))
-    if wait is not None:
-        time.sleep(wait)
-        proc.send_signal(signal.SIGINT)
+    out: dict[str, list[str]] = {"stdout": [], "stderr": []}
+    readers = [threading.Thread(target=_read_lines, args=(pipe, out[name]), daemon=True)
+               for name, pipe in (("stdout", proc.stdout), ("stderr", proc.stderr))]
+    for reader in readers:
+        reader.start()
+    deadline = time.monotonic() + timeout_s
+    signal_when = INTERRUPT_WHEN.get(tuple(words[1:3]))
+    timed_out = False
+    if signal_when is not None:
+        while not any(signal_when in line for line in out["stdout"] + out["stderr"]):
+            if proc.poll() is not None or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        if words[1] == "bag" and ticks is not None:
+            seen = len(ticks())
+            while len(ticks()) < seen + 3 and time.monotonic() < deadline:
+                time.sleep(0.05)
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
     try:
-        stdout, stderr = proc.communicate(timeout=timeout_s)
+        proc.wait(timeout=max(1.0, deadline - time.monotonic()))
     except subprocess.TimeoutExpired:
         proc.kill()
-        stdout, stderr = proc.communicate()
+        proc.wait()
+        timed_out = True
+    for reader in readers:
+        reader.join(timeout=10.0)
+    stdout, stderr = "".join(out["stdout"]), "".join(out["stderr"])
+    if timed_out:
         return subprocess.CompletedProcess(words, -9, stdout, stderr + "\n(timed out)")
     return subprocess.CompletedProcess(words, proc.returncode, stdout, stderr)
+
+
+def _read_lines(pipe: Any, into: list[str]) -> None:
+    for line in pipe:
+        into.append(line)
+    pipe.close()

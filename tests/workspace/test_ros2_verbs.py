@@ -2,11 +2,12 @@
 
 One sim (realtime, no cameras rendered) and one agent run for the whole module; each test runs
 `ros2 <verb> ...` as a subprocess on their domain and checks ros2cli's output and the effect.
-Where a check needs the whole graph (every node discovered), the command gets a longer
-``--spin-time``: with no daemon, a fresh process hears of a running node only with that node's
-next participant announcement (every 3 s in Fast DDS) when it missed the first exchange; with
-a CPU hog beside the graph, 24 fresh processes saw the agent after 0.27-3.04 s. The spin time
-covers two announcement periods, and no listing is asked twice.
+Where a check needs the whole graph (every node discovered), the command runs with its default
+``--spin-time`` (3 s), as a user types it: with no daemon, a fresh process learns the graph
+from the participants' announcements, every 0.5 s under the project's Fast DDS profile, which
+the verbs load (with Fast DDS's 3 s period, a fresh process beside a CPU hog saw the agent
+after up to 3.04 s of 24 tries; with the profile, the last node within 1.4 s,
+benchmarks/bench_discovery.py). No listing is asked twice.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from rccmarl_common.processes import publisher
 
 pytestmark = [pytest.mark.system]
 
-WHOLE_GRAPH = ("--spin-time", "6")
+#: the listings that must see every node: the default spin time (above)
+WHOLE_GRAPH: tuple[str, ...] = ()
 
 SIM = {"mode": "realtime", "rate_hz": 5.0, "start_timeout_s": 0.0, "wait_for_cameras": False,
        "render_images": False, "episodes": 0, "max_ticks": 100000, "scenario": "S1"}
@@ -243,9 +245,11 @@ def test_bag_record_info_and_play(live):
     rec.wait_for_log("recording into")
     rec.wait_for_log(r"recording /sim/step_info")
     # its subscription may take a moment to match the sim's writer on a busy machine (2 s
-    # were seen): record for 2 s from the recorder's own "ready", not from its start
+    # were seen): record from the recorder's own "ready", not from its start, until the
+    # probe has seen four more ticks published
+    ticks = live.collect("/sim/step_info", StepInfo)
     rec.wait_for_log("matched every publisher to record: ready")
-    time.sleep(2.0)
+    ticks.wait_for(len(ticks.snapshot()) + 4, timeout_s=30)
     assert live.stop(rec) == 0
     count = int(re.search(r"^  /sim/step_info +(\d+)$", rec.log(), re.MULTILINE).group(1))
     assert count >= 3
