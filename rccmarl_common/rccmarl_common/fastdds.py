@@ -32,12 +32,13 @@ Pure: no rclpy.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import os
 import tempfile
 from collections.abc import Iterator
 
 __all__ = ["ANNOUNCEMENT_PERIOD_S", "HEARTBEAT_PERIOD_S", "PROFILES_ENV", "RECEIVE_BUFFER_BYTES",
-           "loaded", "profile_xml", "release", "use_profile"]
+           "loaded", "profile_path", "profile_xml", "release", "use_profile"]
 
 #: the environment variable Fast DDS 2.14 (Jazzy) reads its XML profiles from (not
 #: FASTDDS_DEFAULT_PROFILES_FILE, which later releases read)
@@ -131,26 +132,54 @@ def _duration(seconds: float) -> dict[str, int]:
 
 def use_profile(reader_max_samples: int | None = None, directory: str | None = None
                 ) -> str | None:
-    """Write this process's profile and point :data:`PROFILES_ENV` at it (call before
-    ``rclpy.init``); returns its path for :func:`release`, or None (nothing changed) when the
-    environment names a profile file already."""
+    """Point :data:`PROFILES_ENV` at the profile's file (call before ``rclpy.init``), writing
+    it first if it is not there yet; returns its path, or None (nothing changed) when the
+    environment names a profile file already.
+
+    The file is named by its user and its text's digest (:func:`profile_path`), so every
+    process with the same profile shares one file and none deletes it: a node killed before
+    its exit leaves nothing behind (with one file per process, every SIGKILL left one in
+    /tmp). It is written to a private name and renamed into place, so a reader never sees a
+    part of it."""
     if os.environ.get(PROFILES_ENV):
         return None
-    fd, path = tempfile.mkstemp(prefix="rccmarl_fastdds_", suffix=".xml", dir=directory)
-    with os.fdopen(fd, "w") as f:
-        f.write(profile_xml(reader_max_samples))
+    text = profile_xml(reader_max_samples)
+    path = profile_path(text, directory)
+    if not _holds(path, text):
+        fd, partial = tempfile.mkstemp(prefix="rccmarl_fastdds_", suffix=".part",
+                                       dir=os.path.dirname(path))
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(text)
+            os.replace(partial, path)
+        except BaseException:
+            with contextlib.suppress(OSError):
+                os.unlink(partial)
+            raise
     os.environ[PROFILES_ENV] = path
     return path
 
 
+def profile_path(text: str, directory: str | None = None) -> str:
+    """Where the profile ``text`` lives: ``<tmp>/rccmarl_fastdds_<uid>_<digest>.xml``."""
+    digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+    return os.path.join(directory or tempfile.gettempdir(),
+                        f"rccmarl_fastdds_{os.getuid()}_{digest}.xml")
+
+
+def _holds(path: str, text: str) -> bool:
+    try:
+        with open(path) as f:
+            return f.read() == text
+    except OSError:
+        return False
+
+
 def release(path: str | None) -> None:
-    """Undo :func:`use_profile` (its file is read once, when the participant was made)."""
-    if path is None:
-        return
-    if os.environ.get(PROFILES_ENV) == path:
+    """Undo :func:`use_profile` for this process (its file is read once, when the participant
+    was made; the file stays, shared by every process with the same profile)."""
+    if path is not None and os.environ.get(PROFILES_ENV) == path:
         del os.environ[PROFILES_ENV]
-    with contextlib.suppress(OSError):
-        os.unlink(path)
 
 
 @contextlib.contextmanager

@@ -40,9 +40,31 @@ def test_use_profile_points_the_variable_at_its_file_and_release_undoes_it(
     monkeypatch.delenv(fastdds.PROFILES_ENV, raising=False)
     path = fastdds.use_profile(directory=str(tmp_path))
     assert path is not None and os.environ[fastdds.PROFILES_ENV] == path
-    assert "heartbeatPeriod" in open(path).read()
+    assert open(path).read() == fastdds.profile_xml()
     fastdds.release(path)
-    assert fastdds.PROFILES_ENV not in os.environ and not os.path.exists(path)
+    assert fastdds.PROFILES_ENV not in os.environ
+
+
+def test_processes_with_one_profile_share_one_file_and_a_killed_one_leaves_nothing(
+        tmp_path, monkeypatch):
+    """The file is named by its text: a second use (another process, or a node that was
+    killed and started again) finds it and adds no file; another profile gets its own; a
+    damaged file is written again."""
+    monkeypatch.delenv(fastdds.PROFILES_ENV, raising=False)
+    first = fastdds.use_profile(directory=str(tmp_path))
+    monkeypatch.delenv(fastdds.PROFILES_ENV)  # as if killed: release never ran
+    assert fastdds.use_profile(directory=str(tmp_path)) == first
+    monkeypatch.delenv(fastdds.PROFILES_ENV)
+    recorder = fastdds.use_profile(reader_max_samples=9, directory=str(tmp_path))
+    assert recorder != first and "<max_samples>9</max_samples>" in open(recorder).read()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        os.path.basename(p) for p in (first, recorder))
+    monkeypatch.delenv(fastdds.PROFILES_ENV)
+    with open(first, "w") as f:
+        f.write("<profiles")
+    assert fastdds.use_profile(directory=str(tmp_path)) == first
+    assert open(first).read() == fastdds.profile_xml()
+    assert len(list(tmp_path.iterdir())) == 2
 
 
 def test_a_profile_named_by_the_user_is_left_alone(tmp_path, monkeypatch):
