@@ -35,9 +35,16 @@ def test_the_profile_sets_the_writer_heartbeat_and_optionally_the_reader_limits(
         fastdds.profile_xml(heartbeat_period_s=0)
 
 
+@pytest.fixture
+def no_profile_variable(monkeypatch):
+    """The profile variable unset, and unset again after the test whatever it did (a bare
+    ``monkeypatch.delenv(raising=False)`` of an unset variable records nothing to restore)."""
+    monkeypatch.setenv(fastdds.PROFILES_ENV, "")
+    del os.environ[fastdds.PROFILES_ENV]
+
+
 def test_use_profile_points_the_variable_at_its_file_and_release_undoes_it(
-        tmp_path, monkeypatch):
-    monkeypatch.delenv(fastdds.PROFILES_ENV, raising=False)
+        tmp_path, no_profile_variable):
     path = fastdds.use_profile(directory=str(tmp_path))
     assert path is not None and os.environ[fastdds.PROFILES_ENV] == path
     assert open(path).read() == fastdds.profile_xml()
@@ -46,20 +53,19 @@ def test_use_profile_points_the_variable_at_its_file_and_release_undoes_it(
 
 
 def test_processes_with_one_profile_share_one_file_and_a_killed_one_leaves_nothing(
-        tmp_path, monkeypatch):
+        tmp_path, no_profile_variable):
     """The file is named by its text: a second use (another process, or a node that was
     killed and started again) finds it and adds no file; another profile gets its own; a
     damaged file is written again."""
-    monkeypatch.delenv(fastdds.PROFILES_ENV, raising=False)
     first = fastdds.use_profile(directory=str(tmp_path))
-    monkeypatch.delenv(fastdds.PROFILES_ENV)  # as if killed: release never ran
+    del os.environ[fastdds.PROFILES_ENV]  # as if killed: release never ran
     assert fastdds.use_profile(directory=str(tmp_path)) == first
-    monkeypatch.delenv(fastdds.PROFILES_ENV)
+    del os.environ[fastdds.PROFILES_ENV]
     recorder = fastdds.use_profile(reader_max_samples=9, directory=str(tmp_path))
     assert recorder != first and "<max_samples>9</max_samples>" in open(recorder).read()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         os.path.basename(p) for p in (first, recorder))
-    monkeypatch.delenv(fastdds.PROFILES_ENV)
+    del os.environ[fastdds.PROFILES_ENV]
     with open(first, "w") as f:
         f.write("<profiles")
     assert fastdds.use_profile(directory=str(tmp_path)) == first
