@@ -2,7 +2,8 @@
 back cleanly, hold only episodes of committed checkpoints, and give back the committed seed
 tables (``trainer.aggregate``): the warm-start runs' ``docs/seed_tables/<scenario>/`` over 10
 episodes per seed and ``docs/seed_tables/S1_50/`` over 50 (``S1_50_paper/``: the same with the
-printed eq. 6 attack), and the protocol's test evaluation ``docs/seed_tables/S1_protocol*/``
+printed eq. 6 attack), and the protocol's test evaluations ``docs/seed_tables/S1_protocol*/``
+and ``docs/seed_tables/S2_protocol*/``
 (docs/protocol.md: every method from the clean clone, the test seeds, ``--batch 8``), with
 its channel evaluation ``docs/seed_tables/S1_channel/`` (the V2V and message attacks)."""
 
@@ -45,6 +46,11 @@ TABLES = {
     "S1_protocol": ("S1", range(30000, 30050), "S1",
                     {**PAPER_ATTACK, "variant": "projected", "batch": 8}, CONDITIONS),
     "S1_protocol_eps0.15": ("S1", range(30000, 30050), "S1",
+                            {**PAPER_ATTACK, "eps": 0.15, "variant": "projected", "batch": 8},
+                            ("all",)),
+    "S2_protocol": ("S2", range(30000, 30050), "S2",
+                    {**PAPER_ATTACK, "variant": "projected", "batch": 8}, CONDITIONS),
+    "S2_protocol_eps0.15": ("S2", range(30000, 30050), "S2",
                             {**PAPER_ATTACK, "eps": 0.15, "variant": "projected", "batch": 8},
                             ("all",)),
     # the channel evaluation (docs/protocol.md, 2026-12-24): V2V and message attacks
