@@ -1,9 +1,9 @@
 """The Fast DDS profile rccmarl's processes run with: the defaults but for a few settings.
 
 Fast DDS reads XML profiles from the file named by :data:`PROFILES_ENV` when the process makes
-its first participant (``rclpy.init`` and the first node). :func:`use_profile` writes one for
-this process, unless the user's environment names a profile file already (then theirs is
-used unchanged), with:
+its first participant (``rclpy.init`` and the first node). :func:`use_profile` points it at
+the project's profile (one file per user and profile text, shared by every process), unless
+the user's environment names a profile file already (then theirs is used unchanged), with:
 
 * every data writer's **heartbeat period** at :data:`HEARTBEAT_PERIOD_S` instead of 3 s. A
   Fast DDS reader acknowledges small samples only when the writer's heartbeat asks, so with
@@ -38,7 +38,7 @@ import tempfile
 from collections.abc import Iterator
 
 __all__ = ["ANNOUNCEMENT_PERIOD_S", "HEARTBEAT_PERIOD_S", "PROFILES_ENV", "RECEIVE_BUFFER_BYTES",
-           "loaded", "profile_path", "profile_xml", "release", "use_profile"]
+           "loaded", "profile_xml", "release", "use_profile"]
 
 #: the environment variable Fast DDS 2.14 (Jazzy) reads its XML profiles from (not
 #: FASTDDS_DEFAULT_PROFILES_FILE, which later releases read)
@@ -136,7 +136,7 @@ def use_profile(reader_max_samples: int | None = None, directory: str | None = N
     it first if it is not there yet; returns its path, or None (nothing changed) when the
     environment names a profile file already.
 
-    The file is named by its user and its text's digest (:func:`profile_path`), so every
+    The file is named by its user and its text's digest (:func:`_profile_path`), so every
     process with the same profile shares one file and none deletes it: a node killed before
     its exit leaves nothing behind (with one file per process, every SIGKILL left one in
     /tmp). It is written to a private name and renamed into place, so a reader never sees a
@@ -144,7 +144,7 @@ def use_profile(reader_max_samples: int | None = None, directory: str | None = N
     if os.environ.get(PROFILES_ENV):
         return None
     text = profile_xml(reader_max_samples)
-    path = profile_path(text, directory)
+    path = _profile_path(text, directory)
     if not _holds(path, text):
         fd, partial = tempfile.mkstemp(prefix="rccmarl_fastdds_", suffix=".part",
                                        dir=os.path.dirname(path))
@@ -160,7 +160,7 @@ def use_profile(reader_max_samples: int | None = None, directory: str | None = N
     return path
 
 
-def profile_path(text: str, directory: str | None = None) -> str:
+def _profile_path(text: str, directory: str | None = None) -> str:
     """Where the profile ``text`` lives: ``<tmp>/rccmarl_fastdds_<uid>_<digest>.xml``."""
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     return os.path.join(directory or tempfile.gettempdir(),
