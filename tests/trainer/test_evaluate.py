@@ -16,7 +16,7 @@ from test_ppo import TINY_MODEL
 from agent_node.checkpoint import save_checkpoint
 from agent_node.model import ModelConfig, UniversalPolicy
 from trainer.reporting.evaluate import PAPER_CONDITIONS as CONDITIONS
-from trainer.reporting.evaluate import main
+from trainer.reporting.evaluate import attack_caption, main
 
 pytest.importorskip("pybullet")
 pytest.importorskip("matplotlib")
@@ -380,3 +380,11 @@ def test_every_eval_config_field_is_an_option_of_both_evaluations() -> None:
         assert cfg.conditions == ("none", "v2v2") and cfg.random_start == 0.05
         assert cfg.max_ticks == 9 and cfg.v2v_loss == "kl" and cfg.episodes == 3
         assert cfg.batch == (DEFAULT_BATCH if batch else 1)
+
+
+def test_the_attack_caption_names_the_loss_and_a_set_random_start():
+    paper = {"eps": 0.1, "iterations": 20, "variant": "projected", "loss": "intent",
+             "random_start": None}
+    assert attack_caption(paper) == "eps=0.1, BIM-20 projected, intent loss"
+    held_out = {**paper, "iterations": 50, "loss": "kl", "random_start": 0.1}
+    assert attack_caption(held_out) == "eps=0.1, BIM-50 projected, kl loss, random start 0.1"

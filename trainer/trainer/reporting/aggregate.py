@@ -36,6 +36,7 @@ from trainer.reporting.episodes import deviation_from_json
 from trainer.reporting.evaluate import (
     _METRICS,
     _safe,
+    attack_caption,
     plot_action_deviation,
     plot_team_reward,
     plot_team_risk,
@@ -183,7 +184,7 @@ def write_seed_outputs(out: str | Path, agg: dict[str, Any]) -> list[str]:
     written = write_result_tables(target, list(label_of), conds, cells, team, {
         "normal": f"Individual performance, no attack ({cfg['scenario']}; {over})",
         "attacks": f"Individual performance under attacks ({cfg['scenario']}, "
-                   f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']}; {over})",
+                   f"{attack_caption(cfg)}; {over})",
         "team": "Team reward and team risk (per seed the mean over episodes; here "
                 f"{over})"})
     written += _write_seed_figures(target, agg)

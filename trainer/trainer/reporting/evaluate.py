@@ -92,6 +92,7 @@ from trainer.rollout.driver import make_env
 
 __all__ = [
     "CONDITIONS",
+    "attack_caption",
     "MESSAGE_DROPS",
     "CheckpointRunner",
     "PAPER_CONDITIONS",
@@ -578,6 +579,18 @@ def _fmt(v: float) -> str:
     return f"{v:.2f}"
 
 
+def attack_caption(cfg: dict[str, Any]) -> str:
+    """The camera attack as a table's caption names it: eps, iterations, variant and loss, and
+    the random start where one was set (e.g. ``eps=0.1, BIM-50 projected, kl loss, random
+    start 0.1``)."""
+    text = f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']}"
+    if cfg.get("loss"):
+        text += f", {cfg['loss']} loss"
+    if cfg.get("random_start"):
+        text += f", random start {cfg['random_start']}"
+    return text
+
+
 def write_result_tables(out: Path, labels: list[str], conds: list[str],
                         cells: Callable[[str, str, str], list[str]],
                         team: Callable[[str, str], tuple[str, str]],
@@ -634,7 +647,7 @@ def _write_tables(out: Path, ser: dict[str, Any]) -> list[str]:
         {"normal": f"Individual performance, normal (no attack) observations "
                    f"({cfg['scenario']})",
          "attacks": f"Individual performance under attacks ({cfg['scenario']}, "
-                    f"eps={cfg['eps']}, BIM-{cfg['iterations']} {cfg['variant']})",
+                    f"{attack_caption(cfg)})",
          "team": "Team reward and team risk (mean ± std over episodes)"})
 
 
