@@ -351,6 +351,28 @@ def test_the_random_start_is_settable_and_keys_the_records(ckpts: list[str],
     assert main([*base[:-2], "--out", str(tmp_path / "rs3"), "--random-start", "-1"]) == 2
 
 
+def test_a_random_start_episode_is_keyed_by_the_seed_its_start_was_drawn_from(
+        ckpts: list[str], tmp_path: Path) -> None:
+    """The random start is one draw from --seed, so env seed 1 run as the second episode of
+    --seed 0 is not env seed 1 run first: a resumed run must not read one back as the other
+    (found on 2026-12-25, when a run split by --seed gave other episodes than the whole run)."""
+    out = tmp_path / "split"
+    base = ["--checkpoints", ckpts[0], "--labels", "M", *_FAST[2:], "--conditions", "all",
+            "--loss", "kl", "--random-start", "0.1", "--out", str(out)]
+    assert main([*base, "--episodes", "2", "--seed", "0"]) == 0
+    record = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert {r["settings"]["attack_seed"] for r in record} == {0}
+    assert main([*base, "--episodes", "1", "--seed", "1", "--resume"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    assert res["reused_episodes"] == 0, "the episode of another start was read back"
+    # an attack without a random start does not depend on --seed: nothing more in its key
+    plain = tmp_path / "plain"
+    assert main(["--checkpoints", ckpts[0], "--labels", "M", *_FAST[2:], "--conditions", "all",
+                 "--episodes", "1", "--out", str(plain)]) == 0
+    assert all("attack_seed" not in json.loads(x)["settings"]
+               for x in (plain / "episodes.jsonl").read_text().splitlines())
+
+
 def test_every_eval_config_field_is_an_option_of_both_evaluations() -> None:
     """The evaluation options are EvalConfig's fields (issue 33 item 4), each with its comment
     as help; the live evaluation has all but --batch (it steps one episode at a time)."""

@@ -218,13 +218,18 @@ class EvalConfig:
             self.v2v_attack()
         except AttackError as exc:
             raise TrainerError(f"bad V2V attack settings: {exc}") from None
-        from attacker_node.bim import AttackConfig
-
         try:  # the camera attack's own checks, random start included
-            AttackConfig(eps=self.eps, iterations=self.iterations, variant=self.variant,
-                         loss=self.loss, random_start=self.random_start)
+            self.attack_config()
         except AttackError as exc:
             raise TrainerError(f"bad attack settings: {exc}") from None
+
+    def attack_config(self) -> Any:
+        """The camera attack (:class:`attacker_node.bim.AttackConfig`); its random start is
+        drawn from ``seed``."""
+        from attacker_node.bim import AttackConfig
+
+        return AttackConfig(eps=self.eps, iterations=self.iterations, variant=self.variant,
+                            loss=self.loss, seed=self.seed, random_start=self.random_start)
 
     def v2v_attack(self) -> V2VAttackConfig:
         """The :class:`attacker_node.v2v.V2VAttackConfig` of the ``v2v*`` conditions."""
@@ -274,6 +279,10 @@ class EpisodeRecord:
         d = _config_dict(cfg)
         for k in ("episodes", "seed", "conditions", "drop_p", *_V2V_FIELDS):
             d.pop(k)
+        if cfg.attack_config().resolved_random_start() > 0:
+            # the random start is one draw from the evaluation's --seed (its first episode's
+            # seed, attacker_node.bim.start_noise), so such an episode depends on it too
+            d["attack_seed"] = cfg.seed
         if d["random_start"] is None:  # the loss's default: as recorded before it was settable
             d.pop("random_start")
         if d["batch"] == 1:  # one episode at a time: as recorded before batching
@@ -340,12 +349,9 @@ class CheckpointRunner:
     episodes with (:meth:`run_condition`)."""
 
     def __init__(self, model: Any, cfg: EvalConfig) -> None:
-        from attacker_node.bim import AttackConfig
-
         self.model = model
         self.cfg = cfg
-        attack = AttackConfig(eps=cfg.eps, iterations=cfg.iterations, variant=cfg.variant,
-                              loss=cfg.loss, seed=cfg.seed, random_start=cfg.random_start)
+        attack = cfg.attack_config()
         self.episodes = EpisodeRunner(model, lambda: make_env(cfg.scenario, cfg.max_ticks),
                                       attack, cfg.v2v_attack(), cfg.batch)
         self.spread: FeatureSpread | None = None
