@@ -53,6 +53,11 @@ TABLES = {
     "S2_protocol_eps0.15": ("S2", range(30000, 30050), "S2",
                             {**PAPER_ATTACK, "eps": 0.15, "variant": "projected", "batch": 8},
                             ("all",)),
+    # held-out BIM-50 with the KL loss and a random start drawn from the evaluation's --seed
+    "S2_protocol_bim50_kl": ("S2", range(30000, 30050), "S2",
+                             {**PAPER_ATTACK, "iterations": 50, "loss": "kl",
+                              "random_start": 0.1, "attack_seed": 30000,
+                              "variant": "projected", "batch": 8}, ("all",)),
     # the channel evaluation (docs/protocol.md, 2026-12-24): V2V and message attacks
     "S1_channel": ("S1", range(30000, 30050), "S1",
                    {**PAPER_ATTACK, "variant": "projected", "batch": 8},
