@@ -19,8 +19,9 @@
 # Options through the environment: SEEDS ("0 1 2"), ATTACKS ("paper bim50_kl eps0.15": which of
 # the three to run, e.g. the cheap ones first: the KL attack rarely ends an episode early, so
 # its episodes run to the 300-tick limit: with --batch 8 on one core, 8 of them took about
-# 9.5 min, 1.9 s a tick, on 2026-12-25, where the paper's attack takes minutes), REUSE (an episode archive, e.g. docs/episodes/S1.jsonl.gz: episodes it holds are read
-# back instead of run, so the committed tables come back without running one), THREADS (1),
+# 9.5 min, 1.9 s a tick, on 2026-12-25, where the paper's attack takes minutes), REUSE (an
+# episode archive, e.g. docs/episodes/S1.jsonl.gz: episodes it holds are read back instead of
+# run, so the committed tables come back without running one), THREADS (1),
 # BATCH (8: the protocol's), OUT (results/protocol). Needs `source ros_ws/env.sh`.
 set -euo pipefail
 

@@ -65,7 +65,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from attacker_node.bim import DEFAULT_VARIANT
+from attacker_node.bim import DEFAULT_VARIANT, AttackConfig
 from attacker_node.errors import AttackError
 from attacker_node.v2v import DEFAULT_V2V_EPS, FeatureSpread, V2VAttackConfig
 from trainer.cli import (
@@ -92,7 +92,6 @@ from trainer.rollout.driver import make_env
 
 __all__ = [
     "CONDITIONS",
-    "attack_caption",
     "MESSAGE_DROPS",
     "CheckpointRunner",
     "PAPER_CONDITIONS",
@@ -104,6 +103,7 @@ __all__ = [
     "metrics_from_episode",
     "results_from_bags",
     "write_outputs",
+    "attack_caption",
     "main",
 ]
 
@@ -223,11 +223,8 @@ class EvalConfig:
         except AttackError as exc:
             raise TrainerError(f"bad attack settings: {exc}") from None
 
-    def attack_config(self) -> Any:
-        """The camera attack (:class:`attacker_node.bim.AttackConfig`); its random start is
-        drawn from ``seed``."""
-        from attacker_node.bim import AttackConfig
-
+    def attack_config(self) -> AttackConfig:
+        """The camera attack; its random start is drawn from ``seed``."""
         return AttackConfig(eps=self.eps, iterations=self.iterations, variant=self.variant,
                             loss=self.loss, seed=self.seed, random_start=self.random_start)
 
